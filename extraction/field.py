@@ -1,0 +1,111 @@
+"""Stage 4 — smoothing the predicted field and transferring it onto the proxy.
+
+Data form: an :class:`NVFGrid` — sparse voxel ``coords (k,3) int32`` of a grid with
+its :class:`~.meshin.Frame`, predicted ``targets (k,3) float64`` (target *positions*
+``x = p + t`` in that grid's voxel units) and optionally ``ids (k,) int64`` (the
+guide vertex each voxel points at, for topology transfer; −1 = unknown). Proxy
+vertices ``Vp (n,3) float64`` are in the proxy frame's voxel units.
+
+Because targets are positions, the NVF grid and the proxy may have different
+resolutions: everything is mapped through world coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .meshin import Frame
+from .sdf import linear_keys
+
+
+@dataclass
+class NVFGrid:
+    coords: np.ndarray     # (k,3) int32, voxel indices of `frame`
+    targets: np.ndarray    # (k,3) float64, target positions in `frame` voxel units
+    frame: Frame
+    ids: np.ndarray | None = None  # (k,) int64 guide-vertex ids or None
+
+
+def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float = 1.0,
+                   radius: int = 1, iterations: int = 1) -> NVFGrid:
+    """Bilateral filter of target positions over the sparse grid.
+
+    Each voxel's target becomes the average of the targets of band voxels within
+    ``radius`` (Chebyshev, voxels), weighted by ``exp(−|Δp|²/2σs²)·exp(−|Δx|²/2σr²)``,
+    where neighbours whose targets differ by more than ``3σr`` get weight 0 — so
+    regions that agree are denoised and distinct targets never blend. ``σ`` are in
+    voxels of the grid. Returns a new grid; the input is not modified.
+    """
+    R = grid.frame.resolution
+    keys = linear_keys(grid.coords, R)
+    order = np.argsort(keys)
+    sk = keys[order]
+    coords = grid.coords[order].astype(np.int64)
+    X = grid.targets[order].astype(np.float64)
+    for _ in range(iterations):
+        X = _bilateral(sk, coords, X, R, radius, sigma_space, sigma_range)
+    out = np.empty_like(X)
+    out[order] = X
+    return NVFGrid(grid.coords, out, grid.frame, grid.ids)
+
+
+@nb.njit(parallel=True, cache=True)
+def _bilateral(keys, coords, X, R, r, ss, sr):  # pragma: no cover - numba
+    n = keys.shape[0]
+    out = np.empty_like(X)
+    cut = (3.0 * sr) ** 2
+    for i in nb.prange(n):
+        acc0 = 0.0
+        acc1 = 0.0
+        acc2 = 0.0
+        wsum = 0.0
+        ci = coords[i]
+        for dx in range(-r, r + 1):
+            x = ci[0] + dx
+            if x < 0 or x >= R:
+                continue
+            for dy in range(-r, r + 1):
+                y = ci[1] + dy
+                if y < 0 or y >= R:
+                    continue
+                for dz in range(-r, r + 1):
+                    z = ci[2] + dz
+                    if z < 0 or z >= R:
+                        continue
+                    kk = (x * R + y) * R + z
+                    j = np.searchsorted(keys, kk)
+                    if j >= n or keys[j] != kk:
+                        continue
+                    d0 = X[j, 0] - X[i, 0]
+                    d1 = X[j, 1] - X[i, 1]
+                    d2 = X[j, 2] - X[i, 2]
+                    dr = d0 * d0 + d1 * d1 + d2 * d2
+                    if dr > cut:
+                        continue
+                    wgt = np.exp(-(dx * dx + dy * dy + dz * dz) / (2 * ss * ss) - dr / (2 * sr * sr))
+                    acc0 += wgt * X[j, 0]
+                    acc1 += wgt * X[j, 1]
+                    acc2 += wgt * X[j, 2]
+                    wsum += wgt
+        out[i, 0] = acc0 / wsum
+        out[i, 1] = acc1 / wsum
+        out[i, 2] = acc2 / wsum
+    return out
+
+
+def transfer_to_proxy(grid: NVFGrid, Vp: np.ndarray, proxy_frame: Frame):
+    """Paper eq. 5: each proxy vertex takes the target of its nearest voxel centre.
+
+    Returns ``X (n,3) float64`` target positions in proxy voxel units and
+    ``ids (n,) int64`` (−1 where the grid carries none).
+    """
+    centres = grid.coords.astype(np.float64) + 0.5
+    P = grid.frame.to_voxel(proxy_frame.to_world(Vp))
+    _, nearest = cKDTree(centres).query(P, k=1, workers=-1)
+    X = proxy_frame.to_voxel(grid.frame.to_world(grid.targets[nearest]))
+    ids = grid.ids[nearest] if grid.ids is not None else np.full(len(Vp), -1, np.int64)
+    return X, ids

@@ -1,0 +1,158 @@
+"""The extraction pipeline: an NVF grid and the input geometry in, an artist-like mesh out.
+
+Data form: world-space ``V (n,3) float64``, ``F (m,3) int64``; the field as an
+:class:`~.field.NVFGrid`. :func:`extract` reads as its stage calls; :func:`transfer_topology`
+re-fits a guide mesh's topology onto new geometry; :func:`densify` is the proxy alone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import TriflowError
+from .cleanup import clean_mesh
+from .field import NVFGrid, smooth_targets, transfer_to_proxy
+from .meshin import Frame, check_mesh, check_resolution
+from .nvf import mesh_nvf
+from .proxy import proxy_mesh
+from .qem import QEMReport, constrained_qem
+from .sdf import SparseSDF, voxel_sdf
+from .watershed import watershed
+
+
+def _silent(stage: str, fraction: float) -> None:
+    pass
+
+
+@dataclass
+class Extraction:
+    """Result of :func:`extract`: world-space ``V (n,3)``, ``F (m,3)`` and what happened."""
+
+    V: np.ndarray
+    F: np.ndarray
+    region_ids: np.ndarray        # (n,) guide-vertex id of each output vertex (−1 unknown)
+    regions: int                  # regions the watershed found
+    unreached_regions: int
+    proxy_faces: int
+    qem: QEMReport
+    thickened: int                # input components thickened as open sheets
+    timings: dict = field(default_factory=dict)
+
+
+def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
+            max_faces: int | None = None, smooth: bool = True, progress=None) -> Extraction:
+    """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
+
+    ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
+    pull towards predicted targets; ``max_faces`` is an optional hard cap.
+    """
+    if tau <= 0 or not np.isfinite(tau):
+        raise TriflowError(f"tau must be a positive number of voxels, got {tau}")
+    if lambda_t < 0 or not np.isfinite(lambda_t):
+        raise TriflowError(f"lambda_t must be >= 0, got {lambda_t}")
+    if max_faces is not None and (int(max_faces) != max_faces or max_faces < 4):
+        raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
+    progress = progress or _silent
+    timings = {}
+
+    def stage(name, fn, *args, **kw):
+        progress(name, 0.0)
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        timings[name] = time.perf_counter() - t0
+        progress(name, 1.0)
+        return out
+
+    Vp, Fp = stage("proxy", proxy_mesh, sdf)
+    if smooth:
+        grid = stage("smoothing", smooth_targets, grid)
+    X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
+    reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
+    Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
+                             lambda_t=lambda_t, max_faces=max_faces)
+    Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+    return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
+                      regions=reg.count, unreached_regions=reg.unreached,
+                      proxy_faces=len(Fp), qem=rep, thickened=sdf.thickened, timings=timings)
+
+
+def densify(V, F, resolution: int = 256):
+    """Dense marching-cubes proxy of a mesh: world ``V (n,3) float64``, ``F (m,3) int64``."""
+    sdf = voxel_sdf(V, F, check_resolution(resolution))
+    Vp, Fp = proxy_mesh(sdf)
+    return sdf.frame.to_world(Vp), Fp
+
+
+@dataclass
+class Transfer:
+    """Result of :func:`transfer_topology`. When ``guide_faces_kept`` is true, ``F`` *is*
+    the guide's face array and ``V`` is in the guide's vertex order."""
+
+    V: np.ndarray
+    F: np.ndarray
+    guide_faces_kept: bool
+    kept_vertices: int        # guide vertices with exactly one output vertex
+    kept_faces: int           # guide faces present in the output
+    extraction: Extraction
+
+
+def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 256, *,
+                      tau: float = 0.5, lambda_t: float = 0.1, max_faces: int | None = None,
+                      progress=None) -> Transfer:
+    """Re-fit the guide mesh's topology onto the target geometry.
+
+    The guide's exact NVF is computed on the target's band voxels and extracted on
+    the target's proxy. Where every guide vertex maps to its own region and the
+    extracted faces are the guide's, the result is the guide's own faces and vertex
+    order with new positions (so UVs, weights and shape keys survive).
+    """
+    progress = progress or _silent
+    gV, gF = check_mesh(guide_V, guide_F, name="guide mesh")
+    tV, tF = check_mesh(target_V, target_F, name="target mesh")
+    resolution = check_resolution(resolution)
+    progress("sdf", 0.0)
+    t0 = time.perf_counter()
+    frame = Frame.fit(np.concatenate([tV[np.unique(tF)], gV[np.unique(gF)]]), resolution)
+    sdf = voxel_sdf(tV, tF, frame=frame)
+    t_sdf = time.perf_counter() - t0
+    progress("sdf", 1.0)
+    progress("nvf", 0.0)
+    t0 = time.perf_counter()
+    targets, vid = mesh_nvf(frame.to_voxel(gV), gF, sdf.centres())
+    t_nvf = time.perf_counter() - t0
+    progress("nvf", 1.0)
+    grid = NVFGrid(sdf.coords, targets, frame, vid)
+    ex = extract(sdf, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress)
+    ex.timings = {"sdf": t_sdf, "nvf": t_nvf, **ex.timings}
+    return _match_guide(gV, gF, ex)
+
+
+def _match_guide(gV, gF, ex: Extraction) -> Transfer:
+    ids = ex.region_ids
+    nG = len(gV)
+    counts = np.bincount(ids[ids >= 0], minlength=nG)
+    kept_vertices = int(np.count_nonzero(counts == 1))
+    used_g = np.unique(gF)
+    bijective = (len(ids) == len(used_g) and (ids >= 0).all()
+                 and np.array_equal(np.sort(ids), used_g))
+    out_faces = ids[ex.F]
+    ok = (out_faces >= 0).all(axis=1)
+    gkeys = _face_keys(gF, nG)
+    okeys = _face_keys(out_faces[ok], nG)
+    kept_faces = int(np.count_nonzero(np.isin(gkeys, okeys)))
+    if bijective and len(ex.F) == len(gF) and kept_faces == len(gF):
+        # orientation: output faces are wound outward; the guide keeps its own winding
+        V = gV.copy()
+        V[ids] = ex.V
+        return Transfer(V=V, F=gF.copy(), guide_faces_kept=True, kept_vertices=kept_vertices,
+                        kept_faces=kept_faces, extraction=ex)
+    return Transfer(V=ex.V, F=ex.F, guide_faces_kept=False, kept_vertices=kept_vertices,
+                    kept_faces=kept_faces, extraction=ex)
+
+
+def _face_keys(F, n):
+    s = np.sort(F, axis=1).astype(np.int64)
+    return (s[:, 0] * n + s[:, 1]) * n + s[:, 2]

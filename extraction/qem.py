@@ -1,0 +1,552 @@
+"""Stage 6 — constrained quadric edge collapse (paper §3.3 and appendix).
+
+Data form: proxy ``V (n,3) float64`` (voxel units) and ``F (m,3) int64`` (closed,
+manifold, consistently wound), per-vertex region ``label (n,) int64`` and region
+targets ``target (r,3) float64``. Out: ``V (n',3)``, ``F (m',3)`` and a
+:class:`QEMReport`.
+
+Quadrics. Every proxy face contributes its plane quadric weighted by its area
+(voxel²) to its three vertices (a third each), and each vertex accumulates that
+area. A collapse of ``u, v`` places the vertex at the minimiser of
+
+    Q = (Q_u + Q_v) / (A_u + A_v)  +  λ_t · Q_t(x_r),
+
+i.e. the *area-weighted mean* of the geometric quadrics (a mean squared distance to
+the merged faces' planes, voxel²) plus ``λ_t`` times the squared distance to the
+region root's predicted target ``x_r`` (paper eq. for Q; default λ_t = 0.1). The
+collapse cost is that minimum.
+
+Rules. A collapse is rejected when it would break the link condition (no
+non-manifold edge or vertex, no duplicate face, no tetrahedron flattened), when a
+surviving face would flip (its normal turns by more than 90°) or vanish, or when
+``u`` and ``v`` lie in different regions — except (appendix) for an edge shorter
+than ``relax_length`` voxels whose collapse leaves the losing region non-empty and
+connected around the removed vertex. Collapses run, cheapest first, in passes until
+a pass finds no valid one: the field, not a budget, decides the face count.
+An optional ``max_faces`` then continues with least-cost collapses across regions
+(cost by the summed quadrics, so large flat areas go first) down to the cap or
+until no valid collapse is left (the topological floor); the report says which.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+
+_LAST_REASONS = np.zeros(6, np.int64)
+
+
+@dataclass
+class QEMReport:
+    faces_after_regions: int   # faces when the constrained phase ended
+    faces: int                 # final faces
+    cap: int | None            # max_faces asked for
+    reached: str               # "field" (no cap), "cap", or "floor"
+    collapses: int
+    relaxed_collapses: int     # cross-region collapses of short edges
+
+
+def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
+                    max_faces: int | None = None, max_passes: int = 200,
+                    flip_cos: float = 0.0):
+    """Collapse the proxy region by region. Returns ``V (n',3) float64``,
+    ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified."""
+    V = np.array(V, np.float64, copy=True)
+    F = np.array(F, np.int64, copy=True)
+    label = np.array(label, np.int64, copy=True)
+    target = np.ascontiguousarray(target, np.float64)
+    root = (np.ones(len(V), bool) if is_root is None
+            else np.array(is_root, dtype=np.bool_, copy=True))
+    cap = -1 if max_faces is None else int(max_faces)
+    stats = np.zeros(10, np.int64)
+    falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
+                          int(max_passes), float(flip_cos), stats)
+    Fo = F[falive]
+    used = np.zeros(len(V), bool)
+    used[Fo.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    faces_regions, faces_final, collapses, relaxed = (int(x) for x in stats[:4])
+    _LAST_REASONS[:] = stats[4:]
+    if max_faces is None:
+        reached = "field"
+    else:
+        reached = "cap" if faces_final <= max_faces else "floor"
+    rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed)
+    return V[used], remap[Fo], label[used], rep
+
+
+@nb.njit(cache=True)
+def _plane_quadrics(V, F):  # pragma: no cover - numba
+    n = V.shape[0]
+    Q = np.zeros((n, 10))
+    A = np.zeros(n)
+    for f in range(F.shape[0]):
+        a = V[F[f, 0]]; b = V[F[f, 1]]; c = V[F[f, 2]]
+        nx = (b[1] - a[1]) * (c[2] - a[2]) - (b[2] - a[2]) * (c[1] - a[1])
+        ny = (b[2] - a[2]) * (c[0] - a[0]) - (b[0] - a[0]) * (c[2] - a[2])
+        nz = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        l = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if l == 0.0:
+            continue
+        area = 0.5 * l
+        nx /= l; ny /= l; nz /= l
+        d = -(nx * a[0] + ny * a[1] + nz * a[2])
+        q = np.array([nx * nx, nx * ny, nx * nz, nx * d, ny * ny, ny * nz, ny * d, nz * nz, nz * d, d * d])
+        for k in range(3):
+            Q[F[f, k]] += q * (area / 3.0)
+            A[F[f, k]] += area / 3.0
+    return Q, A
+
+
+@nb.njit(cache=True)
+def _qeval(q, x):  # pragma: no cover - numba
+    return (q[0] * x[0] * x[0] + 2 * q[1] * x[0] * x[1] + 2 * q[2] * x[0] * x[2] + 2 * q[3] * x[0]
+            + q[4] * x[1] * x[1] + 2 * q[5] * x[1] * x[2] + 2 * q[6] * x[1]
+            + q[7] * x[2] * x[2] + 2 * q[8] * x[2] + q[9])
+
+
+@nb.njit(cache=True)
+def _optimum(q, fallback1, fallback2):  # pragma: no cover - numba
+    # solve [[q0 q1 q2][q1 q4 q5][q2 q5 q7]] x = -[q3 q6 q8]
+    a, b, c, d, e, f = q[0], q[1], q[2], q[4], q[5], q[7]
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    scale = abs(a) + abs(d) + abs(f) + 1e-300
+    if abs(det) > 1e-9 * scale * scale * scale:
+        r0, r1, r2 = -q[3], -q[6], -q[8]
+        x0 = (r0 * (d * f - e * e) - b * (r1 * f - e * r2) + c * (r1 * e - d * r2)) / det
+        x1 = (a * (r1 * f - e * r2) - r0 * (b * f - c * e) + c * (b * r2 - r1 * c)) / det
+        x2 = (a * (d * r2 - r1 * e) - b * (b * r2 - r1 * c) + r0 * (b * e - c * d)) / det
+        return np.array([x0, x1, x2])
+    mid = 0.5 * (fallback1 + fallback2)
+    best = mid
+    bc = _qeval(q, mid)
+    for p in (fallback1, fallback2):
+        cp = _qeval(q, p)
+        if cp < bc:
+            bc = cp
+            best = p
+    return best.copy()
+
+
+@nb.njit(cache=True)
+def _faces_of(u, vstart, vcount, refs, falive, out):  # pragma: no cover - numba
+    m = 0
+    for j in range(vstart[u], vstart[u] + vcount[u]):
+        f = refs[j]
+        if falive[f]:
+            out[m] = f
+            m += 1
+    return m
+
+
+@nb.njit(cache=True)
+def _normal(p0, p1, p2):  # pragma: no cover - numba
+    e1 = p1 - p0
+    e2 = p2 - p0
+    return np.array([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
+                     e1[0] * e2[1] - e1[1] * e2[0]])
+
+
+@nb.njit(cache=True)
+def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
+    """Cyclic order of the 1-ring of manifold vertex v; returns its length or -1."""
+    for i in range(nf):
+        f = fv[i]
+        k = 0
+        while F[f, k] != v:
+            k += 1
+        a = F[f, (k + 1) % 3]
+        b = F[f, (k + 2) % 3]
+        nxt[a] = b
+    f = fv[0]
+    k = 0
+    while F[f, k] != v:
+        k += 1
+    start = F[f, (k + 1) % 3]
+    cur = start
+    m = 0
+    while True:
+        if m >= nf:
+            return -1
+        ring[m] = cur
+        m += 1
+        cur = nxt[cur]
+        if cur < 0:
+            return -1
+        if cur == start:
+            break
+    if m != nf:
+        return -1
+    return m
+
+
+@nb.njit(cache=True)
+def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats):  # pragma: no cover - numba
+    n = V.shape[0]
+    m = F.shape[0]
+    Q, A = _plane_quadrics(V, F)
+    falive = np.ones(m, np.bool_)
+    valive = np.zeros(n, np.bool_)
+    # vertex -> faces references in a growable pool
+    vcount = np.zeros(n, np.int64)
+    for f in range(m):
+        for k in range(3):
+            vcount[F[f, k]] += 1
+    vstart = np.zeros(n, np.int64)
+    acc = 0
+    for v in range(n):
+        vstart[v] = acc
+        acc += vcount[v]
+        if vcount[v] > 0:
+            valive[v] = True
+    pool = max(4 * acc, 1024)
+    refs = np.empty(pool, np.int64)
+    fill = np.zeros(n, np.int64)
+    for f in range(m):
+        for k in range(3):
+            v = F[f, k]
+            refs[vstart[v] + fill[v]] = f
+            fill[v] += 1
+    top = acc
+    nreg = target.shape[0]
+    rcount = np.zeros(nreg, np.int64)
+    for v in range(n):
+        if valive[v]:
+            rcount[label[v]] += 1
+    version = np.zeros(n, np.int64)
+    mark_u = np.full(n, -1, np.int64)
+    mark_v = np.full(n, -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    stamp = 0
+    nfaces = m
+    collapses = 0
+    relaxed = 0
+    fu = np.empty(64, np.int64)
+    fvv = np.empty(64, np.int64)
+    ring = np.empty(64, np.int64)
+    # heap arrays
+    hsize = 0
+    hc = np.empty(1024, np.float64)
+    hu = np.empty(1024, np.int64)
+    hv = np.empty(1024, np.int64)
+    hsu = np.empty(1024, np.int64)
+    hsv = np.empty(1024, np.int64)
+    xbuf = np.zeros(3)
+    for phase in range(2):
+        if phase == 1:
+            stats[0] = nfaces
+            if cap < 0 or nfaces <= cap:
+                break
+        for it in range(max_passes):
+            done_in_pass = 0
+            hsize = 0
+            # push candidate edges of alive faces (each undirected edge once: u < v)
+            for f in range(m):
+                if not falive[f]:
+                    continue
+                for k in range(3):
+                    u = F[f, k]
+                    v = F[f, (k + 1) % 3]
+                    if u > v:
+                        continue
+                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                    if not ok:
+                        continue
+                    if hsize == hc.shape[0]:
+                        hc, hu, hv, hsu, hsv = _grow5(hc, hu, hv, hsu, hsv)
+                    hsize = _hpush(hc, hu, hv, hsu, hsv, hsize, c, u, v, version[u], version[v])
+            while hsize > 0:
+                if phase == 1 and nfaces <= cap:
+                    break
+                c, u, v, su, sv, hsize = _hpop(hc, hu, hv, hsu, hsv, hsize)
+                if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:
+                    stats[7] += 1
+                    continue
+                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                if not ok:
+                    continue
+                xnew = xbuf.copy()
+                # faces of u and v
+                nu = vcount[u]
+                nv_ = vcount[v]
+                if nu > fu.shape[0]:
+                    fu = np.empty(2 * nu, np.int64)
+                if nv_ > fvv.shape[0]:
+                    fvv = np.empty(2 * nv_, np.int64)
+                nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
+                nfv = _faces_of(v, vstart, vcount, refs, falive, fvv)
+                if nfu == 0 or nfv == 0:
+                    continue
+                # link condition
+                stamp += 1
+                for i in range(nfu):
+                    f = fu[i]
+                    for k in range(3):
+                        mark_u[F[f, k]] = stamp
+                common = 0
+                shared = 0
+                opp0 = -1
+                opp1 = -1
+                for i in range(nfv):
+                    f = fvv[i]
+                    has_u = F[f, 0] == u or F[f, 1] == u or F[f, 2] == u
+                    if has_u:
+                        shared += 1
+                        for k in range(3):
+                            w = F[f, k]
+                            if w != u and w != v:
+                                if opp0 < 0:
+                                    opp0 = w
+                                else:
+                                    opp1 = w
+                for i in range(nfv):
+                    f = fvv[i]
+                    for k in range(3):
+                        w = F[f, k]
+                        if w != u and w != v and mark_u[w] == stamp and mark_v[w] != stamp:
+                            mark_v[w] = stamp
+                            common += 1
+                if shared != 2 or common != 2 or opp1 < 0 or opp0 == opp1:
+                    stats[4] += 1
+                    continue
+                # faces (u, opp0, opp1) and (v, opp0, opp1) both present: the collapse
+                # would make them one doubled face (a tetrahedron flattened)
+                bad_u = False
+                bad_v = False
+                for i in range(nfu):
+                    f = fu[i]
+                    h0 = F[f, 0] == opp0 or F[f, 1] == opp0 or F[f, 2] == opp0
+                    h1 = F[f, 0] == opp1 or F[f, 1] == opp1 or F[f, 2] == opp1
+                    if h0 and h1:
+                        bad_u = True
+                for i in range(nfv):
+                    f = fvv[i]
+                    h0 = F[f, 0] == opp0 or F[f, 1] == opp0 or F[f, 2] == opp0
+                    h1 = F[f, 0] == opp1 or F[f, 1] == opp1 or F[f, 2] == opp1
+                    if h0 and h1:
+                        bad_v = True
+                bad = bad_u and bad_v
+                if bad:
+                    stats[5] += 1
+                    continue
+                # cross-region collapse must keep the losing region connected
+                if label[u] != label[v] and phase == 0:
+                    lose = v if keep_label == label[u] else u
+                    nfl = nfv if lose == v else nfu
+                    fl = fvv if lose == v else fu
+                    if rcount[label[lose]] <= 1:
+                        continue
+                    if nfl > ring.shape[0]:
+                        ring = np.empty(2 * nfl, np.int64)
+                    rl = _ring_order(lose, fl, nfl, F, nxt, ring)
+                    for i in range(nfl):
+                        for k in range(3):
+                            nxt[F[fl[i], k]] = -1
+                    if rl < 0:
+                        continue
+                    runs = 0
+                    for i in range(rl):
+                        a_in = label[ring[i]] == label[lose]
+                        b_in = label[ring[(i + rl - 1) % rl]] == label[lose]
+                        if a_in and not b_in:
+                            runs += 1
+                    allin = True
+                    for i in range(rl):
+                        if label[ring[i]] != label[lose]:
+                            allin = False
+                    if runs > 1 and not allin:
+                        continue
+                # normal flips / vanishing faces
+                for side in range(2):
+                    ff = fu if side == 0 else fvv
+                    nff = nfu if side == 0 else nfv
+                    me = u if side == 0 else v
+                    other = v if side == 0 else u
+                    for i in range(nff):
+                        f = ff[i]
+                        if F[f, 0] == other or F[f, 1] == other or F[f, 2] == other:
+                            continue
+                        p0 = V[F[f, 0]]; p1 = V[F[f, 1]]; p2 = V[F[f, 2]]
+                        n_old = _normal(p0, p1, p2)
+                        q0 = xnew if F[f, 0] == me else p0
+                        q1 = xnew if F[f, 1] == me else p1
+                        q2 = xnew if F[f, 2] == me else p2
+                        n_new = _normal(q0, q1, q2)
+                        lo = np.sqrt((n_old * n_old).sum())
+                        ln = np.sqrt((n_new * n_new).sum())
+                        if ln <= 1e-9 * (1.0 + lo) or (n_old * n_new).sum() <= flip_cos * lo * ln:
+                            bad = True
+                            break
+                    if bad:
+                        break
+                if bad:
+                    stats[6] += 1
+                    continue
+                # --- apply: v merges into u
+                if label[u] != label[v]:
+                    if phase == 0:
+                        relaxed += 1
+                    rcount[label[u]] -= 1
+                    rcount[label[v]] -= 1
+                    rcount[keep_label] += 1
+                else:
+                    rcount[label[v]] -= 1
+                label[u] = keep_label
+                root[u] = root[u] or root[v]
+                V[u] = xnew
+                Q[u] += Q[v]
+                A[u] += A[v]
+                valive[v] = False
+                version[u] += 1
+                nnew = 0
+                need = nfu + nfv
+                if top + need > refs.shape[0]:
+                    # compact the pool
+                    newrefs = np.empty(max(2 * refs.shape[0], top + need + 1024), np.int64)
+                    t2 = 0
+                    for w in range(n):
+                        if not valive[w]:
+                            continue
+                        s0 = vstart[w]
+                        vstart[w] = t2
+                        c2 = 0
+                        for j in range(s0, s0 + vcount[w]):
+                            if falive[refs[j]]:
+                                newrefs[t2] = refs[j]
+                                t2 += 1
+                                c2 += 1
+                        vcount[w] = c2
+                    refs = newrefs
+                    top = t2
+                    nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
+                s_new = top
+                for i in range(nfu):
+                    f = fu[i]
+                    if F[f, 0] == v or F[f, 1] == v or F[f, 2] == v:
+                        falive[f] = False
+                        nfaces -= 1
+                    else:
+                        refs[top] = f
+                        top += 1
+                        nnew += 1
+                for i in range(nfv):
+                    f = fvv[i]
+                    if not falive[f]:
+                        continue
+                    for k in range(3):
+                        if F[f, k] == v:
+                            F[f, k] = u
+                    refs[top] = f
+                    top += 1
+                    nnew += 1
+                vstart[u] = s_new
+                vcount[u] = nnew
+                collapses += 1
+                done_in_pass += 1
+                # re-push edges around u with fresh costs
+                for j in range(vstart[u], vstart[u] + vcount[u]):
+                    f = refs[j]
+                    for k in range(3):
+                        w = F[f, k]
+                        if w == u:
+                            continue
+                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                        if ok2:
+                            if hsize == hc.shape[0]:
+                                hc, hu, hv, hsu, hsv = _grow5(hc, hu, hv, hsu, hsv)
+                            hsize = _hpush(hc, hu, hv, hsu, hsv, hsize, c2, u, w, version[u], version[w])
+            if done_in_pass == 0:
+                break
+    if stats[0] == 0:
+        stats[0] = nfaces
+    stats[1] = nfaces
+    stats[2] = collapses
+    stats[3] = relaxed
+    return falive, valive
+
+
+@nb.njit(cache=True)
+def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xout):  # pragma: no cover
+    """Cost and optimal position of collapsing edge (u, v); returns (cost, allowed, label kept)."""
+    lu = label[u]
+    lv = label[v]
+    keep = lu
+    if lu != lv:
+        if phase == 0:
+            d = V[u] - V[v]
+            if np.sqrt((d * d).sum()) >= relax:
+                return 0.0, False, lu
+        # keep the label of the side with more area
+        if A[v] > A[u]:
+            keep = lv
+    q = (Q[u] + Q[v]) / (A[u] + A[v])
+    x = target[keep]
+    if lam > 0.0 and (root[u] or root[v]):
+        q = q.copy()
+        q[0] += lam; q[4] += lam; q[7] += lam
+        q[3] -= lam * x[0]; q[6] -= lam * x[1]; q[8] -= lam * x[2]
+        q[9] += lam * (x * x).sum()
+    p = _optimum(q, V[u], V[v])
+    xout[0] = p[0]; xout[1] = p[1]; xout[2] = p[2]
+    d = V[u] - V[v]
+    tie = 1e-3 * (d * d).sum()  # shorter edges first among equal errors (keeps degrees low)
+    if phase == 0:
+        cost = _qeval(q, p) + tie
+    else:
+        cost = _qeval(Q[u] + Q[v], p) + tie
+    return cost, True, keep
+
+
+@nb.njit(cache=True)
+def _grow5(hc, hu, hv, hsu, hsv):  # pragma: no cover - numba
+    s = hc.shape[0]
+    a = np.empty(2 * s, np.float64); a[:s] = hc
+    b = np.empty(2 * s, np.int64); b[:s] = hu
+    c = np.empty(2 * s, np.int64); c[:s] = hv
+    d = np.empty(2 * s, np.int64); d[:s] = hsu
+    e = np.empty(2 * s, np.int64); e[:s] = hsv
+    return a, b, c, d, e
+
+
+@nb.njit(cache=True)
+def _hpush(hc, hu, hv, hsu, hsv, size, c, u, v, su, sv):  # pragma: no cover - numba
+    i = size
+    hc[i] = c; hu[i] = u; hv[i] = v; hsu[i] = su; hsv[i] = sv
+    while i > 0:
+        p = (i - 1) // 2
+        if hc[p] <= hc[i]:
+            break
+        hc[p], hc[i] = hc[i], hc[p]
+        hu[p], hu[i] = hu[i], hu[p]
+        hv[p], hv[i] = hv[i], hv[p]
+        hsu[p], hsu[i] = hsu[i], hsu[p]
+        hsv[p], hsv[i] = hsv[i], hsv[p]
+        i = p
+    return size + 1
+
+
+@nb.njit(cache=True)
+def _hpop(hc, hu, hv, hsu, hsv, size):  # pragma: no cover - numba
+    c, u, v, su, sv = hc[0], hu[0], hv[0], hsu[0], hsv[0]
+    size -= 1
+    hc[0] = hc[size]; hu[0] = hu[size]; hv[0] = hv[size]; hsu[0] = hsu[size]; hsv[0] = hsv[size]
+    i = 0
+    while True:
+        l = 2 * i + 1
+        if l >= size:
+            break
+        mm = l
+        if l + 1 < size and hc[l + 1] < hc[l]:
+            mm = l + 1
+        if hc[i] <= hc[mm]:
+            break
+        hc[mm], hc[i] = hc[i], hc[mm]
+        hu[mm], hu[i] = hu[i], hu[mm]
+        hv[mm], hv[i] = hv[i], hv[mm]
+        hsu[mm], hsu[i] = hsu[i], hsu[mm]
+        hsv[mm], hsv[i] = hsv[i], hsv[mm]
+        i = mm
+    return c, u, v, su, sv, size

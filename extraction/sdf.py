@@ -1,0 +1,263 @@
+"""Stage 1 — the sparse narrow-band signed distance field of a triangle mesh.
+
+Data form: a :class:`SparseSDF` holds ``coords (k,3) int32`` voxel indices (sorted by
+their linear key ``(i*R + j)*R + k``), ``values (k,) float32`` signed distances at the
+voxel centres in voxel units (negative inside), and the :class:`~.meshin.Frame`.
+
+Distances are exact (closest point on the triangles). The sign comes from the
+generalized winding number (GWN, so non-manifold, multi-shell and
+self-intersecting inputs work): neighbouring voxels ``a, b`` whose distances satisfy
+``d_a + d_b > |a − b|`` cannot have the surface between them, so they are joined into
+one component; each large component is signed by the GWN at a few of its voxels when
+those agree clearly, and voxel by voxel otherwise (open meshes, holes). Components of
+the input that have no inside (open sheets, leaves, cloth, parts thinner than the
+grid) are thickened into a closed shell ``|d| − 1`` voxel and counted in
+``SparseSDF.thickened``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import igl
+import numpy as np
+import numba as nb
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ..errors import TriflowError
+from .meshin import (MAX_BAND_VOXELS, Frame, band_half_width, check_mesh,
+                     estimate_band_voxels)
+
+
+@dataclass
+class SparseSDF:
+    """Sparse band SDF. ``centres()`` gives the voxel centres ``(k,3) float64``."""
+
+    coords: np.ndarray      # (k,3) int32
+    values: np.ndarray      # (k,)  float32, voxel units, negative inside
+    frame: Frame
+    half_width: float       # voxels
+    thickened: int = 0      # number of input components treated as open sheets
+    closest_face: np.ndarray = field(default=None, repr=False)  # (k,) int64 input face per voxel
+
+    @property
+    def resolution(self) -> int:
+        return self.frame.resolution
+
+    def centres(self) -> np.ndarray:
+        return self.coords.astype(np.float64) + 0.5
+
+    def keys(self) -> np.ndarray:
+        return linear_keys(self.coords, self.resolution)
+
+
+def linear_keys(coords: np.ndarray, R: int) -> np.ndarray:
+    """Linear keys ``(i*R + j)*R + k`` of ``coords (k,3)`` as int64."""
+    c = coords.astype(np.int64)
+    return (c[:, 0] * R + c[:, 1]) * R + c[:, 2]
+
+
+def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
+              sheet_inside_fraction: float = 0.02) -> SparseSDF:
+    """Sparse narrow-band SDF of a mesh at ``resolution``³.
+
+    Parameters
+    ----------
+    V : (n,3) float64 world positions;  F : (m,3) int64 (polygons are triangulated)
+    resolution : grid size R (32–1024; 128–512 in practice, default 256)
+    frame : voxel frame to use (default: fitted to ``V``)
+    sheet_inside_fraction : a mesh component whose nearby band voxels are less than
+        this fraction inside is treated as an open sheet and thickened
+
+    Returns a :class:`SparseSDF` with voxels whose centre lies within
+    :func:`~.meshin.band_half_width` voxels of the surface.
+    """
+    V, F = check_mesh(V, F)
+    if frame is None:
+        frame = Frame.fit(V[np.unique(F)], resolution)
+    R = frame.resolution
+    w = band_half_width(R)
+    Vv = frame.to_voxel(V)
+    est = estimate_band_voxels(Vv, F, w)
+    if est > MAX_BAND_VOXELS:
+        raise TriflowError(
+            f"the band at {R}³ would hold about {est:,} voxels, above the limit of "
+            f"{MAX_BAND_VOXELS:,} (about 8 GiB); use a lower resolution")
+    coords, d, tri = _unsigned_band(Vv, F, R, w)
+    if len(coords) == 0:
+        raise TriflowError("the mesh produced an empty band (is it smaller than a voxel?)")
+    inside = _gwn_sign(Vv, F, coords, d, R)
+    comp = _face_components(F, len(V))
+    sdf_comp = comp[tri]
+    ncomp = int(comp.max()) + 1
+    n_in = np.bincount(sdf_comp, weights=inside, minlength=ncomp)
+    n_all = np.bincount(sdf_comp, minlength=ncomp)
+    sheet = (n_all > 0) & (n_in < sheet_inside_fraction * n_all)
+    values = np.where(inside, -d, d)
+    thickened = int(sheet.sum())
+    if thickened:
+        # Sheets: offset |d| − 1, which needs the band one voxel wider around them.
+        sheet_faces = sheet[comp]
+        Fs = F[sheet_faces]
+        c2, d2, t2 = _unsigned_band(Vv, Fs, R, w + 1.0)
+        t2 = np.flatnonzero(sheet_faces)[t2]
+        keys, keys2 = linear_keys(coords, R), linear_keys(c2, R)
+        # union of both bands; a voxel takes the smaller of (solid value, sheet value)
+        allk = np.union1d(keys, keys2)
+        vals = np.full(len(allk), np.inf)
+        tris = np.zeros(len(allk), np.int64)
+        solid = ~sheet[sdf_comp]
+        pos = np.searchsorted(allk, keys[solid])
+        vals[pos] = values[solid]
+        tris[pos] = tri[solid]
+        pos2 = np.searchsorted(allk, keys2)
+        sv = d2 - 1.0
+        better = sv < vals[pos2]
+        vals[pos2[better]] = sv[better]
+        tris[pos2[better]] = t2[better]
+        keep = np.abs(vals) <= w
+        allk, vals, tris = allk[keep], vals[keep], tris[keep]
+        coords = np.stack([allk // (R * R), (allk // R) % R, allk % R], axis=1).astype(np.int32)
+        values, tri = vals, tris
+    # Values exactly on the iso-level would give marching cubes degenerate triangles.
+    tiny = 1e-4
+    values = np.where(np.abs(values) < tiny, np.where(values < 0, -tiny, tiny), values)
+    return SparseSDF(coords=coords, values=values.astype(np.float32), frame=frame,
+                     half_width=w, thickened=thickened, closest_face=tri)
+
+
+def _unsigned_band(Vv, F, R, w):
+    """Voxels within ``w`` of the triangles: candidates by plane-slab scan, then exact
+    closest points (libigl AABB). Returns ``coords (k,3) int32``, ``d (k,)``, ``tri (k,)``."""
+    mask = np.zeros((R, R, R), np.uint8)
+    _mark_candidates(Vv, F.astype(np.int64), float(w), R, mask)
+    keys = np.flatnonzero(mask.reshape(-1))
+    del mask
+    coords = np.stack([keys // (R * R), (keys // R) % R, keys % R], axis=1)
+    P = coords.astype(np.float64) + 0.5
+    sqd, tri, _ = igl.point_mesh_squared_distance(P, Vv, F)
+    d = np.sqrt(sqd)
+    keep = d <= w
+    return coords[keep].astype(np.int32), d[keep], tri[keep].astype(np.int64)
+
+
+@nb.njit(parallel=True, cache=True)
+def _mark_candidates(Vv, F, w, R, mask):  # pragma: no cover - numba
+    for t in nb.prange(F.shape[0]):
+        a = Vv[F[t, 0]]
+        b = Vv[F[t, 1]]
+        c = Vv[F[t, 2]]
+        e1 = b - a
+        e2 = c - a
+        n = np.array([e1[1] * e2[2] - e1[2] * e2[1],
+                      e1[2] * e2[0] - e1[0] * e2[2],
+                      e1[0] * e2[1] - e1[1] * e2[0]])
+        nn = np.sqrt((n * n).sum())
+        if nn == 0.0:
+            continue
+        n = n / nn
+        ax = 0
+        if abs(n[1]) > abs(n[ax]):
+            ax = 1
+        if abs(n[2]) > abs(n[ax]):
+            ax = 2
+        u = (ax + 1) % 3
+        v = (ax + 2) % 3
+        lo = np.empty(3, np.int64)
+        hi = np.empty(3, np.int64)
+        for q in range(3):
+            mn = min(a[q], b[q], c[q]) - w
+            mx = max(a[q], b[q], c[q]) + w
+            lo[q] = max(int(np.ceil(mn - 0.5)), 0)
+            hi[q] = min(int(np.floor(mx - 0.5)), R - 1)
+        dz = w / abs(n[ax])
+        for i in range(lo[u], hi[u] + 1):
+            pu = i + 0.5
+            for j in range(lo[v], hi[v] + 1):
+                pv = j + 0.5
+                z0 = a[ax] - (n[u] * (pu - a[u]) + n[v] * (pv - a[v])) / n[ax]
+                k0 = max(int(np.ceil(z0 - dz - 0.5)), lo[ax])
+                k1 = min(int(np.floor(z0 + dz - 0.5)), hi[ax])
+                for k in range(k0, k1 + 1):
+                    if ax == 0:
+                        mask[k, i, j] = 1
+                    elif ax == 1:
+                        mask[j, k, i] = 1
+                    else:
+                        mask[i, j, k] = 1
+
+
+def _gwn_sign(Vv, F, coords, d, R, reps=12, small=48):
+    """Inside flags ``(k,) bool`` from the generalized winding number (> ½ inside).
+
+    One GWN evaluation covers the small components voxel by voxel and ``reps``
+    voxels of every large one; a large component whose samples are not all clearly
+    on one side (|w − ½| < ¼, e.g. through a hole) is then evaluated voxel by voxel.
+    """
+    keys = linear_keys(coords, R)
+    ia, ib = _same_side_pairs(keys, d, R)
+    k = len(keys)
+    g = coo_matrix((np.ones(len(ia), np.int8), (ia, ib)), shape=(k, k))
+    ncomp, lab = connected_components(g, directed=False)
+    order = np.argsort(lab, kind="stable")
+    starts = np.searchsorted(lab[order], np.arange(ncomp + 1))
+    sizes = np.diff(starts)
+    P = coords.astype(np.float64) + 0.5
+    small_idx = order[np.repeat(sizes < small, sizes)]
+    big = np.flatnonzero(sizes >= small)
+    pick = (starts[big, None] + np.linspace(0, 1, reps)[None, :] * (sizes[big, None] - 1)).astype(np.int64)
+    rep = order[pick.reshape(-1)]
+    wn = igl.fast_winding_number(Vv, F, P[np.concatenate([small_idx, rep])])
+    inside = np.zeros(k, bool)
+    inside[small_idx] = wn[:len(small_idx)] > 0.5
+    wr = wn[len(small_idx):].reshape(len(big), reps)
+    clear_in, clear_out = (wr > 0.75).all(axis=1), (wr < 0.25).all(axis=1)
+    comp_inside = np.zeros(ncomp, bool)
+    comp_inside[big[clear_in]] = True
+    big_member = np.zeros(ncomp, bool)
+    big_member[big] = True
+    inside |= big_member[lab] & comp_inside[lab]
+    unclear = big[~(clear_in | clear_out)]
+    if len(unclear):
+        is_unclear = np.zeros(ncomp, bool)
+        is_unclear[unclear] = True
+        idx = np.flatnonzero(is_unclear[lab])
+        inside[idx] = igl.fast_winding_number(Vv, F, P[idx]) > 0.5
+    return inside
+
+
+@nb.njit(cache=True)
+def _same_side_pairs(keys, d, R):  # pragma: no cover - numba
+    n = keys.shape[0]
+    ia = np.empty(3 * n, np.int64)
+    ib = np.empty(3 * n, np.int64)
+    m = 0
+    steps = (R * R, R, 1)
+    for s in range(3):
+        step = steps[s]
+        for i in range(n):
+            kk = keys[i]
+            # the +1 neighbour along this axis must not wrap around the grid edge
+            if s == 0 and kk // (R * R) == R - 1:
+                continue
+            if s == 1 and (kk // R) % R == R - 1:
+                continue
+            if s == 2 and kk % R == R - 1:
+                continue
+            j = np.searchsorted(keys, kk + step)
+            if j < n and keys[j] == kk + step and d[i] + d[j] > 1.0 + 1e-6:
+                ia[m] = i
+                ib[m] = j
+                m += 1
+    return ia[:m], ib[:m]
+
+
+def _face_components(F, n_vertices):
+    """Vertex-connected component id of every face, ``(m,) int64``."""
+    m = len(F)
+    g = coo_matrix((np.ones(3 * m, np.int8),
+                    (F[:, [0, 1, 2]].reshape(-1), F[:, [1, 2, 0]].reshape(-1))),
+                   shape=(n_vertices, n_vertices))
+    lab_v = connected_components(g, directed=False)[1]
+    return lab_v[F[:, 0]].astype(np.int64)

@@ -1,0 +1,204 @@
+"""Stage 5 — priority watershed of the proxy by predicted targets (paper Alg. 1).
+
+Data form: proxy ``V (n,3) float64`` and ``F (m,3) int64`` in voxel units, per-vertex
+target positions ``X (n,3) float64`` (``t_d = X − V``). Out: a :class:`Regions` with
+``label (n,) int64`` (region of each vertex), ``target (r,3) float64`` (the region
+root's predicted position, paper eq. 8), ``root (r,) int64`` (a root vertex of each
+region), ``ids (r,) int64`` (guide vertex of each region, −1 if unknown) and the
+number of regions created for vertices no root reached.
+
+Roots are vertices with ``‖t_d‖∞ ≤ τ`` (eq. 6). Adjacent roots whose targets agree
+within ``τ`` seed one region (they point at the same vertex). A vertex that is a
+local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ 3τ`` and whose target is farther than
+``τ`` from every root's target also becomes a root (a vertex the proxy passes
+just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Growth pops
+the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
+without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class Regions:
+    label: np.ndarray      # (n,) int64
+    target: np.ndarray     # (r,3) float64
+    root: np.ndarray       # (r,) int64
+    ids: np.ndarray        # (r,) int64
+    unreached: int         # regions seeded for vertices no root reached
+    is_root: np.ndarray    # (n,) bool, root vertices (incl. those seeded for unreached parts)
+
+    @property
+    def count(self) -> int:
+        return len(self.target)
+
+
+def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR vertex adjacency ``(indptr (n+1,), indices)`` of the undirected edges of ``F``."""
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    a, b = key // n, key % n
+    indptr = np.zeros(n + 1, np.int64)
+    np.add.at(indptr, a + 1, 1)
+    return np.cumsum(indptr), b.astype(np.int64)
+
+
+def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = 0.5,
+              ids: np.ndarray | None = None) -> Regions:
+    """Cluster proxy vertices into regions, one per predicted target vertex."""
+    n = len(V)
+    indptr, nbr = vertex_adjacency(F, n)
+    t = X - V
+    tinf = np.abs(t).max(axis=1)
+    tlen = np.linalg.norm(t, axis=1)
+    is_root = tinf <= tau
+    # extra roots: local minima of |t| just outside the τ box, pointing somewhere new
+    locmin = _local_minima(indptr, nbr, tlen) & (tinf <= 3 * tau) & ~is_root
+    if locmin.any():
+        cand = np.flatnonzero(locmin)
+        if is_root.any():
+            dist, _ = cKDTree(X[is_root]).query(X[cand], k=1)
+            cand = cand[dist > tau]
+        is_root[cand] = True
+    label, rep = _grow(indptr, nbr, X, tlen, is_root, float(tau))
+    target = X[rep]
+    vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
+    seeded = int(np.count_nonzero(~is_root[rep]))
+    is_root[rep] = True
+    return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
+                   is_root=is_root)
+
+
+@nb.njit(cache=True)
+def _local_minima(indptr, nbr, f):  # pragma: no cover - numba
+    n = indptr.shape[0] - 1
+    out = np.zeros(n, np.bool_)
+    for v in range(n):
+        ok = indptr[v + 1] > indptr[v]
+        for j in range(indptr[v], indptr[v + 1]):
+            w = nbr[j]
+            if f[w] < f[v] or (f[w] == f[v] and w < v):
+                ok = False
+                break
+        out[v] = ok
+    return out
+
+
+@nb.njit(cache=True)
+def _find(parent, a):  # pragma: no cover - numba
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@nb.njit(cache=True)
+def _heap_push(hc, hv, hr, size, c, v, r):  # pragma: no cover - numba
+    if size == hc.shape[0]:
+        hc2 = np.empty(2 * size, np.float64); hc2[:size] = hc; hc = hc2
+        hv2 = np.empty(2 * size, np.int64); hv2[:size] = hv; hv = hv2
+        hr2 = np.empty(2 * size, np.int64); hr2[:size] = hr; hr = hr2
+    i = size
+    hc[i] = c; hv[i] = v; hr[i] = r
+    while i > 0:
+        p = (i - 1) // 2
+        if hc[p] <= hc[i]:
+            break
+        hc[p], hc[i] = hc[i], hc[p]
+        hv[p], hv[i] = hv[i], hv[p]
+        hr[p], hr[i] = hr[i], hr[p]
+        i = p
+    return hc, hv, hr, size + 1
+
+
+@nb.njit(cache=True)
+def _heap_pop(hc, hv, hr, size):  # pragma: no cover - numba
+    c, v, r = hc[0], hv[0], hr[0]
+    size -= 1
+    hc[0] = hc[size]; hv[0] = hv[size]; hr[0] = hr[size]
+    i = 0
+    while True:
+        l = 2 * i + 1
+        if l >= size:
+            break
+        m = l
+        if l + 1 < size and hc[l + 1] < hc[l]:
+            m = l + 1
+        if hc[i] <= hc[m]:
+            break
+        hc[m], hc[i] = hc[i], hc[m]
+        hv[m], hv[i] = hv[i], hv[m]
+        hr[m], hr[i] = hr[i], hr[m]
+        i = m
+    return c, v, r, size
+
+
+@nb.njit(cache=True)
+def _grow(indptr, nbr, X, tlen, is_root, tau):  # pragma: no cover - numba
+    n = X.shape[0]
+    # 1) root clusters: adjacent roots with targets within tau
+    parent = np.arange(n)
+    for v in range(n):
+        if not is_root[v]:
+            continue
+        for j in range(indptr[v], indptr[v + 1]):
+            w = nbr[j]
+            if w > v and is_root[w]:
+                d = np.sqrt(((X[v] - X[w]) ** 2).sum())
+                if d <= tau:
+                    a = _find(parent, v)
+                    b = _find(parent, w)
+                    if a != b:
+                        parent[b] = a
+    # representative of a cluster: its root with the smallest |t|
+    best = np.full(n, -1, np.int64)
+    for v in range(n):
+        if is_root[v]:
+            a = _find(parent, v)
+            if best[a] < 0 or tlen[v] < tlen[best[a]]:
+                best[a] = v
+    region_of = np.full(n, -1, np.int64)
+    reps = np.empty(n, np.int64)
+    nreg = 0
+    for v in range(n):
+        if is_root[v] and best[v] >= 0 and _find(parent, v) == v:
+            region_of[v] = nreg
+            reps[nreg] = best[v]
+            nreg += 1
+    label = np.full(n, -1, np.int64)
+    hc = np.empty(1024, np.float64); hv = np.empty(1024, np.int64); hr = np.empty(1024, np.int64)
+    size = 0
+    for v in range(n):
+        if is_root[v]:
+            hc, hv, hr, size = _heap_push(hc, hv, hr, size, 0.0, v, region_of[_find(parent, v)])
+    order = np.argsort(tlen)
+    oi = 0
+    while True:
+        while size > 0:
+            c, u, r, size = _heap_pop(hc, hv, hr, size)
+            if label[u] >= 0:
+                continue
+            label[u] = r
+            xr = X[reps[r]]
+            for j in range(indptr[u], indptr[u + 1]):
+                w = nbr[j]
+                if label[w] < 0:
+                    cost = np.sqrt(((X[w] - xr) ** 2).sum())
+                    hc, hv, hr, size = _heap_push(hc, hv, hr, size, cost, w, r)
+        # seed a region for the best unreached vertex, if any
+        while oi < n and label[order[oi]] >= 0:
+            oi += 1
+        if oi >= n:
+            break
+        v = order[oi]
+        reps[nreg] = v
+        hc, hv, hr, size = _heap_push(hc, hv, hr, size, 0.0, v, nreg)
+        nreg += 1
+    return label, reps[:nreg].copy()

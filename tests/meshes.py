@@ -1,0 +1,61 @@
+"""Tiny meshes built in code for the tests: V (n,3) float64, F (m,3) int64."""
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
+
+
+def beveled_cube(size=1.0, bevel=0.25):
+    """Cube of edge ``size`` with every edge and corner chamfered by ``bevel``."""
+    h, b = size / 2, size / 2 - bevel
+    pts = []
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            for sz in (-1, 1):
+                pts += [(sx * b, sy * h, sz * h), (sx * h, sy * b, sz * h), (sx * h, sy * h, sz * b)]
+    P = np.array(pts, float)
+    hull = ConvexHull(P)
+    return _outward(P, hull.simplices)
+
+
+def capped_cylinder(radius=0.5, height=1.2, sections=16):
+    m = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
+def torus(major=1.0, minor=0.4, major_sections=24, minor_sections=12):
+    m = trimesh.creation.torus(major, minor, major_sections=major_sections,
+                               minor_sections=minor_sections)
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
+def l_bracket(arm=3.0, width=1.0, depth=1.0):
+    """An L-shaped prism: the polygon (0,0) (arm,0) (arm,w) (w,w) (w,arm) (0,arm) extruded."""
+    poly = np.array([(0, 0), (arm, 0), (arm, width), (width, width), (width, arm), (0, arm)], float)
+    tris2d = [(0, 1, 2), (0, 2, 3), (0, 3, 5), (3, 4, 5)]
+    n = len(poly)
+    V = np.vstack([np.c_[poly, np.zeros(n)], np.c_[poly, np.full(n, depth)]])
+    F = [(c, b, a) for a, b, c in tris2d] + [(a + n, b + n, c + n) for a, b, c in tris2d]
+    for i in range(n):
+        j = (i + 1) % n
+        F += [(i, j, j + n), (i, j + n, i + n)]
+    return _outward(V, np.array(F, np.int64))
+
+
+def two_shells(gap=1.0):
+    V1, F1 = beveled_cube()
+    V2, F2 = beveled_cube()
+    V2 = V2 + np.array([1.0 + gap, 0, 0])
+    return np.vstack([V1, V2]), np.vstack([F1, F2 + len(V1)])
+
+
+def tetrahedron():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int64)
+    return V, F
+
+
+def _outward(V, F):
+    m = trimesh.Trimesh(V, F, process=False)
+    trimesh.repair.fix_normals(m, multibody=True)
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
