@@ -20,9 +20,10 @@ from ..errors import TriflowError
 
 #: Largest input accepted, in triangles (about 0.5 GB of input arrays and trees).
 MAX_INPUT_FACES = 12_000_000
-#: Largest sparse band accepted, in voxels; each costs ~120 bytes across the stages,
-#: so this keeps one extraction below ~8 GiB of memory.
-MAX_BAND_VOXELS = 60_000_000
+#: Largest sparse band accepted, in voxels; each costs ~150 bytes across the stages
+#: (closest points, winding numbers, proxy, field), so this keeps one extraction
+#: below ~6 GiB of memory.
+MAX_BAND_VOXELS = 40_000_000
 MIN_RESOLUTION, MAX_RESOLUTION = 32, 1024
 
 
@@ -89,6 +90,10 @@ def _triangulate(F, name):
             return np.zeros((0, 3), np.int64)
         if F.ndim != 2 or F.shape[1] < 3:
             raise TriflowError(f"{name}: faces must have shape (m, k) with k >= 3, got {F.shape}")
+        if F.shape[0] * (F.shape[1] - 2) > MAX_INPUT_FACES:
+            raise TriflowError(
+                f"{name} has {F.shape[0] * (F.shape[1] - 2):,} triangles; the limit is "
+                f"{MAX_INPUT_FACES:,} (decimate it first or split it into parts)")
         if not np.issubdtype(F.dtype, np.integer):
             if not np.all(np.isfinite(F)) or np.any(F != np.round(F)):
                 raise TriflowError(f"{name}: face indices must be integers")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import igl
 import numpy as np
 
 from ..errors import TriflowError
@@ -104,8 +105,9 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
                       progress=None) -> Transfer:
     """Re-fit the guide mesh's topology onto the target geometry.
 
-    The guide's exact NVF is computed on the target's band voxels and extracted on
-    the target's proxy. Where every guide vertex maps to its own region and the
+    The guide's exact NVF is computed on the target's band voxels (regions by the
+    guide's barycentric argmax, each target being the guide vertex snapped to the
+    closest point of the target surface) and extracted on the target's proxy. Where every guide vertex maps to its own region and the
     extracted faces are the guide's, the result is the guide's own faces and vertex
     order with new positions (so UVs, weights and shape keys survive).
     """
@@ -121,7 +123,12 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
     progress("sdf", 1.0)
     progress("nvf", 0.0)
     t0 = time.perf_counter()
-    targets, vid = mesh_nvf(frame.to_voxel(gV), gF, sdf.centres())
+    gVv = frame.to_voxel(gV)
+    _, vid = mesh_nvf(gVv, gF, sdf.centres())
+    # each guide vertex is snapped onto the target surface: regions come from the
+    # guide, positions from the new geometry (identity when guide = target)
+    _, _, snapped = igl.point_mesh_squared_distance(gVv, frame.to_voxel(tV), tF)
+    targets = snapped[vid]
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)

@@ -18,7 +18,8 @@ collapse cost is that minimum.
 
 Rules. A collapse is rejected when it would break the link condition (no
 non-manifold edge or vertex, no duplicate face, no tetrahedron flattened), when a
-surviving face would flip (its normal turns by more than 90°) or vanish, or when
+surviving face would vanish or face against the surface it stands for (its normal
+against the area-weighted proxy normals its three vertices have gathered), or when
 ``u`` and ``v`` lie in different regions — except (appendix) for an edge shorter
 than ``relax_length`` voxels whose collapse leaves the losing region non-empty and
 connected around the removed vertex. Collapses run, cheapest first, in passes until
@@ -83,6 +84,7 @@ def _plane_quadrics(V, F):  # pragma: no cover - numba
     n = V.shape[0]
     Q = np.zeros((n, 10))
     A = np.zeros(n)
+    N = np.zeros((n, 3))
     for f in range(F.shape[0]):
         a = V[F[f, 0]]; b = V[F[f, 1]]; c = V[F[f, 2]]
         nx = (b[1] - a[1]) * (c[2] - a[2]) - (b[2] - a[2]) * (c[1] - a[1])
@@ -98,7 +100,10 @@ def _plane_quadrics(V, F):  # pragma: no cover - numba
         for k in range(3):
             Q[F[f, k]] += q * (area / 3.0)
             A[F[f, k]] += area / 3.0
-    return Q, A
+            N[F[f, k], 0] += nx * area / 3.0
+            N[F[f, k], 1] += ny * area / 3.0
+            N[F[f, k], 2] += nz * area / 3.0
+    return Q, A, N
 
 
 @nb.njit(cache=True)
@@ -187,7 +192,7 @@ def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
 def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats):  # pragma: no cover - numba
     n = V.shape[0]
     m = F.shape[0]
-    Q, A = _plane_quadrics(V, F)
+    Q, A, N = _plane_quadrics(V, F)
     falive = np.ones(m, np.bool_)
     valive = np.zeros(n, np.bool_)
     # vertex -> faces references in a growable pool
@@ -369,15 +374,20 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                         f = ff[i]
                         if F[f, 0] == other or F[f, 1] == other or F[f, 2] == other:
                             continue
-                        p0 = V[F[f, 0]]; p1 = V[F[f, 1]]; p2 = V[F[f, 2]]
-                        n_old = _normal(p0, p1, p2)
-                        q0 = xnew if F[f, 0] == me else p0
-                        q1 = xnew if F[f, 1] == me else p1
-                        q2 = xnew if F[f, 2] == me else p2
+                        q0 = xnew if F[f, 0] == me else V[F[f, 0]]
+                        q1 = xnew if F[f, 1] == me else V[F[f, 1]]
+                        q2 = xnew if F[f, 2] == me else V[F[f, 2]]
                         n_new = _normal(q0, q1, q2)
-                        lo = np.sqrt((n_old * n_old).sum())
+                        # the surface this face stands for: the area-weighted normals
+                        # its vertices have gathered from the proxy
+                        ref = N[u] + N[v]
+                        for kk in range(3):
+                            w = F[f, kk]
+                            if w != me:
+                                ref = ref + N[w]
                         ln = np.sqrt((n_new * n_new).sum())
-                        if ln <= 1e-9 * (1.0 + lo) or (n_old * n_new).sum() <= flip_cos * lo * ln:
+                        lr = np.sqrt((ref * ref).sum())
+                        if ln <= 1e-12 or (n_new * ref).sum() <= flip_cos * ln * lr:
                             bad = True
                             break
                     if bad:
@@ -399,6 +409,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                 V[u] = xnew
                 Q[u] += Q[v]
                 A[u] += A[v]
+                N[u] += N[v]
                 valive[v] = False
                 version[u] += 1
                 nnew = 0

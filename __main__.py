@@ -1,0 +1,110 @@
+"""Command line: ``python -m triflow {transfer,densify,example} ...``.
+
+Reads and writes what trimesh reads/writes (obj, ply, glb, stl, off); prints one
+progress line per stage on stderr; a :class:`TriflowError` prints its message and
+exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from .errors import TriflowError
+
+
+class _Progress:
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.t0 = {}
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if fraction <= 0.0:
+            self.t0[stage] = time.perf_counter()
+            print(f"  {stage:<10} ...", end="", file=self.stream, flush=True)
+        else:
+            dt = time.perf_counter() - self.t0.get(stage, time.perf_counter())
+            print(f" done in {dt:6.2f} s", file=self.stream, flush=True)
+
+
+def _cmd_transfer(a) -> int:
+    from .extraction.meshfile import read_mesh, write_mesh
+    from .extraction.pipeline import transfer_topology
+
+    gV, gF = read_mesh(a.guide)
+    tV, tF = read_mesh(a.input)
+    print(f"transfer: guide {a.guide} ({len(gF):,} tris) onto {a.input} ({len(tF):,} tris) "
+          f"at {a.resolution}³", file=sys.stderr)
+    r = transfer_topology(gV, gF, tV, tF, a.resolution, tau=a.tau, lambda_t=a.lambda_t,
+                          max_faces=a.max_faces, progress=_Progress())
+    write_mesh(a.output, r.V, r.F, protect=(a.input, a.guide))
+    ex = r.extraction
+    kept = "guide faces and vertex order kept" if r.guide_faces_kept else "new faces"
+    print(f"wrote {a.output}: {len(r.V):,} vertices, {len(r.F):,} triangles ({kept}; "
+          f"{r.kept_vertices}/{len(gV)} guide vertices, {r.kept_faces}/{len(gF)} guide faces; "
+          f"stopped by {ex.qem.reached})")
+    if ex.thickened:
+        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
+              file=sys.stderr)
+    return 0
+
+
+def _cmd_densify(a) -> int:
+    from .extraction.meshfile import read_mesh, write_mesh
+    from .extraction.pipeline import densify
+
+    V, F = read_mesh(a.input)
+    Vd, Fd = densify(V, F, a.resolution)
+    write_mesh(a.output, Vd, Fd, protect=(a.input,))
+    print(f"wrote {a.output}: {len(Vd):,} vertices, {len(Fd):,} triangles (marching cubes at {a.resolution}³)")
+    return 0
+
+
+def _cmd_example(a) -> int:
+    from . import examples
+    from .extraction.meshfile import write_mesh
+
+    os.makedirs(a.outdir, exist_ok=True)
+    V, F = examples.beveled_cube()
+    Vd, Fd = examples.sculpted(V, F, subdivisions=a.subdivisions, seed=a.seed)
+    g, d = os.path.join(a.outdir, "guide.obj"), os.path.join(a.outdir, "dense.ply")
+    write_mesh(g, V, F)
+    write_mesh(d, Vd, Fd)
+    print(f"wrote {g} ({len(F)} tris, the low-poly cage) and {d} ({len(Fd):,} tris, its dense sculpt)")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m triflow", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
+    t.add_argument("--guide", required=True, help="the existing low-poly mesh")
+    t.add_argument("input", help="the new (dense) geometry")
+    t.add_argument("output")
+    t.add_argument("--resolution", type=int, default=256)
+    t.add_argument("--max-faces", type=int, default=None, help="hard cap on triangles")
+    t.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
+    t.add_argument("--lambda-t", type=float, default=0.1, help="pull towards targets")
+    t.set_defaults(fn=_cmd_transfer)
+    d = sub.add_parser("densify", help="marching-cubes proxy of a mesh's SDF")
+    d.add_argument("input")
+    d.add_argument("output")
+    d.add_argument("--resolution", type=int, default=256)
+    d.set_defaults(fn=_cmd_densify)
+    e = sub.add_parser("example", help="write the bundled example (a cage and its sculpt)")
+    e.add_argument("outdir")
+    e.add_argument("--subdivisions", type=int, default=5)
+    e.add_argument("--seed", type=int, default=0)
+    e.set_defaults(fn=_cmd_example)
+    a = p.parse_args(argv)
+    try:
+        return a.fn(a)
+    except TriflowError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
