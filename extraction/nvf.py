@@ -55,3 +55,23 @@ def barycentric(P, A, B, C):
     lam = np.stack([1.0 - b - c, b, c], axis=1)
     lam = np.clip(lam, 0.0, 1.0)
     return lam / lam.sum(axis=1, keepdims=True)
+
+
+def offset_to_shell(targets, P, V, F, faces, mask, thickness: float = 1.0):
+    """Targets on a thickened sheet: each masked voxel's target moves ``thickness``
+    voxels along its closest face's normal, to the side the voxel lies on, so the
+    two sides of the shell point at two distinct vertices.
+
+    ``targets, P (k,3)``, ``V (n,3)``, ``F (m,3)``, ``faces (k,) int64`` closest input
+    face per point, ``mask (k,) bool``. Returns a new ``(k,3)`` array.
+    """
+    out = np.array(targets, np.float64, copy=True)
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return out
+    f = F[faces[idx]]
+    n = np.cross(V[f[:, 1]] - V[f[:, 0]], V[f[:, 2]] - V[f[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    side = np.where(((P[idx] - V[f[:, 0]]) * n).sum(axis=1) < 0, -1.0, 1.0)
+    out[idx] += n * (side * thickness)[:, None]
+    return out

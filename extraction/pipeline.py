@@ -17,7 +17,7 @@ from ..errors import TriflowError
 from .cleanup import clean_mesh
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .meshin import Frame, check_mesh, check_resolution
-from .nvf import mesh_nvf
+from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
 from .sdf import SparseSDF, voxel_sdf
@@ -129,6 +129,9 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
     # guide, positions from the new geometry (identity when guide = target)
     _, _, snapped = igl.point_mesh_squared_distance(gVv, frame.to_voxel(tV), tF)
     targets = snapped[vid]
+    if sdf.thickened:
+        targets = offset_to_shell(targets, sdf.centres(), frame.to_voxel(tV), tF,
+                                  sdf.closest_face, sdf.sheet)
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)

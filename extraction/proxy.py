@@ -4,21 +4,25 @@ Data form: a :class:`~.sdf.SparseSDF` in; ``V (n,3) float64`` in the SDF's voxel
 and ``F (m,3) int64`` out: a closed, manifold, outward-wound triangle mesh whose
 vertices lie on the grid edges between voxel centres.
 
-The band is processed in slabs of a dense grid (values outside the band are filled
-with a positive placeholder); only triangles of cells whose eight corners are all
-band voxels are kept, so the placeholder never makes surface. Vertices on shared
-grid edges are welded by their edge key.
+Voxels outside the band get ``±(half-width + 1)``: the non-band voxels split into
+6-connected components that the band separates, and each component takes the sign
+most of its band neighbours have (inside pockets negative, the outside positive).
+Marching cubes then runs on a complete scalar field, slab by slab, so the proxy is
+closed by construction, even where the winding number makes the inside ambiguous
+(open inputs with holes). Vertices on shared slab faces are welded by position.
 """
 
 from __future__ import annotations
 
 import mcubes
 import numpy as np
+from scipy import ndimage
 
 from ..errors import TriflowError
 from .sdf import SparseSDF
 
 SLAB = 64  # z-layers of cells per dense slab (memory: R² × (SLAB+1) × 8 bytes)
+# plus the sign grid: R³ bytes, and its component labels: 4·R³ bytes
 
 
 def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
@@ -30,27 +34,19 @@ def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
     if (size < 2).any():
         raise TriflowError("the band is flat: the mesh has no thickness at this resolution")
     fill = float(sdf.half_width) + 1.0
+    sign = _outside_signs(c - lo + 1, sdf.values, size + 2)   # padded by one voxel
     verts, faces, nv = [], [], 0
-    for z0 in range(0, int(size[0]) - 1, SLAB):
-        z1 = min(z0 + SLAB, int(size[0]) - 1)          # cells z0..z1-1, corners z0..z1
-        sel = (c[:, 0] >= lo[0] + z0) & (c[:, 0] <= lo[0] + z1)
-        cs = c[sel] - lo - np.array([z0, 0, 0])
-        vol = np.full((z1 - z0 + 1, size[1], size[2]), fill, np.float64)
-        inband = np.zeros(vol.shape, bool)
+    for z0 in range(0, int(size[0]) + 1, SLAB):
+        z1 = min(z0 + SLAB, int(size[0]) + 1)          # padded cells z0..z1-1
+        vol = sign[z0:z1 + 1].astype(np.float64) * fill
+        sel = (c[:, 0] - lo[0] + 1 >= z0) & (c[:, 0] - lo[0] + 1 <= z1)
+        cs = c[sel] - lo + 1 - np.array([z0, 0, 0])
         vol[cs[:, 0], cs[:, 1], cs[:, 2]] = sdf.values[sel]
-        inband[cs[:, 0], cs[:, 1], cs[:, 2]] = True
         v, f = mcubes.marching_cubes(vol, 0.0)
         if len(f) == 0:
             continue
         f = f.astype(np.int64)
-        cell = np.floor(v[f].mean(axis=1)).astype(np.int64)
-        full = np.ones(len(f), bool)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    full &= inband[cell[:, 0] + dx, cell[:, 1] + dy, cell[:, 2] + dz]
-        f = f[full]
-        v = v + lo + np.array([z0, 0, 0]) + 0.5
+        v = v + lo - 1 + np.array([z0, 0, 0]) + 0.5
         verts.append(v)
         faces.append(f + nv)
         nv += len(v)
@@ -61,6 +57,27 @@ def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
     V, F = _weld(V, F)
     # mcubes winds faces inward for an SDF that is negative inside
     return V, F[:, ::-1].copy()
+
+
+def _outside_signs(cc, values, shape):
+    """Dense ``int8`` grid of ``shape``: 0 on band voxels ``cc (k,3)``, and ±1 on every
+    other voxel by the majority sign of the band voxels bordering its component."""
+    inband = np.zeros(tuple(int(x) for x in shape), bool)
+    inband[cc[:, 0], cc[:, 1], cc[:, 2]] = True
+    lab, n = ndimage.label(~inband)
+    votes = np.zeros(n + 1)
+    s = np.where(values < 0, -1.0, 1.0)
+    for ax in range(3):
+        for step in (-1, 1):
+            q = cc.copy()
+            q[:, ax] += step
+            ok = (q[:, ax] >= 0) & (q[:, ax] < inband.shape[ax])
+            lq = lab[q[ok, 0], q[ok, 1], q[ok, 2]]
+            np.add.at(votes, lq, s[ok])
+    comp_sign = np.where(votes < 0, -1, 1).astype(np.int8)
+    comp_sign[0] = 0
+    comp_sign[lab[0, 0, 0]] = 1          # the padding around the band is outside
+    return comp_sign[lab]
 
 
 def _weld(V, F):

@@ -387,7 +387,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                                 ref = ref + N[w]
                         ln = np.sqrt((n_new * n_new).sum())
                         lr = np.sqrt((ref * ref).sum())
-                        if ln <= 1e-12 or (n_new * ref).sum() <= flip_cos * ln * lr:
+                        if ln <= 2e-10 or (n_new * ref).sum() <= flip_cos * ln * lr:
                             bad = True
                             break
                     if bad:

@@ -40,6 +40,7 @@ class SparseSDF:
     half_width: float       # voxels
     thickened: int = 0      # number of input components treated as open sheets
     closest_face: np.ndarray = field(default=None, repr=False)  # (k,) int64 input face per voxel
+    sheet: np.ndarray = field(default=None, repr=False)  # (k,) bool, value from a thickened sheet
 
     @property
     def resolution(self) -> int:
@@ -95,6 +96,7 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     n_all = np.bincount(sdf_comp, minlength=ncomp)
     sheet = (n_all > 0) & (n_in < sheet_inside_fraction * n_all)
     values = np.where(inside, -d, d)
+    is_sheet = np.zeros(len(values), bool)
     thickened = int(sheet.sum())
     if thickened:
         # Sheets: offset |d| − 1, which needs the band one voxel wider around them.
@@ -116,15 +118,17 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
         better = sv < vals[pos2]
         vals[pos2[better]] = sv[better]
         tris[pos2[better]] = t2[better]
+        from_sheet = np.zeros(len(allk), bool)
+        from_sheet[pos2[better]] = True
         keep = np.abs(vals) <= w
         allk, vals, tris = allk[keep], vals[keep], tris[keep]
         coords = np.stack([allk // (R * R), (allk // R) % R, allk % R], axis=1).astype(np.int32)
-        values, tri = vals, tris
+        values, tri, is_sheet = vals, tris, from_sheet[keep]
     # Values exactly on the iso-level would give marching cubes degenerate triangles.
     tiny = 1e-4
     values = np.where(np.abs(values) < tiny, np.where(values < 0, -tiny, tiny), values)
     return SparseSDF(coords=coords, values=values.astype(np.float32), frame=frame,
-                     half_width=w, thickened=thickened, closest_face=tri)
+                     half_width=w, thickened=thickened, closest_face=tri, sheet=is_sheet)
 
 
 def _unsigned_band(Vv, F, R, w):

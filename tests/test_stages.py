@@ -1,0 +1,196 @@
+"""Each extraction stage on its own, on tiny meshes built here (resolutions as stated)."""
+
+import doctest
+
+import igl
+import numpy as np
+import pytest
+import trimesh
+
+import meshes
+from triflow.extraction import (cleanup, field, meshin, metrics, nvf, pipeline, proxy, qem,
+                                sdf, watershed)
+from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
+from triflow.extraction.meshin import Frame
+from triflow.extraction.nvf import mesh_nvf
+from triflow.extraction.proxy import proxy_mesh
+from triflow.extraction.qem import constrained_qem
+from triflow.extraction.sdf import voxel_sdf
+from triflow.extraction.watershed import watershed as run_watershed
+
+
+@pytest.mark.parametrize("mod", [meshin, nvf, sdf, proxy, field, watershed, qem, cleanup,
+                                 pipeline, metrics])
+def test_docstring_examples(mod):
+    res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert res.failed == 0
+
+
+def test_sdf_matches_libigl_and_is_exact_on_a_sphere():
+    m = trimesh.creation.icosphere(subdivisions=5)
+    s = voxel_sdf(m.vertices, m.faces, 64)
+    P = s.centres()
+    Vv = s.frame.to_voxel(m.vertices)
+    d_igl = igl.signed_distance(P, Vv, m.faces.astype(np.int64),
+                                sign_type=igl.SIGNED_DISTANCE_TYPE_WINDING_NUMBER)[0]
+    assert np.all(np.sign(d_igl) == np.sign(s.values))
+    assert np.max(np.abs(np.abs(d_igl) - np.abs(s.values))) < 1e-3
+    assert np.all(np.abs(s.values) <= s.half_width + 1e-6)
+    # complete band: every voxel centre within the half-width is present
+    R = 64
+    g = np.stack(np.meshgrid(*[np.arange(R)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    dd = np.sqrt(igl.point_mesh_squared_distance(g + 0.5, Vv, m.faces.astype(np.int64))[0])
+    assert np.count_nonzero(dd <= s.half_width) == len(s.coords)
+
+
+def test_sdf_band_half_width_follows_the_paper():
+    assert meshin.band_half_width(256) == 2.0
+    assert meshin.band_half_width(512) == 4.0
+    assert meshin.band_half_width(128) > np.sqrt(3)  # floor: MC needs full cells
+
+
+def test_sdf_sign_from_winding_numbers_on_non_manifold_self_intersecting_input():
+    # two overlapping cubes merged as one soup plus a cube sharing an edge: non-manifold
+    a = trimesh.creation.box()
+    b = trimesh.creation.box().apply_translation([0.5, 0.5, 0.0])
+    c = trimesh.creation.box().apply_translation([-1.0, -1.0, 0.0])
+    m = trimesh.util.concatenate([a, b, c])
+    s = voxel_sdf(m.vertices, m.faces, 64)
+    Vv = s.frame.to_voxel(m.vertices)
+    w = igl.winding_number(Vv, m.faces.astype(np.int64), s.centres())
+    assert np.array_equal(s.values < 0, w > 0.5)
+    assert s.thickened == 0
+
+
+def test_open_sheet_is_thickened_and_reported():
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    s = voxel_sdf(V, F, 64)
+    assert s.thickened == 1
+    Vp, Fp = proxy_mesh(s)
+    assert metrics.edge_stats(Fp)["boundary_edge_ratio"] == 0
+    tm = trimesh.Trimesh(Vp, Fp, process=False)
+    assert tm.is_watertight and tm.volume > 0
+    # a shell about 2 voxels thick around the sheet
+    assert 1.5 < np.ptp(Vp[:, 2]) < 3.5
+
+
+def test_nvf_ties_go_to_the_lowest_vertex_index():
+    V = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0.0]])
+    # the edge midpoint (1,0): weights 0.5/0.5 between vertices 0 and 1
+    t, i = mesh_nvf(V, np.array([[2, 1, 0]]), np.array([[1.0, 0.0, 1.0]]))
+    assert i.tolist() == [0]
+
+
+def test_nvf_is_exact_against_brute_force():
+    V, F = meshes.torus()
+    rng = np.random.default_rng(3)
+    P = rng.uniform(V.min(0), V.max(0), size=(300, 3))
+    t, idx = mesh_nvf(V, F, P)
+    # brute force: closest point over all triangles, then barycentric argmax
+    for p, ti in zip(P[:60], idx[:60]):
+        d, tri, C = igl.point_mesh_squared_distance(p[None], V, F)
+        lam = nvf.barycentric(C, V[F[tri, 0]], V[F[tri, 1]], V[F[tri, 2]])[0]
+        assert ti == F[tri[0]][np.argmax(lam)] or np.isclose(np.sort(lam)[-1], np.sort(lam)[-2])
+
+
+@pytest.mark.parametrize("shape", ["torus", "two_shells", "l_bracket"])
+def test_proxy_is_closed_manifold_and_outward(shape):
+    V, F = getattr(meshes, shape)()
+    s = voxel_sdf(V, F, 96)
+    Vp, Fp = proxy_mesh(s)
+    e = metrics.edge_stats(Fp)
+    assert e["nonmanifold_edge_ratio"] == 0 and e["boundary_edge_ratio"] == 0
+    assert metrics.nonmanifold_vertices(Fp) == 0
+    assert metrics.winding_consistency(Fp) == 1.0
+    assert metrics.components(Fp) == metrics.components(F)
+    assert trimesh.Trimesh(Vp, Fp, process=False).volume > 0
+    # vertices sit on the surface to within a fraction of a voxel
+    Vv = s.frame.to_voxel(V)
+    d = np.sqrt(igl.point_mesh_squared_distance(Vp, Vv, F)[0])
+    assert np.percentile(d, 99) < 0.35
+
+
+def test_bilateral_filter_denoises_and_never_blends_distinct_targets():
+    V, F = meshes.beveled_cube()
+    fr = Frame.fit(V, 96)
+    s = voxel_sdf(V, F, frame=fr)
+    tg, vid = mesh_nvf(fr.to_voxel(V), F, s.centres())
+    rng = np.random.default_rng(0)
+    noisy = tg + rng.normal(scale=0.15, size=tg.shape)
+    grid = NVFGrid(s.coords, noisy, fr, vid)
+    sm = smooth_targets(grid)
+    err0 = np.linalg.norm(noisy - tg, axis=1).mean()
+    err1 = np.linalg.norm(sm.targets - tg, axis=1).mean()
+    assert err1 < 0.6 * err0
+    assert np.array_equal(grid.targets, noisy)  # input grid untouched
+    exact = smooth_targets(NVFGrid(s.coords, tg, fr, vid))
+    assert np.max(np.abs(exact.targets - tg)) < 1e-9
+
+
+def test_transfer_across_resolutions():
+    # the field on a 64³ grid, the proxy at 128³: targets are positions, so it works
+    V, F = meshes.beveled_cube()
+    coarse = Frame.fit(V, 64)
+    s64 = voxel_sdf(V, F, frame=coarse)
+    tg, vid = mesh_nvf(coarse.to_voxel(V), F, s64.centres())
+    s128 = voxel_sdf(V, F, 128)
+    ex = pipeline.extract(s128, NVFGrid(s64.coords, tg, coarse, vid))
+    assert len(ex.V) == len(V) and len(ex.F) == len(F)
+    assert sorted(ex.region_ids.tolist()) == list(range(len(V)))
+
+
+def test_watershed_gives_rootless_shells_a_root_of_their_own():
+    V, F = meshes.two_shells()
+    fr = Frame.fit(V, 64)
+    s = voxel_sdf(V, F, frame=fr)
+    Vp, Fp = proxy_mesh(s)
+    # field of the first shell only: every proxy vertex points at the first cube
+    first = len(meshes.beveled_cube()[0])
+    tg, vid = mesh_nvf(fr.to_voxel(V[:first]), F[F.max(1) < first], fr.to_voxel(fr.to_world(Vp)))
+    reg = run_watershed(Vp, Fp, tg, 0.5, vid)
+    assert (reg.label >= 0).all()
+    assert reg.unreached == 1
+    second = Vp[:, 0] > np.median(Vp[:, 0])
+    seeded = np.flatnonzero(reg.ids == reg.ids[reg.label[second]][0])
+    assert len(np.unique(reg.label[second])) == 1 and len(seeded) >= 1
+
+
+def test_qem_cap_does_not_stall_and_reports_what_it_reached():
+    import fast_simplification
+    V, F = meshes.torus()
+    s = voxel_sdf(V, F, 128)
+    Vp, Fp = proxy_mesh(s)
+    lab = np.zeros(len(Vp), np.int64)
+    tgt = Vp[:1].copy()
+    cap = max(200, len(Fp) // 200)
+    Vq, Fq, _, rep = constrained_qem(Vp, Fp, lab, tgt, np.zeros(len(Vp), bool), max_faces=cap)
+    assert rep.reached == "cap" and rep.faces <= cap and len(Fq) == rep.faces
+    assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
+    assert metrics.winding_consistency(Fq) == 1.0
+    # a genus-1 surface cannot go below its topological floor: asked for 4 faces it stops
+    Vq, Fq, _, rep = constrained_qem(Vp, Fp, lab, tgt, np.zeros(len(Vp), bool), max_faces=4)
+    assert rep.reached == "floor" and rep.faces > 4
+    assert len(Vq) - (len(Fq) * 3 // 2) + len(Fq) == 0  # Euler characteristic of a torus
+    # the peer on the same proxy for comparison (not a bound on it)
+    Vf, Ff = fast_simplification.simplify(Vp.astype(np.float32), Fp, 1 - cap / len(Fp))
+    assert len(Ff) > 0
+
+
+def test_qem_never_merges_regions_without_a_cap():
+    V, F = meshes.l_bracket()
+    r = pipeline.transfer_topology(V, F, V, F, 96)
+    assert len(r.F) == len(F)
+    capped = pipeline.transfer_topology(V, F, V, F, 96, max_faces=12)
+    assert capped.extraction.qem.reached in ("cap", "floor")
+    assert len(capped.F) <= max(12, capped.extraction.qem.faces)
+    assert metrics.edge_stats(capped.F)["nonmanifold_edge_ratio"] == 0
+
+
+def test_cleanup_removes_duplicates_and_orients_outward():
+    V, F = meshes.tetrahedron()
+    V2 = np.vstack([V, [[9, 9, 9]]])                 # an unreferenced vertex
+    F2 = np.vstack([F[:, ::-1], [[0, 1, 1]], F[:1, ::-1]])  # inward + degenerate + duplicate
+    Vc, Fc, src = cleanup.clean_mesh(V2, F2)
+    assert len(Vc) == 4 and len(Fc) == 4
+    assert trimesh.Trimesh(Vc, Fc, process=False).volume > 0
