@@ -6,13 +6,17 @@ memory beside a peer doing the comparable job in the same benchmark run (same in
 same machine, each in its own fresh process), with the time ratio ours / peer.
 
 Input. A beveled cube cage (:func:`triflow.examples.beveled_cube`, 44 faces) is
-*midpoint*-subdivided (so the chamfer edges and corners stay sharp features, unlike
-loop subdivision), displaced along the vertex normals by the same smooth noise as
-:func:`triflow.examples.sculpted` (peak 1 % of the bounding box) and, where the
-subdivision overshoots, decimated with fast-simplification to ``--faces`` triangles
-(default 1,000,000: 2.9M-face subdivision → 1M). The guide is the same input
-decimated to ``--guide-faces`` (default 2,000) triangles. Everything is in the voxel
-frame that :func:`~triflow.extraction.pipeline.transfer_topology` fits.
+*midpoint*-subdivided (so its sharp 90° edges, chamfers and corners stay features,
+unlike loop subdivision), displaced radially by the smooth noise of
+:func:`triflow.examples.sculpted` (peak 1 % of the bounding box; a smooth deformation
+of space, so no self-intersections) and, where the subdivision overshoots, decimated
+with fast-simplification to ``--faces`` triangles (default 1,000,000: the 2,883,584-face
+subdivision → 1M). The guide is the same cage midpoint-subdivided fewer times, with the
+same displacement (a function of position only, so its vertices are vertices of the
+undecimated dense mesh), to the power-of-4 face count nearest ``--guide-faces``
+(default 2,000 → 2,816 faces): a clean low-poly of the same shape. (Decimating the dense input instead does not work: fast-simplification,
+asked for 2,000 faces of it, stops at about 105,000.) Everything is in the voxel frame
+that :func:`~triflow.extraction.pipeline.transfer_topology` fits.
 
 Rows, per resolution R (as ``transfer_topology`` chains them):
 
@@ -33,7 +37,8 @@ Rows, per resolution R (as ``transfer_topology`` chains them):
   (``target_reduction = 1 − count/len(Fp)``); the notes give the faces each reached.
   Goal ≤ 2×.
 * **numba compile/warm-up** — one run of the whole chain (ours and peers) on a tiny
-  mesh at 64³ with an empty numba cache, before anything is measured. Numba then
+  mesh at 64³ with an empty numba cache, in its own process, before anything is
+  measured. Numba then
   loads the compiled code from that cache in every measuring process; each of them
   also runs the tiny chain once before its measurement, so no stage time includes
   compilation or first-call dispatch.
@@ -131,19 +136,26 @@ class PeakRSS:
 
 
 def midpoint_sculpt(V, F, subdivisions, amplitude=0.01, seed=0):
-    """Midpoint-subdivide ``subdivisions`` times (44·4^k faces for the cage) and displace
-    along vertex normals by the smooth noise of :func:`triflow.examples.sculpted`."""
+    """Midpoint-subdivide ``subdivisions`` times (44·4^k faces for the cage), then move
+    every vertex radially from the box centre by the smooth noise of
+    :func:`triflow.examples.sculpted` (peak ``amplitude`` × box size).
+
+    The displacement is a small smooth deformation of space, so the result has no
+    self-intersections and a vertex's new position depends on its old one only
+    (displacing along vertex normals instead folds the sharp edges inwards)."""
     import trimesh
 
     for _ in range(subdivisions):
         V, F = trimesh.remesh.subdivide(V, F)
-    m = trimesh.Trimesh(V, F, process=False)
     rng = np.random.default_rng(seed)
-    ext = float(np.ptp(V, axis=0).max())
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    ext = float((hi - lo).max())
     k = rng.normal(size=(4, 3)) * 3.0 / ext
     ph = rng.uniform(0, 2 * np.pi, size=4)
     bump = np.sin(V @ k.T + ph).mean(axis=1)
-    Vd = V + m.vertex_normals * (amplitude * ext * bump)[:, None]
+    r = V - (lo + hi) / 2.0
+    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-12)
+    Vd = V + r * (amplitude * ext * bump)[:, None]
     return np.ascontiguousarray(Vd, np.float64), np.ascontiguousarray(F, np.int64)
 
 
@@ -168,8 +180,9 @@ def make_input(faces, guide_faces):
     tV, tF = midpoint_sculpt(cV, cF, k)
     if len(tF) > 1.05 * faces:
         tV, tF = decimate(tV, tF, faces)
-    gV, gF = decimate(tV, tF, guide_faces)
-    return tV, tF, gV, gF, k
+    kg = int(np.argmin([abs(np.log(len(cF) * 4 ** j / guide_faces)) for j in range(k + 1)]))
+    gV, gF = midpoint_sculpt(cV, cF, kg)
+    return tV, tF, gV, gF, k, kg
 
 
 # ---------------------------------------------------------------- stages
@@ -402,6 +415,16 @@ def _child(task, workdir, R, tau, lambda_t, result_path):
     """Body of one measuring process (spawned)."""
     res = {"task": task, "ok": False}
     try:
+        if task == "compile":
+            with PeakRSS() as mem:
+                t0 = time.perf_counter()
+                _tiny_chain()
+                res["time"] = time.perf_counter() - t0
+            res.update(peak=mem.peak, ok=True, notes={})
+            res["mem method"] = mem.method
+            with open(result_path, "w") as fh:
+                json.dump(res, fh, default=float)
+            return
         t0 = time.perf_counter()
         _tiny_chain()
         res["warmup s"] = time.perf_counter() - t0
@@ -565,23 +588,24 @@ def main(argv=None) -> int:
     log = lambda *s: print(*s, file=sys.stderr, flush=True)  # noqa: E731
     try:
         t0 = time.perf_counter()
-        tV, tF, gV, gF, k = make_input(a.faces, a.guide_faces)
+        tV, tF, gV, gF, k, kg = make_input(a.faces, a.guide_faces)
         t_input = time.perf_counter() - t0
         np.savez(os.path.join(workdir, "input.npz"), tV=tV, tF=tF, gV=gV, gF=gF)
         log(f"input: {len(tF):,} faces ({len(tV):,} vertices), guide {len(gF):,} faces; "
             f"built in {t_input:.1f} s")
 
-        with PeakRSS() as mem:
-            t0 = time.perf_counter()
-            _tiny_chain()
-            t_compile = time.perf_counter() - t0
-        log(f"numba compile/warm-up: {t_compile:.1f} s")
+        ctx = mp.get_context("spawn")
+        comp = run_task(ctx, "compile", workdir, 0, a.tau, a.lambda_t, a.stage_timeout)
+        if not comp.get("ok"):
+            log(f"numba compile/warm-up FAILED: {comp.get('error')}\n{comp.get('traceback', '')}")
+            return 1
+        t_compile = comp["time"]
+        log(f"numba compile/warm-up: {t_compile:.1f} s, peak +{comp['peak'] / MIB:,.0f} MiB")
 
         import numba
 
-        ctx = mp.get_context("spawn")
         rows = []
-        warm, method = [], mem.method
+        warm, method = [], comp["mem method"]
         for R in a.resolutions:
             results = {}
             for task in ORDER:
@@ -596,7 +620,7 @@ def main(argv=None) -> int:
                     warm.append(res["warmup s"])
                     method = res.get("mem method", method)
                     log(f"  {R}: {task:<10} {res['time']:8.2f} s, peak +{res['peak'] / MIB:,.0f} MiB"
-                        f"  {res.get('notes', '')}")
+                        f" (warm-up {res['warmup s']:.1f} s)  {res.get('notes', '')}")
                 else:
                     log(f"  {R}: {task:<10} FAILED: {res.get('error')}\n{res.get('traceback', '')}")
             rows += build_rows(R, results)
@@ -605,10 +629,12 @@ def main(argv=None) -> int:
               f"and reruns it in {min(warm):.1f}–{max(warm):.1f} s (not counted)" if warm
               else "tiny chain at 64³, empty cache")
         rows.insert(0, ["—", "numba compile/warm-up", _fmt_s(t_compile), "—", "—", "—",
-                        _fmt_mib(mem.peak), "—", f"{cn}; memory by {method}"])
+                        _fmt_mib(comp["peak"]), "—", f"{cn}; memory by {method}"])
         total = time.perf_counter() - t_start
-        head = (f"Input: midpoint-subdivided (×{k}) sculpted beveled cube, {len(tF):,} faces "
-                f"(built in {t_input:.1f} s); guide: fast-simplification of it, {len(gF):,} "
+        n_sub = 44 * 4 ** k  # the cage has 44 faces
+        dec = f", decimated to {len(tF):,} faces" if len(tF) < n_sub else ""
+        head = (f"Input: sculpted beveled cube, midpoint-subdivided ×{k} ({n_sub:,} faces){dec} "
+                f"(built in {t_input:.1f} s); guide: the same, subdivided ×{kg}, {len(gF):,} "
                 f"faces. Machine: {os.cpu_count()} CPUs, numba {numba.__version__} with "
                 f"{numba.config.NUMBA_NUM_THREADS} threads, Python {platform.python_version()}. "
                 f"Ratio = ours / peer.")

@@ -153,14 +153,28 @@ def _match_guide(gV, gF, ex: Extraction) -> Transfer:
     gkeys = _face_keys(gF, nG)
     okeys = _face_keys(out_faces[ok], nG)
     kept_faces = int(np.count_nonzero(np.isin(gkeys, okeys)))
-    if bijective and len(ex.F) == len(gF) and kept_faces == len(gF):
-        # orientation: output faces are wound outward; the guide keeps its own winding
+    # the guide's faces come back only when they are exactly the output's, as a set
+    # of *oriented* triangles (each once), so the result stays manifold and outward
+    same = (bijective and ok.all() and len(ex.F) == len(gF)
+            and len(np.unique(gkeys)) == len(gkeys)
+            and np.array_equal(np.sort(_oriented_keys(gF, nG)),
+                               np.sort(_oriented_keys(out_faces, nG))))
+    if same:
         V = gV.copy()
         V[ids] = ex.V
         return Transfer(V=V, F=gF.copy(), guide_faces_kept=True, kept_vertices=kept_vertices,
                         kept_faces=kept_faces, extraction=ex)
     return Transfer(V=ex.V, F=ex.F, guide_faces_kept=False, kept_vertices=kept_vertices,
                     kept_faces=kept_faces, extraction=ex)
+
+
+def _oriented_keys(F, n):
+    """Keys of triangles up to rotation (not reflection): the smallest index first."""
+    F = np.asarray(F, np.int64)
+    r = np.argmin(F, axis=1)
+    idx = (r[:, None] + np.arange(3)[None, :]) % 3
+    G = np.take_along_axis(F, idx, axis=1)
+    return (G[:, 0] * n + G[:, 1]) * n + G[:, 2]
 
 
 def _face_keys(F, n):

@@ -364,7 +364,9 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                             allin = False
                     if runs > 1 and not allin:
                         continue
-                # normal flips / vanishing faces
+                # normal flips / vanishing faces; removing a degree-3 vertex leaves the
+                # triangle of its ring, which needs only the area test
+                deg3 = nfu == 3 or nfv == 3
                 for side in range(2):
                     ff = fu if side == 0 else fvv
                     nff = nfu if side == 0 else nfv
@@ -387,7 +389,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                                 ref = ref + N[w]
                         ln = np.sqrt((n_new * n_new).sum())
                         lr = np.sqrt((ref * ref).sum())
-                        if ln <= 2e-10 or (n_new * ref).sum() <= flip_cos * ln * lr:
+                        if ln <= 2e-10 or (not deg3 and (n_new * ref).sum() <= flip_cos * ln * lr):
                             bad = True
                             break
                     if bad:
