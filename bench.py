@@ -43,7 +43,10 @@ Rows, per resolution R (as ``transfer_topology`` chains them):
   also runs the tiny chain once before its measurement, so no stage time includes
   compilation or first-call dispatch.
 
-Time is ``time.perf_counter`` around the one call (one run each; no repeats).
+Time is ``time.perf_counter`` around the one call; with ``--repeat N`` each stage runs
+N times in its process and the best time is shown (the peak is the largest of the N).
+On a small shared machine single runs vary (up to 2× seen for the libigl peer), so
+compare ratios across runs with care.
 
 Memory. Every measured stage (ours and peer alike) runs in a fresh ``multiprocessing``
 child (spawn) that loads its inputs from ``.npz`` files and warms up first. Right
@@ -411,7 +414,7 @@ NEEDS = {
 ORDER = ["sdf", "sdf_peer", "nvf", "proxy", "proxy_peer", "field", "qem", "qem_peer"]
 
 
-def _child(task, workdir, R, tau, lambda_t, result_path):
+def _child(task, workdir, R, tau, lambda_t, repeat, result_path):
     """Body of one measuring process (spawned)."""
     res = {"task": task, "ok": False}
     try:
@@ -434,12 +437,16 @@ def _child(task, workdir, R, tau, lambda_t, result_path):
         fn, save = _stage(task, d, R, tau, lambda_t)
         import gc
 
-        gc.collect()
-        with PeakRSS() as mem:
-            t0 = time.perf_counter()
-            out = fn()
-            res["time"] = time.perf_counter() - t0
-        res["peak"] = mem.peak
+        times, peaks, out = [], [], None
+        for _ in range(repeat):
+            out = None
+            gc.collect()
+            with PeakRSS() as mem:
+                t0 = time.perf_counter()
+                out = fn()
+                times.append(time.perf_counter() - t0)
+            peaks.append(mem.peak)
+        res["time"], res["times"], res["peak"] = min(times), times, max(peaks)
         res["mem method"] = mem.method
         arrays, notes = save(out)
         if arrays:
@@ -453,9 +460,9 @@ def _child(task, workdir, R, tau, lambda_t, result_path):
         json.dump(res, fh, default=float)
 
 
-def run_task(ctx, task, workdir, R, tau, lambda_t, timeout):
+def run_task(ctx, task, workdir, R, tau, lambda_t, timeout, repeat=1):
     path = os.path.join(workdir, f"result_{task}_{R}.json")
-    p = ctx.Process(target=_child, args=(task, workdir, R, tau, lambda_t, path))
+    p = ctx.Process(target=_child, args=(task, workdir, R, tau, lambda_t, repeat, path))
     t0 = time.perf_counter()
     p.start()
     p.join(timeout)
@@ -543,7 +550,7 @@ def build_rows(R, results):
     if qo:
         qn.append(f"asked {qo['asked']:,} faces; ours reached {qo['faces']:,} ({qo['reached']}, "
                   f"{qo['faces after regions']:,} after the region phase"
-                  + (", i.e. already below the cap" if qo['faces after regions'] <= qo['asked']
+                  + (", i.e. the region phase alone got there" if qo['faces after regions'] <= qo['asked']
                      else "") + ")")
     if qp:
         qn.append(f"fast-simplification reached {qp['faces']:,}")
@@ -577,6 +584,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guide-faces", type=int, default=2000, help="guide triangles (about)")
     ap.add_argument("--tau", type=float, default=0.5)
     ap.add_argument("--lambda-t", type=float, default=0.1)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs of each measured stage in its process; the best time is shown")
     ap.add_argument("--stage-timeout", type=float, default=600.0, help="seconds per stage")
     ap.add_argument("--out", help="also write the markdown table to this file")
     a = ap.parse_args(argv)
@@ -614,12 +623,14 @@ def main(argv=None) -> int:
                     log(f"  {R}: {task:<10} skipped (needs {', '.join(missing)})")
                     continue
                 log(f"  {R}: {task:<10} ...")
-                res = run_task(ctx, task, workdir, R, a.tau, a.lambda_t, a.stage_timeout)
+                res = run_task(ctx, task, workdir, R, a.tau, a.lambda_t, a.stage_timeout,
+                               a.repeat)
                 results[task] = res
                 if res.get("ok"):
                     warm.append(res["warmup s"])
                     method = res.get("mem method", method)
-                    log(f"  {R}: {task:<10} {res['time']:8.2f} s, peak +{res['peak'] / MIB:,.0f} MiB"
+                    runs = ", ".join(f"{t:.2f}" for t in res["times"])
+                    log(f"  {R}: {task:<10} {res['time']:8.2f} s (runs {runs}), peak +{res['peak'] / MIB:,.0f} MiB"
                         f" (warm-up {res['warmup s']:.1f} s)  {res.get('notes', '')}")
                 else:
                     log(f"  {R}: {task:<10} FAILED: {res.get('error')}\n{res.get('traceback', '')}")
@@ -637,7 +648,7 @@ def main(argv=None) -> int:
                 f"(built in {t_input:.1f} s); guide: the same, subdivided ×{kg}, {len(gF):,} "
                 f"faces. Machine: {os.cpu_count()} CPUs, numba {numba.__version__} with "
                 f"{numba.config.NUMBA_NUM_THREADS} threads, Python {platform.python_version()}. "
-                f"Ratio = ours / peer.")
+                f"Times: best of {a.repeat} run(s) per stage; ratio = ours / peer.")
         text = f"{head}\n\n{markdown(rows)}\n\nTotal benchmark wall time: {total:.1f} s\n"
         print(text)
         if a.out:

@@ -81,10 +81,10 @@ def _outside_signs(cc, values, shape):
 
 
 def _weld(V, F):
-    """Merge vertices that sit on the same grid edge; drop unreferenced ones."""
+    """Merge the copies of vertices on shared slab faces (bit-identical); drop unreferenced ones."""
     used = np.zeros(len(V), bool)
     used[F.reshape(-1)] = True
-    q = np.round(V * 4096.0).astype(np.int64)
+    q = V  # slab-boundary vertices are computed identically in both slabs: exact equality
     uq, first, inv = np.unique(q, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     Vn = V[first]

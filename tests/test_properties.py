@@ -19,7 +19,9 @@ def small_meshes(draw):
     return np.array(coords, np.float64), np.array(faces, np.int64)
 
 
-@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: CI sees the same 50 examples every run (wider random hunts: see the note)
+@settings(max_examples=50, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(small_meshes())
 def test_random_meshes_error_cleanly_or_give_manifold_meshes(mesh):
     V, F = mesh

@@ -194,3 +194,15 @@ def test_cleanup_removes_duplicates_and_orients_outward():
     Vc, Fc, src = cleanup.clean_mesh(V2, F2)
     assert len(Vc) == 4 and len(Fc) == 4
     assert trimesh.Trimesh(Vc, Fc, process=False).volume > 0
+
+
+def test_proxy_stays_manifold_where_values_sit_next_to_grid_points():
+    # found by the property test: band values a hair from zero put marching-cubes
+    # vertices next to grid points; welding them by rounding tore the proxy
+    V = np.array([[0, 0, 0], [0, 0.33156788, -0.9140625], [0.625, 0.24687885, -0.84665191],
+                  [0, -1, 0], [0, 0, 0], [0, 0, 0], [-1, 0, 0]])
+    F = np.array([[0, 1, 3], [0, 1, 6], [2, 1, 0]])
+    Vp, Fp = proxy_mesh(voxel_sdf(V, F, 64))
+    e = metrics.edge_stats(Fp)
+    assert e["nonmanifold_edge_ratio"] == 0 and e["boundary_edge_ratio"] == 0
+    assert metrics.nonmanifold_vertices(Fp) == 0
