@@ -14,9 +14,10 @@ with fast-simplification to ``--faces`` triangles (default 1,000,000: the 2,883,
 subdivision → 1M). The guide is the same cage midpoint-subdivided fewer times, with the
 same displacement (a function of position only, so its vertices are vertices of the
 undecimated dense mesh), to the power-of-4 face count nearest ``--guide-faces``
-(default 2,000 → 2,816 faces): a clean low-poly of the same shape. (Decimating the dense input instead does not work: fast-simplification,
-asked for 2,000 faces of it, stops at about 105,000.) Everything is in the voxel frame
-that :func:`~triflow.extraction.pipeline.transfer_topology` fits.
+(default 2,000 → 2,816 faces): a clean low-poly of the same shape. (Decimating the
+dense input instead does not work: fast-simplification, asked for 2,000 faces of it,
+stops at about 105,000.) Everything is in the voxel frame that
+:func:`~triflow.extraction.pipeline.transfer_topology` fits.
 
 Rows, per resolution R (as ``transfer_topology`` chains them):
 
@@ -26,10 +27,11 @@ Rows, per resolution R (as ``transfer_topology`` chains them):
   notes compare the two results (sign agreement, largest |d| difference).
 * **NVF** (info) — :func:`mesh_nvf` of the guide on the band centres plus snapping the
   guide vertices onto the input (``igl.point_mesh_squared_distance``).
-* **proxy** (info) — :func:`proxy_mesh` (sparse slabs of PyMCubes + welding) vs plain
-  ``mcubes.marching_cubes`` on one dense volume over the band's box, handed to it
-  ready (band values, and ``±(w+1)`` elsewhere, signed by connectivity to the outside;
-  building it is not timed). Its face count is in the notes.
+* **proxy** (info) — :func:`proxy_mesh` (signs for the non-band voxels, slabs of
+  PyMCubes, welding; all timed) vs plain ``mcubes.marching_cubes`` on one dense volume
+  over the band's box, handed to it ready (band values, and ``±(w+1)`` elsewhere,
+  signed by connectivity to the outside; building it is not timed). Both face counts
+  are in the notes.
 * **smoothing + transfer + watershed** — ours vs marching cubes (:func:`proxy_mesh`,
   the stage that makes the mesh these three work on). Goal ≤ 1×.
 * **constrained QEM** — ours on the proxy with ``max_faces`` = the guide's face count
@@ -38,10 +40,9 @@ Rows, per resolution R (as ``transfer_topology`` chains them):
   Goal ≤ 2×.
 * **numba compile/warm-up** — one run of the whole chain (ours and peers) on a tiny
   mesh at 64³ with an empty numba cache, in its own process, before anything is
-  measured. Numba then
-  loads the compiled code from that cache in every measuring process; each of them
-  also runs the tiny chain once before its measurement, so no stage time includes
-  compilation or first-call dispatch.
+  measured. Numba then loads the compiled code from that cache in every measuring
+  process; each of them also runs the tiny chain once before its measurement, so no
+  stage time includes compilation or first-call dispatch.
 
 Time is ``time.perf_counter`` around the one call; with ``--repeat N`` each stage runs
 N times in its process and the best time is shown (the peak is the largest of the N).
@@ -58,6 +59,10 @@ kernel refuses the reset, a thread samples ``VmRSS`` every 10 ms instead (the no
 the compile row say which method ran); sampling can miss a spike shorter than that.
 A stage that reuses memory its process freed earlier would show less than it needs,
 which is why each stage gets its own process.
+
+Every process hashes the ``extraction`` sources when it starts; if they differ between
+stages (someone edited them during the run) a warning under the table says which
+stage saw which version.
 
 A stage that raises, is killed (e.g. out of memory: "killed by signal 9") or exceeds
 ``--stage-timeout`` is reported in the table as such; stages that need its output are
@@ -133,6 +138,19 @@ class PeakRSS:
             top = max(self._max, _status_kib("VmRSS"))
         self.peak = max(top - self.base, 0) * 1024
         return False
+
+
+def _source_hash() -> str:
+    """Hash of the extraction sources, to notice edits made while the benchmark runs."""
+    import hashlib
+    import pathlib
+
+    import triflow.extraction as ex
+
+    h = hashlib.sha1()
+    for f in sorted(pathlib.Path(ex.__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:10]
 
 
 # ---------------------------------------------------------------- input
@@ -319,8 +337,9 @@ def _stage(task, d, R, tau, lambda_t):
             ours = sdf.values.astype(np.float64)
             clear = np.abs(S) > 1e-3
             bad = int(np.count_nonzero((np.sign(S) != np.sign(ours)) & clear))
+            diff = float(np.abs(np.abs(S) - np.abs(ours)).max())
             return {}, {"sign disagreements": bad, "points": len(S),
-                        "largest difference of unsigned d vox": float(np.abs(np.abs(S) - np.abs(ours)).max())}
+                        "largest difference of unsigned d vox": diff}
         return fn, save
 
     if task == "nvf":
@@ -370,7 +389,8 @@ def _stage(task, d, R, tau, lambda_t):
             t2 = time.perf_counter()
             reg = watershed(Vp, Fp, X, tau, ids)
             t3 = time.perf_counter()
-            sub.update(smoothing=t1 - t0, transfer=t2 - t1, watershed=t3 - t2)
+            if not sub or t3 - t0 < sum(sub.values()):  # the sub-times of the best run
+                sub.update(smoothing=t1 - t0, transfer=t2 - t1, watershed=t3 - t2)
             return reg
 
         def save(reg):
@@ -423,11 +443,12 @@ def _child(task, workdir, R, tau, lambda_t, repeat, result_path):
                 t0 = time.perf_counter()
                 _tiny_chain()
                 res["time"] = time.perf_counter() - t0
-            res.update(peak=mem.peak, ok=True, notes={})
+            res.update(peak=mem.peak, ok=True, notes={}, source=_source_hash())
             res["mem method"] = mem.method
             with open(result_path, "w") as fh:
                 json.dump(res, fh, default=float)
             return
+        res["source"] = _source_hash()
         t0 = time.perf_counter()
         _tiny_chain()
         res["warmup s"] = time.perf_counter() - t0
@@ -550,8 +571,8 @@ def build_rows(R, results):
     if qo:
         qn.append(f"asked {qo['asked']:,} faces; ours reached {qo['faces']:,} ({qo['reached']}, "
                   f"{qo['faces after regions']:,} after the region phase"
-                  + (", i.e. the region phase alone got there" if qo['faces after regions'] <= qo['asked']
-                     else "") + ")")
+                  + (", i.e. the region phase alone got there"
+                     if qo['faces after regions'] <= qo['asked'] else "") + ")")
     if qp:
         qn.append(f"fast-simplification reached {qp['faces']:,}")
     row("constrained QEM", g("qem"), "fast_simplification.simplify", g("qem_peer"),
@@ -615,6 +636,7 @@ def main(argv=None) -> int:
 
         rows = []
         warm, method = [], comp["mem method"]
+        sources = {comp["source"]: ["compile"]}
         for R in a.resolutions:
             results = {}
             for task in ORDER:
@@ -626,12 +648,15 @@ def main(argv=None) -> int:
                 res = run_task(ctx, task, workdir, R, a.tau, a.lambda_t, a.stage_timeout,
                                a.repeat)
                 results[task] = res
+                if "source" in res:
+                    sources.setdefault(res["source"], []).append(f"{task}@{R}")
                 if res.get("ok"):
                     warm.append(res["warmup s"])
                     method = res.get("mem method", method)
                     runs = ", ".join(f"{t:.2f}" for t in res["times"])
-                    log(f"  {R}: {task:<10} {res['time']:8.2f} s (runs {runs}), peak +{res['peak'] / MIB:,.0f} MiB"
-                        f" (warm-up {res['warmup s']:.1f} s)  {res.get('notes', '')}")
+                    log(f"  {R}: {task:<10} {res['time']:8.2f} s (runs {runs}), "
+                        f"peak +{res['peak'] / MIB:,.0f} MiB (warm-up {res['warmup s']:.1f} s)  "
+                        f"{res.get('notes', '')}")
                 else:
                     log(f"  {R}: {task:<10} FAILED: {res.get('error')}\n{res.get('traceback', '')}")
             rows += build_rows(R, results)
@@ -650,6 +675,10 @@ def main(argv=None) -> int:
                 f"{numba.config.NUMBA_NUM_THREADS} threads, Python {platform.python_version()}. "
                 f"Times: best of {a.repeat} run(s) per stage; ratio = ours / peer.")
         text = f"{head}\n\n{markdown(rows)}\n\nTotal benchmark wall time: {total:.1f} s\n"
+        if len(sources) > 1:
+            text += ("\n**Warning: the extraction sources changed while the benchmark ran**; "
+                     "stages saw these versions: "
+                     + "; ".join(f"{h}: {', '.join(t)}" for h, t in sources.items()) + "\n")
         print(text)
         if a.out:
             with open(a.out, "w") as fh:

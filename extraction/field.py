@@ -55,42 +55,47 @@ def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float =
 
 @nb.njit(parallel=True, cache=True)
 def _bilateral(keys, coords, X, R, r, ss, sr):  # pragma: no cover - numba
+    # keys are sorted by (x, y, z): the z-neighbours of one (x, y) column are
+    # consecutive, so each of the (2r+1)² columns costs one binary search
     n = keys.shape[0]
     out = np.empty_like(X)
     cut = (3.0 * sr) ** 2
+    ws = np.empty(3 * r * r + 1)            # spatial weight by squared offset
+    for q in range(3 * r * r + 1):
+        ws[q] = np.exp(-q / (2 * ss * ss))
     for i in nb.prange(n):
         acc0 = 0.0
         acc1 = 0.0
         acc2 = 0.0
         wsum = 0.0
-        ci = coords[i]
+        cx = coords[i, 0]
+        cy = coords[i, 1]
+        cz = coords[i, 2]
         for dx in range(-r, r + 1):
-            x = ci[0] + dx
+            x = cx + dx
             if x < 0 or x >= R:
                 continue
             for dy in range(-r, r + 1):
-                y = ci[1] + dy
+                y = cy + dy
                 if y < 0 or y >= R:
                     continue
-                for dz in range(-r, r + 1):
-                    z = ci[2] + dz
-                    if z < 0 or z >= R:
-                        continue
-                    kk = (x * R + y) * R + z
-                    j = np.searchsorted(keys, kk)
-                    if j >= n or keys[j] != kk:
-                        continue
+                base = (x * R + y) * R
+                j = np.searchsorted(keys, base + max(cz - r, 0))
+                while j < n and keys[j] <= base + min(cz + r, R - 1):
+                    dz = keys[j] - base - cz
                     d0 = X[j, 0] - X[i, 0]
                     d1 = X[j, 1] - X[i, 1]
                     d2 = X[j, 2] - X[i, 2]
                     dr = d0 * d0 + d1 * d1 + d2 * d2
-                    if dr > cut:
-                        continue
-                    wgt = np.exp(-(dx * dx + dy * dy + dz * dz) / (2 * ss * ss) - dr / (2 * sr * sr))
-                    acc0 += wgt * X[j, 0]
-                    acc1 += wgt * X[j, 1]
-                    acc2 += wgt * X[j, 2]
-                    wsum += wgt
+                    if dr <= cut:
+                        wgt = ws[dx * dx + dy * dy + dz * dz]
+                        if dr > 0.0:
+                            wgt *= np.exp(-dr / (2 * sr * sr))
+                        acc0 += wgt * X[j, 0]
+                        acc1 += wgt * X[j, 1]
+                        acc2 += wgt * X[j, 2]
+                        wsum += wgt
+                    j += 1
         out[i, 0] = acc0 / wsum
         out[i, 1] = acc1 / wsum
         out[i, 2] = acc2 / wsum
@@ -103,9 +108,20 @@ def transfer_to_proxy(grid: NVFGrid, Vp: np.ndarray, proxy_frame: Frame):
     Returns ``X (n,3) float64`` target positions in proxy voxel units and
     ``ids (n,) int64`` (−1 where the grid carries none).
     """
-    centres = grid.coords.astype(np.float64) + 0.5
     P = grid.frame.to_voxel(proxy_frame.to_world(Vp))
-    _, nearest = cKDTree(centres).query(P, k=1, workers=-1)
+    R = grid.frame.resolution
+    keys = linear_keys(grid.coords, R)
+    order = np.argsort(keys)
+    sk = keys[order]
+    # the nearest centre is the voxel containing the point, when that voxel is in the band
+    cell = np.clip(np.floor(P).astype(np.int64), 0, R - 1)
+    ck = (cell[:, 0] * R + cell[:, 1]) * R + cell[:, 2]
+    pos = np.minimum(np.searchsorted(sk, ck), len(sk) - 1)
+    nearest = order[pos]
+    miss = sk[pos] != ck
+    if miss.any():
+        centres = grid.coords.astype(np.float64) + 0.5
+        _, nearest[miss] = cKDTree(centres).query(P[miss], k=1, workers=-1)
     X = proxy_frame.to_voxel(grid.frame.to_world(grid.targets[nearest]))
     ids = grid.ids[nearest] if grid.ids is not None else np.full(len(Vp), -1, np.int64)
     return X, ids

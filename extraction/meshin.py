@@ -20,10 +20,10 @@ from ..errors import TriflowError
 
 #: Largest input accepted, in triangles (about 0.5 GB of input arrays and trees).
 MAX_INPUT_FACES = 12_000_000
-#: Largest sparse band accepted, in voxels; each costs ~150 bytes across the stages
-#: (closest points, winding numbers, proxy, field), so this keeps one extraction
-#: below ~6 GiB of memory.
-MAX_BAND_VOXELS = 40_000_000
+#: Largest sparse band accepted, in voxels. The peak is the exact-NVF stage at about
+#: 300 bytes per band voxel (measured by ``make bench``: +3.0 GiB for 10.3M voxels at
+#: 512³), so this keeps one extraction below ~8 GiB.
+MAX_BAND_VOXELS = 25_000_000
 MIN_RESOLUTION, MAX_RESOLUTION = 32, 1024
 
 

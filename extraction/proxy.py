@@ -17,6 +17,7 @@ from __future__ import annotations
 import mcubes
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
 from .sdf import SparseSDF
@@ -54,7 +55,7 @@ def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
         raise TriflowError("marching cubes found no surface: the mesh has no inside at this resolution")
     V = np.concatenate(verts)
     F = np.concatenate(faces)
-    V, F = _weld(V, F)
+    V, F = _weld(V, F, float(lo[0] - 1) + 0.5)
     # mcubes winds faces inward for an SDF that is negative inside
     return V, F[:, ::-1].copy()
 
@@ -80,17 +81,24 @@ def _outside_signs(cc, values, shape):
     return comp_sign[lab]
 
 
-def _weld(V, F):
-    """Merge the copies of vertices on shared slab faces (bit-identical); drop unreferenced ones."""
-    used = np.zeros(len(V), bool)
-    used[F.reshape(-1)] = True
-    q = V  # slab-boundary vertices are computed identically in both slabs: exact equality
-    uq, first, inv = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
-    Vn = V[first]
-    Fn = inv[F]
-    ref = np.zeros(len(Vn), bool)
+def _weld(V, F, origin):
+    """Merge the two copies of each vertex on a shared slab face (they agree to
+    rounding error; distinct vertices are ≥ 3e-4 voxel apart since band values are
+    kept ≥ 1e-3 from zero); drop unreferenced vertices."""
+    z = V[:, 0] - origin        # slab faces lie at origin + k·SLAB
+    on_plane = np.flatnonzero(np.isclose(z, np.round(z), rtol=0, atol=1e-9)
+                              & (np.round(z).astype(np.int64) % SLAB == 0))
+    parent = np.arange(len(V))
+    if len(on_plane):
+        pairs = cKDTree(V[on_plane]).query_pairs(r=1e-6, output_type="ndarray")
+        a, b = on_plane[pairs[:, 0]], on_plane[pairs[:, 1]]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        parent[hi] = lo
+        parent = parent[parent]
+    Fn = parent[F]
+    ok = (Fn[:, 0] != Fn[:, 1]) & (Fn[:, 1] != Fn[:, 2]) & (Fn[:, 0] != Fn[:, 2])
+    Fn = Fn[ok]
+    ref = np.zeros(len(V), bool)
     ref[Fn.reshape(-1)] = True
     remap = np.cumsum(ref) - 1
-    ok = (Fn[:, 0] != Fn[:, 1]) & (Fn[:, 1] != Fn[:, 2]) & (Fn[:, 0] != Fn[:, 2])
-    return Vn[ref], remap[Fn[ok]]
+    return V[ref], remap[Fn]

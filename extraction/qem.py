@@ -22,7 +22,7 @@ surviving face would vanish or face against the surface it stands for (its norma
 against the area-weighted proxy normals its three vertices have gathered), or when
 ``u`` and ``v`` lie in different regions — except (appendix) for an edge shorter
 than ``relax_length`` voxels whose collapse leaves the losing region non-empty and
-connected around the removed vertex. Collapses run, cheapest first, in passes until
+connected around the removed vertex and changes no region adjacency. Collapses run, cheapest first, in passes until
 a pass finds no valid one: the field, not a budget, decides the face count.
 An optional ``max_faces`` then continues with least-cost collapses across regions
 (cost by the summed quadrics, so large flat areas go first) down to the cap or
@@ -45,7 +45,7 @@ class QEMReport:
     faces_after_regions: int   # faces when the constrained phase ended
     faces: int                 # final faces
     cap: int | None            # max_faces asked for
-    reached: str               # "field" (no cap), "cap", or "floor"
+    reached: str               # "field" (the regions alone met any cap), "cap", or "floor"
     collapses: int
     relaxed_collapses: int     # cross-region collapses of short edges
 
@@ -74,7 +74,8 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     if max_faces is None:
         reached = "field"
     else:
-        reached = "cap" if faces_final <= max_faces else "floor"
+        reached = ("field" if faces_regions <= max_faces
+                   else "cap" if faces_final <= max_faces else "floor")
     rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed)
     return V[used], remap[Fo], label[used], rep
 
@@ -107,33 +108,34 @@ def _plane_quadrics(V, F):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _qeval(q, x):  # pragma: no cover - numba
-    return (q[0] * x[0] * x[0] + 2 * q[1] * x[0] * x[1] + 2 * q[2] * x[0] * x[2] + 2 * q[3] * x[0]
-            + q[4] * x[1] * x[1] + 2 * q[5] * x[1] * x[2] + 2 * q[6] * x[1]
-            + q[7] * x[2] * x[2] + 2 * q[8] * x[2] + q[9])
+def _qeval3(q, x0, x1, x2):  # pragma: no cover - numba
+    return (q[0] * x0 * x0 + 2 * q[1] * x0 * x1 + 2 * q[2] * x0 * x2 + 2 * q[3] * x0
+            + q[4] * x1 * x1 + 2 * q[5] * x1 * x2 + 2 * q[6] * x1
+            + q[7] * x2 * x2 + 2 * q[8] * x2 + q[9])
 
 
 @nb.njit(cache=True)
-def _optimum(q, fallback1, fallback2):  # pragma: no cover - numba
-    # solve [[q0 q1 q2][q1 q4 q5][q2 q5 q7]] x = -[q3 q6 q8]
+def _optimum(q, pa, pb, out):  # pragma: no cover - numba
+    """Minimiser of quadric ``q`` into ``out``; if singular, the best of pa, pb, midpoint."""
     a, b, c, d, e, f = q[0], q[1], q[2], q[4], q[5], q[7]
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
     scale = abs(a) + abs(d) + abs(f) + 1e-300
     if abs(det) > 1e-9 * scale * scale * scale:
         r0, r1, r2 = -q[3], -q[6], -q[8]
-        x0 = (r0 * (d * f - e * e) - b * (r1 * f - e * r2) + c * (r1 * e - d * r2)) / det
-        x1 = (a * (r1 * f - e * r2) - r0 * (b * f - c * e) + c * (b * r2 - r1 * c)) / det
-        x2 = (a * (d * r2 - r1 * e) - b * (b * r2 - r1 * c) + r0 * (b * e - c * d)) / det
-        return np.array([x0, x1, x2])
-    mid = 0.5 * (fallback1 + fallback2)
-    best = mid
-    bc = _qeval(q, mid)
-    for p in (fallback1, fallback2):
-        cp = _qeval(q, p)
-        if cp < bc:
-            bc = cp
-            best = p
-    return best.copy()
+        out[0] = (r0 * (d * f - e * e) - b * (r1 * f - e * r2) + c * (r1 * e - d * r2)) / det
+        out[1] = (a * (r1 * f - e * r2) - r0 * (b * f - c * e) + c * (b * r2 - r1 * c)) / det
+        out[2] = (a * (d * r2 - r1 * e) - b * (b * r2 - r1 * c) + r0 * (b * e - c * d)) / det
+        return
+    m0 = 0.5 * (pa[0] + pb[0]); m1 = 0.5 * (pa[1] + pb[1]); m2 = 0.5 * (pa[2] + pb[2])
+    best = _qeval3(q, m0, m1, m2)
+    out[0] = m0; out[1] = m1; out[2] = m2
+    ca = _qeval3(q, pa[0], pa[1], pa[2])
+    if ca < best:
+        best = ca
+        out[0] = pa[0]; out[1] = pa[1]; out[2] = pa[2]
+    cb = _qeval3(q, pb[0], pb[1], pb[2])
+    if cb < best:
+        out[0] = pb[0]; out[1] = pb[1]; out[2] = pb[2]
 
 
 @nb.njit(cache=True)
@@ -145,14 +147,6 @@ def _faces_of(u, vstart, vcount, refs, falive, out):  # pragma: no cover - numba
             out[m] = f
             m += 1
     return m
-
-
-@nb.njit(cache=True)
-def _normal(p0, p1, p2):  # pragma: no cover - numba
-    e1 = p1 - p0
-    e2 = p2 - p0
-    return np.array([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
-                     e1[0] * e2[1] - e1[1] * e2[0]])
 
 
 @nb.njit(cache=True)
@@ -235,17 +229,21 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
     # heap arrays
     hsize = 0
     hc = np.empty(1024, np.float64)
-    hu = np.empty(1024, np.int64)
-    hv = np.empty(1024, np.int64)
-    hsu = np.empty(1024, np.int64)
-    hsv = np.empty(1024, np.int64)
+    huv = np.empty(1024, np.int64)
+    hs = np.empty(1024, np.int64)
     xbuf = np.zeros(3)
+    qbuf = np.zeros(10)
+    xnew = np.zeros(3)
+    pushed = np.full(n, -1, np.int64)
+    lab_mark = np.full(target.shape[0], -1, np.int64)
+    lstamp = 0
     for phase in range(2):
         if phase == 1:
             stats[0] = nfaces
             if cap < 0 or nfaces <= cap:
                 break
         for it in range(max_passes):
+            stats[8 + phase] += 1
             done_in_pass = 0
             hsize = 0
             # push candidate edges of alive faces (each undirected edge once: u < v)
@@ -257,23 +255,23 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                     v = F[f, (k + 1) % 3]
                     if u > v:
                         continue
-                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
                     if not ok:
                         continue
                     if hsize == hc.shape[0]:
-                        hc, hu, hv, hsu, hsv = _grow5(hc, hu, hv, hsu, hsv)
-                    hsize = _hpush(hc, hu, hv, hsu, hsv, hsize, c, u, v, version[u], version[v])
+                        hc, huv, hs = _grow3(hc, huv, hs)
+                    hsize = _hpush(hc, huv, hs, hsize, c, u, v, version[u], version[v])
             while hsize > 0:
                 if phase == 1 and nfaces <= cap:
                     break
-                c, u, v, su, sv, hsize = _hpop(hc, hu, hv, hsu, hsv, hsize)
+                c, u, v, su, sv, hsize = _hpop(hc, huv, hs, hsize)
                 if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:
                     stats[7] += 1
                     continue
-                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
                 if not ok:
                     continue
-                xnew = xbuf.copy()
+                xnew[0] = xbuf[0]; xnew[1] = xbuf[1]; xnew[2] = xbuf[2]
                 # faces of u and v
                 nu = vcount[u]
                 nv_ = vcount[v]
@@ -364,6 +362,30 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                             allin = False
                     if runs > 1 and not allin:
                         continue
+                    # nor change which regions touch: every third region around the
+                    # removed vertex must already touch the kept vertex, and keep a
+                    # ring edge to the losing region
+                    keepv = u if lose == v else v
+                    nfk = nfu if keepv == u else nfv
+                    fk = fu if keepv == u else fvv
+                    lstamp += 1
+                    for i in range(nfk):
+                        for k in range(3):
+                            lab_mark[label[F[fk[i], k]]] = lstamp
+                    lb = label[lose]
+                    changes = False
+                    for i in range(rl):
+                        lx = label[ring[i]]
+                        if lx == keep_label or lx == lb:
+                            continue
+                        if lab_mark[lx] != lstamp:
+                            changes = True
+                            break
+                        if label[ring[(i + 1) % rl]] != lb and label[ring[(i + rl - 1) % rl]] != lb:
+                            changes = True
+                            break
+                    if changes:
+                        continue
                 # normal flips / vanishing faces; removing a degree-3 vertex leaves the
                 # triangle of its ring, which needs only the area test
                 deg3 = nfu == 3 or nfv == 3
@@ -376,20 +398,32 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                         f = ff[i]
                         if F[f, 0] == other or F[f, 1] == other or F[f, 2] == other:
                             continue
-                        q0 = xnew if F[f, 0] == me else V[F[f, 0]]
-                        q1 = xnew if F[f, 1] == me else V[F[f, 1]]
-                        q2 = xnew if F[f, 2] == me else V[F[f, 2]]
-                        n_new = _normal(q0, q1, q2)
+                        a0 = F[f, 0]; a1 = F[f, 1]; a2 = F[f, 2]
+                        p0x = xnew[0] if a0 == me else V[a0, 0]
+                        p0y = xnew[1] if a0 == me else V[a0, 1]
+                        p0z = xnew[2] if a0 == me else V[a0, 2]
+                        p1x = xnew[0] if a1 == me else V[a1, 0]
+                        p1y = xnew[1] if a1 == me else V[a1, 1]
+                        p1z = xnew[2] if a1 == me else V[a1, 2]
+                        p2x = xnew[0] if a2 == me else V[a2, 0]
+                        p2y = xnew[1] if a2 == me else V[a2, 1]
+                        p2z = xnew[2] if a2 == me else V[a2, 2]
+                        ex1 = p1x - p0x; ey1 = p1y - p0y; ez1 = p1z - p0z
+                        ex2 = p2x - p0x; ey2 = p2y - p0y; ez2 = p2z - p0z
+                        nx = ey1 * ez2 - ez1 * ey2
+                        ny = ez1 * ex2 - ex1 * ez2
+                        nz = ex1 * ey2 - ey1 * ex2
                         # the surface this face stands for: the area-weighted normals
                         # its vertices have gathered from the proxy
-                        ref = N[u] + N[v]
+                        rx = N[u, 0] + N[v, 0]; ry = N[u, 1] + N[v, 1]; rz = N[u, 2] + N[v, 2]
                         for kk in range(3):
                             w = F[f, kk]
                             if w != me:
-                                ref = ref + N[w]
-                        ln = np.sqrt((n_new * n_new).sum())
-                        lr = np.sqrt((ref * ref).sum())
-                        if ln <= 2e-10 or (not deg3 and (n_new * ref).sum() <= flip_cos * ln * lr):
+                                rx += N[w, 0]; ry += N[w, 1]; rz += N[w, 2]
+                        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+                        lr = np.sqrt(rx * rx + ry * ry + rz * rz)
+                        dotr = nx * rx + ny * ry + nz * rz
+                        if ln <= 2e-10 or (not deg3 and dotr <= flip_cos * ln * lr):
                             bad = True
                             break
                     if bad:
@@ -459,18 +493,19 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                 vcount[u] = nnew
                 collapses += 1
                 done_in_pass += 1
-                # re-push edges around u with fresh costs
+                # re-push edges around u with fresh costs (each neighbour once)
                 for j in range(vstart[u], vstart[u] + vcount[u]):
                     f = refs[j]
                     for k in range(3):
                         w = F[f, k]
-                        if w == u:
+                        if w == u or pushed[w] == collapses:
                             continue
-                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, phase, xbuf)
+                        pushed[w] = collapses
+                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
                         if ok2:
                             if hsize == hc.shape[0]:
-                                hc, hu, hv, hsu, hsv = _grow5(hc, hu, hv, hsu, hsv)
-                            hsize = _hpush(hc, hu, hv, hsu, hsv, hsize, c2, u, w, version[u], version[w])
+                                hc, huv, hs = _grow3(hc, huv, hs)
+                            hsize = _hpush(hc, huv, hs, hsize, c2, u, w, version[u], version[w])
             if done_in_pass == 0:
                 break
     if stats[0] == 0:
@@ -482,84 +517,83 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
 
 
 @nb.njit(cache=True)
-def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xout):  # pragma: no cover
-    """Cost and optimal position of collapsing edge (u, v); returns (cost, allowed, label kept)."""
+def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xout, q):  # pragma: no cover
+    """Cost and optimal position (into ``xout``) of collapsing edge (u, v); ``q`` is a
+    (10,) scratch array. Returns (cost, allowed, label kept)."""
     lu = label[u]
     lv = label[v]
     keep = lu
+    d0 = V[u, 0] - V[v, 0]; d1 = V[u, 1] - V[v, 1]; d2 = V[u, 2] - V[v, 2]
+    l2 = d0 * d0 + d1 * d1 + d2 * d2
     if lu != lv:
-        if phase == 0:
-            d = V[u] - V[v]
-            if np.sqrt((d * d).sum()) >= relax:
-                return 0.0, False, lu
+        if phase == 0 and l2 >= relax * relax:
+            return 0.0, False, lu
         # keep the label of the side with more area
         if A[v] > A[u]:
             keep = lv
-    q = (Q[u] + Q[v]) / (A[u] + A[v])
-    x = target[keep]
+    inv = 1.0 / (A[u] + A[v])
+    for k in range(10):
+        q[k] = (Q[u, k] + Q[v, k]) * inv
     if lam > 0.0 and (root[u] or root[v]):
-        q = q.copy()
+        x0 = target[keep, 0]; x1 = target[keep, 1]; x2 = target[keep, 2]
         q[0] += lam; q[4] += lam; q[7] += lam
-        q[3] -= lam * x[0]; q[6] -= lam * x[1]; q[8] -= lam * x[2]
-        q[9] += lam * (x * x).sum()
-    p = _optimum(q, V[u], V[v])
-    xout[0] = p[0]; xout[1] = p[1]; xout[2] = p[2]
-    d = V[u] - V[v]
-    tie = 1e-3 * (d * d).sum()  # shorter edges first among equal errors (keeps degrees low)
+        q[3] -= lam * x0; q[6] -= lam * x1; q[8] -= lam * x2
+        q[9] += lam * (x0 * x0 + x1 * x1 + x2 * x2)
+    _optimum(q, V[u], V[v], xout)
+    tie = 1e-3 * l2  # shorter edges first among equal errors (keeps degrees low)
     if phase == 0:
-        cost = _qeval(q, p) + tie
-    else:
-        cost = _qeval(Q[u] + Q[v], p) + tie
-    return cost, True, keep
+        return _qeval3(q, xout[0], xout[1], xout[2]) + tie, True, keep
+    for k in range(10):
+        q[k] = Q[u, k] + Q[v, k]
+    return _qeval3(q, xout[0], xout[1], xout[2]) + tie, True, keep
+
+
+# The edge heap: cost, packed (u, v) and packed (version u, version v), sifted with a
+# moving hole (one write per level instead of a swap).
+_SHIFT = np.int64(1) << np.int64(32)
 
 
 @nb.njit(cache=True)
-def _grow5(hc, hu, hv, hsu, hsv):  # pragma: no cover - numba
+def _grow3(hc, huv, hs):  # pragma: no cover - numba
     s = hc.shape[0]
     a = np.empty(2 * s, np.float64); a[:s] = hc
-    b = np.empty(2 * s, np.int64); b[:s] = hu
-    c = np.empty(2 * s, np.int64); c[:s] = hv
-    d = np.empty(2 * s, np.int64); d[:s] = hsu
-    e = np.empty(2 * s, np.int64); e[:s] = hsv
-    return a, b, c, d, e
+    b = np.empty(2 * s, np.int64); b[:s] = huv
+    c = np.empty(2 * s, np.int64); c[:s] = hs
+    return a, b, c
 
 
 @nb.njit(cache=True)
-def _hpush(hc, hu, hv, hsu, hsv, size, c, u, v, su, sv):  # pragma: no cover - numba
+def _hpush(hc, huv, hs, size, c, u, v, su, sv):  # pragma: no cover - numba
+    uv = u * _SHIFT + v
+    ss = su * _SHIFT + sv
     i = size
-    hc[i] = c; hu[i] = u; hv[i] = v; hsu[i] = su; hsv[i] = sv
     while i > 0:
-        p = (i - 1) // 2
-        if hc[p] <= hc[i]:
+        p = (i - 1) >> 1
+        if hc[p] <= c:
             break
-        hc[p], hc[i] = hc[i], hc[p]
-        hu[p], hu[i] = hu[i], hu[p]
-        hv[p], hv[i] = hv[i], hv[p]
-        hsu[p], hsu[i] = hsu[i], hsu[p]
-        hsv[p], hsv[i] = hsv[i], hsv[p]
+        hc[i] = hc[p]; huv[i] = huv[p]; hs[i] = hs[p]
         i = p
+    hc[i] = c; huv[i] = uv; hs[i] = ss
     return size + 1
 
 
 @nb.njit(cache=True)
-def _hpop(hc, hu, hv, hsu, hsv, size):  # pragma: no cover - numba
-    c, u, v, su, sv = hc[0], hu[0], hv[0], hsu[0], hsv[0]
+def _hpop(hc, huv, hs, size):  # pragma: no cover - numba
+    c, uv, ss = hc[0], huv[0], hs[0]
     size -= 1
-    hc[0] = hc[size]; hu[0] = hu[size]; hv[0] = hv[size]; hsu[0] = hsu[size]; hsv[0] = hsv[size]
+    lc, luv, ls = hc[size], huv[size], hs[size]
     i = 0
     while True:
         l = 2 * i + 1
         if l >= size:
             break
-        mm = l
+        m = l
         if l + 1 < size and hc[l + 1] < hc[l]:
-            mm = l + 1
-        if hc[i] <= hc[mm]:
+            m = l + 1
+        if lc <= hc[m]:
             break
-        hc[mm], hc[i] = hc[i], hc[mm]
-        hu[mm], hu[i] = hu[i], hu[mm]
-        hv[mm], hv[i] = hv[i], hv[mm]
-        hsu[mm], hsu[i] = hsu[i], hsu[mm]
-        hsv[mm], hsv[i] = hsv[i], hsv[mm]
-        i = mm
-    return c, u, v, su, sv, size
+        hc[i] = hc[m]; huv[i] = huv[m]; hs[i] = hs[m]
+        i = m
+    if size > 0:
+        hc[i] = lc; huv[i] = luv; hs[i] = ls
+    return c, uv // _SHIFT, uv % _SHIFT, ss // _SHIFT, ss % _SHIFT, size

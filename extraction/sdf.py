@@ -84,7 +84,7 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     if est > MAX_BAND_VOXELS:
         raise TriflowError(
             f"the band at {R}³ would hold about {est:,} voxels, above the limit of "
-            f"{MAX_BAND_VOXELS:,} (about 8 GiB); use a lower resolution")
+            f"{MAX_BAND_VOXELS:,} (about 8 GiB of memory); use a lower resolution")
     coords, d, tri = _unsigned_band(Vv, F, R, w)
     if len(coords) == 0:
         raise TriflowError("the mesh produced an empty band (is it smaller than a voxel?)")
@@ -125,7 +125,7 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
         coords = np.stack([allk // (R * R), (allk // R) % R, allk % R], axis=1).astype(np.int32)
         values, tri, is_sheet = vals, tris, from_sheet[keep]
     # Values exactly on the iso-level would give marching cubes degenerate triangles.
-    tiny = 1e-4
+    tiny = 1e-3  # keeps marching-cubes vertices >= 3e-4 voxel from grid points
     values = np.where(np.abs(values) < tiny, np.where(values < 0, -tiny, tiny), values)
     return SparseSDF(coords=coords, values=values.astype(np.float32), frame=frame,
                      half_width=w, thickened=thickened, closest_face=tri, sheet=is_sheet)
@@ -193,11 +193,12 @@ def _mark_candidates(Vv, F, w, R, mask):  # pragma: no cover - numba
 
 
 def _gwn_sign(Vv, F, coords, d, R, reps=12, small=48):
-    """Inside flags ``(k,) bool`` from the generalized winding number (> ½ inside).
+    """Inside flags ``(k,) bool`` from the generalized winding number: inside where
+    ``|w| > ½`` (so parts wound inside-out count as solid, as in libigl).
 
     One GWN evaluation covers the small components voxel by voxel and ``reps``
     voxels of every large one; a large component whose samples are not all clearly
-    on one side (|w − ½| < ¼, e.g. through a hole) is then evaluated voxel by voxel.
+    on one side (all |w| > ¾ or all < ¼; not so e.g. through a hole) is then evaluated voxel by voxel.
     """
     keys = linear_keys(coords, R)
     ia, ib = _same_side_pairs(keys, d, R)
@@ -214,9 +215,10 @@ def _gwn_sign(Vv, F, coords, d, R, reps=12, small=48):
     rep = order[pick.reshape(-1)]
     wn = igl.fast_winding_number(Vv, F, P[np.concatenate([small_idx, rep])])
     inside = np.zeros(k, bool)
-    inside[small_idx] = wn[:len(small_idx)] > 0.5
+    inside[small_idx] = np.abs(wn[:len(small_idx)]) > 0.5
     wr = wn[len(small_idx):].reshape(len(big), reps)
-    clear_in, clear_out = (wr > 0.75).all(axis=1), (wr < 0.25).all(axis=1)
+    aw = np.abs(wr)
+    clear_in, clear_out = (aw > 0.75).all(axis=1), (aw < 0.25).all(axis=1)
     comp_inside = np.zeros(ncomp, bool)
     comp_inside[big[clear_in]] = True
     big_member = np.zeros(ncomp, bool)
@@ -227,7 +229,7 @@ def _gwn_sign(Vv, F, coords, d, R, reps=12, small=48):
         is_unclear = np.zeros(ncomp, bool)
         is_unclear[unclear] = True
         idx = np.flatnonzero(is_unclear[lab])
-        inside[idx] = igl.fast_winding_number(Vv, F, P[idx]) > 0.5
+        inside[idx] = np.abs(igl.fast_winding_number(Vv, F, P[idx])) > 0.5
     return inside
 
 

@@ -87,7 +87,7 @@ def test_too_many_faces_refused_up_front():
 
 
 def test_band_too_large_refused_up_front():
-    # a fine sphere at 1024³ would need ~70M band voxels (> 40M ≈ 6 GiB): refused
+    # a fine sphere at 1024³ would need ~64M band voxels (> 25M ≈ 8 GiB): refused
     # from the area estimate, before the grid is allocated
     import trimesh
     m = trimesh.creation.icosphere(subdivisions=3)

@@ -54,11 +54,14 @@ def test_sdf_sign_from_winding_numbers_on_non_manifold_self_intersecting_input()
     a = trimesh.creation.box()
     b = trimesh.creation.box().apply_translation([0.5, 0.5, 0.0])
     c = trimesh.creation.box().apply_translation([-1.0, -1.0, 0.0])
-    m = trimesh.util.concatenate([a, b, c])
+    d = trimesh.creation.box().apply_translation([2.0, 0.0, 0.0])
+    d = trimesh.Trimesh(d.vertices, d.faces[:, ::-1], process=False)  # wound inside-out
+    m = trimesh.util.concatenate([a, b, c, d])
     s = voxel_sdf(m.vertices, m.faces, 64)
     Vv = s.frame.to_voxel(m.vertices)
     w = igl.winding_number(Vv, m.faces.astype(np.int64), s.centres())
-    assert np.array_equal(s.values < 0, w > 0.5)
+    assert np.array_equal(s.values < 0, np.abs(w) > 0.5)
+    assert (w < -0.5).any()          # the inside-out cube is solid too
     assert s.thickened == 0
 
 
