@@ -164,10 +164,13 @@ def test_qem_cap_does_not_stall_and_reports_what_it_reached():
     V, F = meshes.torus()
     s = voxel_sdf(V, F, 128)
     Vp, Fp = proxy_mesh(s)
-    lab = np.zeros(len(Vp), np.int64)
-    tgt = Vp[:1].copy()
+    # every proxy vertex its own region: the constrained phase can do (almost)
+    # nothing, so the cap phase has to make the whole reduction
+    lab = np.arange(len(Vp), dtype=np.int64)
+    tgt = Vp.copy()
     cap = max(200, len(Fp) // 200)
     Vq, Fq, _, rep = constrained_qem(Vp, Fp, lab, tgt, np.zeros(len(Vp), bool), max_faces=cap)
+    assert rep.faces_after_regions > cap
     assert rep.reached == "cap" and rep.faces <= cap and len(Fq) == rep.faces
     assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
     assert metrics.winding_consistency(Fq) == 1.0
@@ -175,6 +178,10 @@ def test_qem_cap_does_not_stall_and_reports_what_it_reached():
     Vq, Fq, _, rep = constrained_qem(Vp, Fp, lab, tgt, np.zeros(len(Vp), bool), max_faces=4)
     assert rep.reached == "floor" and rep.faces > 4
     assert len(Vq) - (len(Fq) * 3 // 2) + len(Fq) == 0  # Euler characteristic of a torus
+    # one region for everything: the field alone gets below the cap
+    one = np.zeros(len(Vp), np.int64)
+    _, _, _, rep = constrained_qem(Vp, Fp, one, Vp[:1], np.zeros(len(Vp), bool), max_faces=cap)
+    assert rep.reached == "field" and rep.faces_after_regions <= cap
     # the peer on the same proxy for comparison (not a bound on it)
     Vf, Ff = fast_simplification.simplify(Vp.astype(np.float32), Fp, 1 - cap / len(Fp))
     assert len(Ff) > 0
