@@ -25,6 +25,8 @@ MAX_INPUT_FACES = 12_000_000
 #: 512³), so this keeps one extraction below ~8 GiB.
 MAX_BAND_VOXELS = 25_000_000
 MIN_RESOLUTION, MAX_RESOLUTION = 32, 1024
+#: Memory one extraction may plan for (refused up front above it).
+MEMORY_LIMIT = 8 * 2**30
 
 
 def check_mesh(V, F, *, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
@@ -178,3 +180,10 @@ def estimate_band_voxels(V_vox: np.ndarray, F: np.ndarray, half_width: float) ->
     a, b, c = V_vox[F[:, 0]], V_vox[F[:, 1]], V_vox[F[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
     return int(area * (2 * half_width + 1) * 1.3) + 1000
+
+
+def estimate_memory(band_voxels: int, resolution: int) -> int:
+    """Bytes an extraction needs at its peak: ~300 per band voxel (the exact-NVF
+    stage) plus 9 per grid cell (the SDF scan's dense distance and face arrays, the
+    proxy's sign grid and component labels)."""
+    return int(300 * band_voxels + 9 * resolution ** 3)

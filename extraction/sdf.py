@@ -4,7 +4,8 @@ Data form: a :class:`SparseSDF` holds ``coords (k,3) int32`` voxel indices (sort
 their linear key ``(i*R + j)*R + k``), ``values (k,) float32`` signed distances at the
 voxel centres in voxel units (negative inside), and the :class:`~.meshin.Frame`.
 
-Distances are exact (closest point on the triangles). The sign comes from the
+Distances are exact (point–triangle distances from a numba scan of each triangle's
+plane slab). The sign comes from the
 generalized winding number (GWN, so non-manifold, multi-shell and
 self-intersecting inputs work): neighbouring voxels ``a, b`` whose distances satisfy
 ``d_a + d_b > |a − b|`` cannot have the surface between them, so they are joined into
@@ -26,8 +27,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import TriflowError
-from .meshin import (MAX_BAND_VOXELS, Frame, band_half_width, check_mesh,
-                     estimate_band_voxels)
+from .meshin import (MAX_BAND_VOXELS, MEMORY_LIMIT, Frame, band_half_width, check_mesh,
+                     estimate_band_voxels, estimate_memory)
 
 
 @dataclass
@@ -81,10 +82,12 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     w = band_half_width(R)
     Vv = frame.to_voxel(V)
     est = estimate_band_voxels(Vv, F, w)
-    if est > MAX_BAND_VOXELS:
+    need = estimate_memory(est, R)
+    if est > MAX_BAND_VOXELS or need > MEMORY_LIMIT:
         raise TriflowError(
-            f"the band at {R}³ would hold about {est:,} voxels, above the limit of "
-            f"{MAX_BAND_VOXELS:,} (about 8 GiB of memory); use a lower resolution")
+            f"at {R}³ the band would hold about {est:,} voxels and need about "
+            f"{need / 2**30:.1f} GiB, above the limit of {MAX_BAND_VOXELS:,} voxels / "
+            f"{MEMORY_LIMIT / 2**30:.0f} GiB; use a lower resolution")
     coords, d, tri = _unsigned_band(Vv, F, R, w)
     if len(coords) == 0:
         raise TriflowError("the mesh produced an empty band (is it smaller than a voxel?)")
@@ -132,64 +135,125 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
 
 
 def _unsigned_band(Vv, F, R, w):
-    """Voxels within ``w`` of the triangles: candidates by plane-slab scan, then exact
-    closest points (libigl AABB). Returns ``coords (k,3) int32``, ``d (k,)``, ``tri (k,)``."""
-    mask = np.zeros((R, R, R), np.uint8)
-    _mark_candidates(Vv, F.astype(np.int64), float(w), R, mask)
-    keys = np.flatnonzero(mask.reshape(-1))
-    del mask
-    coords = np.stack([keys // (R * R), (keys // R) % R, keys % R], axis=1)
-    P = coords.astype(np.float64) + 0.5
-    sqd, tri, _ = igl.point_mesh_squared_distance(P, Vv, F)
-    d = np.sqrt(sqd)
-    keep = d <= w
-    return coords[keep].astype(np.int32), d[keep], tri[keep].astype(np.int64)
+    """Voxels within ``w`` of the triangles, with exact distances and closest faces.
+
+    Every triangle visits the voxel centres of its plane slab (bounding box dilated by
+    ``w``, ±``w`` along its dominant axis) and keeps, per voxel, the smallest exact
+    point–triangle distance. Threads own disjoint x-slabs of the grid, so no two write
+    the same voxel. Memory: two dense R³ arrays (float32 distance², int32 face).
+    Returns ``coords (k,3) int32``, ``d (k,)`` and ``tri (k,) int64``."""
+    best = np.full(R * R * R, np.inf, np.float32)
+    face = np.full(R * R * R, -1, np.int32)
+    nchunks = max(1, 4 * nb.get_num_threads())
+    _scan_band(Vv, F.astype(np.int64), float(w), R, nchunks, best, face)
+    keys = np.flatnonzero(best <= w * w)
+    coords = np.stack([keys // (R * R), (keys // R) % R, keys % R], axis=1).astype(np.int32)
+    return coords, np.sqrt(best[keys].astype(np.float64)), face[keys].astype(np.int64)
+
+
+@nb.njit(cache=True, inline="always")
+def _pt_tri_d2(px, py, pz, a, b, c):  # pragma: no cover - numba
+    """Squared distance from point p to triangle abc (Ericson, Real-Time Collision Detection 5.1.5)."""
+    abx = b[0] - a[0]; aby = b[1] - a[1]; abz = b[2] - a[2]
+    acx = c[0] - a[0]; acy = c[1] - a[1]; acz = c[2] - a[2]
+    apx = px - a[0]; apy = py - a[1]; apz = pz - a[2]
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return apx * apx + apy * apy + apz * apz
+    bpx = px - b[0]; bpy = py - b[1]; bpz = pz - b[2]
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return bpx * bpx + bpy * bpy + bpz * bpz
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        qx = apx - t * abx; qy = apy - t * aby; qz = apz - t * abz
+        return qx * qx + qy * qy + qz * qz
+    cpx = px - c[0]; cpy = py - c[1]; cpz = pz - c[2]
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return cpx * cpx + cpy * cpy + cpz * cpz
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        qx = apx - t * acx; qy = apy - t * acy; qz = apz - t * acz
+        return qx * qx + qy * qy + qz * qz
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        qx = bpx - t * (c[0] - b[0]); qy = bpy - t * (c[1] - b[1]); qz = bpz - t * (c[2] - b[2])
+        return qx * qx + qy * qy + qz * qz
+    den = 1.0 / (va + vb + vc)
+    v = vb * den
+    ww = vc * den
+    qx = apx - abx * v - acx * ww; qy = apy - aby * v - acy * ww; qz = apz - abz * v - acz * ww
+    return qx * qx + qy * qy + qz * qz
 
 
 @nb.njit(parallel=True, cache=True)
-def _mark_candidates(Vv, F, w, R, mask):  # pragma: no cover - numba
-    for t in nb.prange(F.shape[0]):
-        a = Vv[F[t, 0]]
-        b = Vv[F[t, 1]]
-        c = Vv[F[t, 2]]
-        e1 = b - a
-        e2 = c - a
-        n = np.array([e1[1] * e2[2] - e1[2] * e2[1],
-                      e1[2] * e2[0] - e1[0] * e2[2],
-                      e1[0] * e2[1] - e1[1] * e2[0]])
-        nn = np.sqrt((n * n).sum())
-        if nn == 0.0:
-            continue
-        n = n / nn
-        ax = 0
-        if abs(n[1]) > abs(n[ax]):
-            ax = 1
-        if abs(n[2]) > abs(n[ax]):
-            ax = 2
-        u = (ax + 1) % 3
-        v = (ax + 2) % 3
+def _scan_band(Vv, F, w, R, nchunks, best, face):  # pragma: no cover - numba
+    w2 = w * w
+    for ch in nb.prange(nchunks):
+        xs = (R * ch) // nchunks
+        xe = (R * (ch + 1)) // nchunks - 1
         lo = np.empty(3, np.int64)
         hi = np.empty(3, np.int64)
-        for q in range(3):
-            mn = min(a[q], b[q], c[q]) - w
-            mx = max(a[q], b[q], c[q]) + w
-            lo[q] = max(int(np.ceil(mn - 0.5)), 0)
-            hi[q] = min(int(np.floor(mx - 0.5)), R - 1)
-        dz = w / abs(n[ax])
-        for i in range(lo[u], hi[u] + 1):
-            pu = i + 0.5
-            for j in range(lo[v], hi[v] + 1):
-                pv = j + 0.5
-                z0 = a[ax] - (n[u] * (pu - a[u]) + n[v] * (pv - a[v])) / n[ax]
-                k0 = max(int(np.ceil(z0 - dz - 0.5)), lo[ax])
-                k1 = min(int(np.floor(z0 + dz - 0.5)), hi[ax])
-                for k in range(k0, k1 + 1):
-                    if ax == 0:
-                        mask[k, i, j] = 1
-                    elif ax == 1:
-                        mask[j, k, i] = 1
-                    else:
-                        mask[i, j, k] = 1
+        for t in range(F.shape[0]):
+            a = Vv[F[t, 0]]
+            b = Vv[F[t, 1]]
+            c = Vv[F[t, 2]]
+            lo0 = max(int(np.ceil(min(a[0], b[0], c[0]) - w - 0.5)), xs)
+            hi0 = min(int(np.floor(max(a[0], b[0], c[0]) + w - 0.5)), xe)
+            if lo0 > hi0:
+                continue
+            e1x = b[0] - a[0]; e1y = b[1] - a[1]; e1z = b[2] - a[2]
+            e2x = c[0] - a[0]; e2y = c[1] - a[1]; e2z = c[2] - a[2]
+            n0 = e1y * e2z - e1z * e2y
+            n1 = e1z * e2x - e1x * e2z
+            n2 = e1x * e2y - e1y * e2x
+            nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if nn == 0.0:
+                continue
+            nv = np.empty(3)
+            nv[0] = n0 / nn; nv[1] = n1 / nn; nv[2] = n2 / nn
+            ax = 0
+            if abs(nv[1]) > abs(nv[ax]):
+                ax = 1
+            if abs(nv[2]) > abs(nv[ax]):
+                ax = 2
+            u = (ax + 1) % 3
+            v = (ax + 2) % 3
+            for q in range(3):
+                mn = min(a[q], b[q], c[q]) - w
+                mx = max(a[q], b[q], c[q]) + w
+                lo[q] = max(int(np.ceil(mn - 0.5)), 0)
+                hi[q] = min(int(np.floor(mx - 0.5)), R - 1)
+            lo[0] = lo0
+            hi[0] = hi0
+            dz = w / abs(nv[ax])
+            for i in range(lo[u], hi[u] + 1):
+                pu = i + 0.5
+                for j in range(lo[v], hi[v] + 1):
+                    pv = j + 0.5
+                    z0 = a[ax] - (nv[u] * (pu - a[u]) + nv[v] * (pv - a[v])) / nv[ax]
+                    k0 = max(int(np.ceil(z0 - dz - 0.5)), lo[ax])
+                    k1 = min(int(np.floor(z0 + dz - 0.5)), hi[ax])
+                    for k in range(k0, k1 + 1):
+                        if ax == 0:
+                            x = k; y = i; z = j
+                        elif ax == 1:
+                            x = j; y = k; z = i
+                        else:
+                            x = i; y = j; z = k
+                        d2 = _pt_tri_d2(x + 0.5, y + 0.5, z + 0.5, a, b, c)
+                        if d2 <= w2:
+                            idx = (x * R + y) * R + z
+                            if d2 < best[idx]:
+                                best[idx] = d2
+                                face[idx] = t
 
 
 def _gwn_sign(Vv, F, coords, d, R, reps=12, small=48):
