@@ -681,6 +681,7 @@ def main(argv=None) -> int:
                      + "; ".join(f"{h}: {', '.join(t)}" for h, t in sources.items()) + "\n")
         print(text)
         if a.out:
+            os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
             with open(a.out, "w") as fh:
                 fh.write(text)
         return 0
