@@ -22,8 +22,11 @@ surviving face would vanish or face against the surface it stands for (its norma
 against the area-weighted proxy normals its three vertices have gathered), or when
 ``u`` and ``v`` lie in different regions — except (appendix) for an edge shorter
 than ``relax_length`` voxels whose collapse leaves the losing region non-empty and
-connected around the removed vertex and changes no region adjacency. Collapses run, cheapest first, in passes until
-a pass finds no valid one: the field, not a budget, decides the face count.
+connected around the removed vertex and changes no region adjacency. Collapses
+run, cheapest first, in passes until a pass finds no valid one; then finishing
+passes drop the facing test (keeping the area test) so that regions the
+intermediate shapes blocked still become one vertex. The field, not a budget,
+decides the face count.
 An optional ``max_faces`` then continues with least-cost collapses across regions
 (cost by the summed quadrics, so large flat areas go first) down to the cap or
 until no valid collapse is left (the topological floor); the report says which.
@@ -237,6 +240,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
     pushed = np.full(n, -1, np.int64)
     lab_mark = np.full(target.shape[0], -1, np.int64)
     lstamp = 0
+    fold_on = True
     for phase in range(2):
         if phase == 1:
             stats[0] = nfaces
@@ -423,7 +427,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                         ln = np.sqrt(nx * nx + ny * ny + nz * nz)
                         lr = np.sqrt(rx * rx + ry * ry + rz * rz)
                         dotr = nx * rx + ny * ry + nz * rz
-                        if ln <= 2e-10 or (not deg3 and dotr <= flip_cos * ln * lr):
+                        if ln <= 2e-10 or (not deg3 and fold_on and dotr <= flip_cos * ln * lr):
                             bad = True
                             break
                     if bad:
@@ -507,7 +511,14 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                                 hc, huv, hs = _grow3(hc, huv, hs)
                             hsize = _hpush(hc, huv, hs, hsize, c2, u, w, version[u], version[w])
             if done_in_pass == 0:
+                if phase == 0 and fold_on:
+                    # finishing passes: the regions still holding several vertices
+                    # are collapsed with the area test alone (the field, not the
+                    # intermediate shape, decides where the faces go)
+                    fold_on = False
+                    continue
                 break
+        fold_on = True
     if stats[0] == 0:
         stats[0] = nfaces
     stats[1] = nfaces

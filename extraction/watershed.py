@@ -7,8 +7,9 @@ root's predicted position, paper eq. 8), ``root (r,) int64`` (a root vertex of e
 region), ``ids (r,) int64`` (guide vertex of each region, −1 if unknown) and the
 number of regions created for vertices no root reached.
 
-Roots are vertices with ``‖t_d‖∞ ≤ τ`` (eq. 6). Adjacent roots whose targets agree
-within ``τ`` seed one region (they point at the same vertex). A vertex that is a
+Roots are vertices with ``‖t_d‖∞ ≤ τ`` (eq. 6). Roots whose targets agree within
+``τ`` and that are adjacent, or within 3 voxels of each other, seed one region (they
+point at the same vertex). A vertex that is a
 local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ 3τ`` and whose target is farther than
 ``τ`` from every root's target also becomes a root (a vertex the proxy passes
 just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Growth pops
@@ -67,7 +68,17 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = 0.5,
             dist, _ = cKDTree(X[is_root]).query(X[cand], k=1)
             cand = cand[dist > tau]
         is_root[cand] = True
-    label, rep = _grow(indptr, nbr, X, tlen, is_root, float(tau))
+    # roots that point at the same place (targets within τ) and lie within 3 voxels
+    # of each other seed one region even when the τ box meets the proxy in two
+    # patches (a crease rounded by marching cubes)
+    r_idx = np.flatnonzero(is_root)
+    pairs = np.zeros((0, 2), np.int64)
+    if len(r_idx) > 1:
+        pr = cKDTree(X[r_idx]).query_pairs(r=tau, output_type="ndarray")
+        if len(pr):
+            near = np.linalg.norm(V[r_idx[pr[:, 0]]] - V[r_idx[pr[:, 1]]], axis=1) <= 3.0
+            pairs = r_idx[pr[near]].astype(np.int64)
+    label, rep = _grow(indptr, nbr, X, tlen, is_root, float(tau), pairs)
     target = X[rep]
     vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
     seeded = int(np.count_nonzero(~is_root[rep]))
@@ -141,7 +152,7 @@ def _heap_pop(hc, hv, hr, size):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _grow(indptr, nbr, X, tlen, is_root, tau):  # pragma: no cover - numba
+def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numba
     n = X.shape[0]
     # 1) root clusters: adjacent roots with targets within tau
     parent = np.arange(n)
@@ -157,6 +168,11 @@ def _grow(indptr, nbr, X, tlen, is_root, tau):  # pragma: no cover - numba
                     b = _find(parent, w)
                     if a != b:
                         parent[b] = a
+    for p in range(pairs.shape[0]):
+        a = _find(parent, pairs[p, 0])
+        b = _find(parent, pairs[p, 1])
+        if a != b:
+            parent[b] = a
     # representative of a cluster: its root with the smallest |t|
     best = np.full(n, -1, np.int64)
     for v in range(n):
