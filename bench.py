@@ -156,30 +156,6 @@ def _source_hash() -> str:
 # ---------------------------------------------------------------- input
 
 
-def midpoint_sculpt(V, F, subdivisions, amplitude=0.01, seed=0):
-    """Midpoint-subdivide ``subdivisions`` times (44·4^k faces for the cage), then move
-    every vertex radially from the box centre by the smooth noise of
-    :func:`triflow.examples.sculpted` (peak ``amplitude`` × box size).
-
-    The displacement is a small smooth deformation of space, so the result has no
-    self-intersections and a vertex's new position depends on its old one only
-    (displacing along vertex normals instead folds the sharp edges inwards)."""
-    import trimesh
-
-    for _ in range(subdivisions):
-        V, F = trimesh.remesh.subdivide(V, F)
-    rng = np.random.default_rng(seed)
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    ext = float((hi - lo).max())
-    k = rng.normal(size=(4, 3)) * 3.0 / ext
-    ph = rng.uniform(0, 2 * np.pi, size=4)
-    bump = np.sin(V @ k.T + ph).mean(axis=1)
-    r = V - (lo + hi) / 2.0
-    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-12)
-    Vd = V + r * (amplitude * ext * bump)[:, None]
-    return np.ascontiguousarray(Vd, np.float64), np.ascontiguousarray(F, np.int64)
-
-
 def decimate(V, F, faces):
     """fast-simplification of ``(V, F)`` to about ``faces`` triangles."""
     import fast_simplification
@@ -192,7 +168,7 @@ def decimate(V, F, faces):
 
 def make_input(faces, guide_faces):
     """The dense input and the low-poly guide, world ``V (n,3)``, ``F (m,3)`` each."""
-    from triflow.examples import beveled_cube
+    from triflow.examples import beveled_cube, midpoint_sculpt
 
     cV, cF = beveled_cube()
     k = 0
@@ -290,7 +266,7 @@ def run_chain(tV, tF, gV, gF, R, tau=0.5, lambda_t=0.1):
 
 
 def _tiny_chain():
-    from triflow.examples import beveled_cube
+    from triflow.examples import beveled_cube, midpoint_sculpt
 
     cV, cF = beveled_cube()
     tV, tF = midpoint_sculpt(cV, cF, 3)

@@ -35,3 +35,25 @@ def sculpted(V, F, *, subdivisions: int = 5, amplitude: float = 0.01, seed: int 
     bump = np.sin(Vs @ k.T + ph).mean(axis=1)
     Vd = Vs + m.vertex_normals * (amplitude * ext * bump)[:, None]
     return Vd, np.asarray(Fs, np.int64)
+
+
+def midpoint_sculpt(V, F, subdivisions, amplitude=0.01, seed=0):
+    """Midpoint-subdivide ``subdivisions`` times (44·4^k faces for the cage), then move
+    every vertex radially from the box centre by the smooth noise of
+    :func:`triflow.examples.sculpted` (peak ``amplitude`` × box size).
+
+    The displacement is a small smooth deformation of space, so the result has no
+    self-intersections and a vertex's new position depends on its old one only
+    (displacing along vertex normals instead folds the sharp edges inwards)."""
+    for _ in range(subdivisions):
+        V, F = trimesh.remesh.subdivide(V, F)
+    rng = np.random.default_rng(seed)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    ext = float((hi - lo).max())
+    k = rng.normal(size=(4, 3)) * 3.0 / ext
+    ph = rng.uniform(0, 2 * np.pi, size=4)
+    bump = np.sin(V @ k.T + ph).mean(axis=1)
+    r = V - (lo + hi) / 2.0
+    r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-12)
+    Vd = V + r * (amplitude * ext * bump)[:, None]
+    return np.ascontiguousarray(Vd, np.float64), np.ascontiguousarray(F, np.int64)

@@ -64,3 +64,16 @@ def test_round_trip_displaced_guide(shape, R):
     chamfer, _ = metrics.chamfer_hausdorff(r.V, r.F, gV, gF, n_samples=10000, seed=1)
     assert chamfer <= 1.0 * voxel / extent
     _check_common(r, gV, gF, voxel)
+
+
+def test_transfer_onto_a_denser_sculpt_keeps_the_guide_at_256():
+    # a 704-triangle guide (the beveled cage subdivided twice, gently deformed) onto
+    # the same deformed shape at 45k triangles: sharp creases, chamfers and corners
+    from triflow.examples import beveled_cube, midpoint_sculpt
+    cV, cF = beveled_cube()
+    gV, gF = midpoint_sculpt(cV, cF, 2)
+    tV, tF = midpoint_sculpt(cV, cF, 5)
+    r = transfer_topology(gV, gF, tV, tF, 256)
+    assert r.guide_faces_kept and np.array_equal(r.F, gF)
+    voxel = Frame.fit(np.concatenate([tV, gV]), 256).voxel_size()
+    assert np.max(np.linalg.norm(r.V - gV, axis=1)) <= voxel
