@@ -40,9 +40,6 @@ import numba as nb
 import numpy as np
 
 
-_LAST_REASONS = np.zeros(6, np.int64)
-
-
 @dataclass
 class QEMReport:
     faces_after_regions: int   # faces when the constrained phase ended
@@ -51,6 +48,8 @@ class QEMReport:
     reached: str               # "field" (the regions alone met any cap), "cap", or "floor"
     collapses: int
     relaxed_collapses: int     # cross-region collapses of short edges
+    rejected: dict             # popped collapses refused, by reason
+    passes: tuple              # passes run in the region phase and the cap phase
 
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
@@ -73,13 +72,15 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
     faces_regions, faces_final, collapses, relaxed = (int(x) for x in stats[:4])
-    _LAST_REASONS[:] = stats[4:]
+    rejected = {"link": int(stats[4]), "tetrahedron": int(stats[5]), "fold": int(stats[6]),
+                "stale": int(stats[7])}
     if max_faces is None:
         reached = "field"
     else:
         reached = ("field" if faces_regions <= max_faces
                    else "cap" if faces_final <= max_faces else "floor")
-    rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed)
+    rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed,
+                    rejected, (int(stats[8]), int(stats[9])))
     return V[used], remap[Fo], label[used], rep
 
 

@@ -216,3 +216,13 @@ def test_proxy_stays_manifold_where_values_sit_next_to_grid_points():
     e = metrics.edge_stats(Fp)
     assert e["nonmanifold_edge_ratio"] == 0 and e["boundary_edge_ratio"] == 0
     assert metrics.nonmanifold_vertices(Fp) == 0
+
+
+def test_qem_report_counts_what_it_did():
+    V, F = meshes.beveled_cube()
+    r = pipeline.transfer_topology(V, F, V, F, 64)
+    rep = r.extraction.qem
+    assert rep.reached == "field" and rep.cap is None
+    assert rep.faces == len(r.F) == rep.faces_after_regions
+    assert rep.collapses > 0 and rep.passes[0] >= 1 and rep.passes[1] == 0
+    assert set(rep.rejected) == {"link", "tetrahedron", "fold", "stale"}
