@@ -1,0 +1,1 @@
+"""The learned half of TriFlow (torch): sparse voxel tensors and, later, the networks."""
