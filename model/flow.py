@@ -1,0 +1,58 @@
+"""The flow-matching path, defined once for the trainer and the sampler (paper §3.2).
+
+Data form: latents ``z (..., C) float`` tensors; times ``i (B,) float`` in [0, 1]
+(0 = data, 1 = noise). The path is linear, ``z(i) = (1 − i)·z0 + i·ε``, so the target
+velocity is ``ε − z0``; training times are drawn logit-normally (mean 0, std 1, as in
+TRELLIS/SD3) and the sampler integrates with Euler steps from i = 1 to 0 on the
+uniform grid. Every random draw takes an explicit ``torch.Generator``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def interpolate(z0: torch.Tensor, eps: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+    """``z(i) = (1 − i)·z0 + i·ε``; ``i`` broadcasts over trailing dimensions."""
+    i = i.reshape(i.shape + (1,) * (z0.ndim - i.ndim))
+    return (1.0 - i) * z0 + i * eps
+
+
+def target_velocity(z0: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """d z(i) / d i = ε − z0."""
+    return eps - z0
+
+
+def sample_times(n: int, generator: torch.Generator, device=None) -> torch.Tensor:
+    """``(n,)`` training times, logit-normal(0, 1)."""
+    g = torch.randn(n, generator=generator, device=generator.device)
+    return torch.sigmoid(g).to(device or generator.device)
+
+
+def time_grid(steps: int, device=None) -> torch.Tensor:
+    """``(steps+1,)`` times from 1 (noise) to 0 (data)."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    return torch.linspace(1.0, 0.0, steps + 1, device=device)
+
+
+def training_pair(z0: torch.Tensor, generator: torch.Generator):
+    """``(z_i, i, v)`` for one training step: noisy latents, their times (one per
+    leading batch row) and the target velocity."""
+    eps = torch.randn(z0.shape, generator=generator, device=generator.device).to(z0)
+    i = sample_times(z0.shape[0], generator).to(z0)
+    return interpolate(z0, eps, i), i, target_velocity(z0, eps)
+
+
+@torch.no_grad()
+def sample(velocity, shape, steps: int, generator: torch.Generator, device=None, dtype=torch.float32):
+    """Euler integration of ``velocity(z, i) → dz/di`` from noise (i = 1) to data (i = 0).
+
+    ``velocity`` is any callable (a model with its conditioning bound); ``shape`` the
+    latent shape. Same generator state → same result."""
+    z = torch.randn(shape, generator=generator, device=generator.device).to(device=device, dtype=dtype)
+    ts = time_grid(steps, device=z.device)
+    for a, b in zip(ts[:-1], ts[1:]):
+        i = torch.full((shape[0],), float(a), device=z.device, dtype=dtype)
+        z = z + (b - a) * velocity(z, i)
+    return z
