@@ -1,0 +1,144 @@
+"""The two sparse autoencoders of TriFlow (paper §3.2), built by name from a config.
+
+Data form: a :class:`~.sparse.SparseVoxels` band at the model resolution ``R`` in;
+latents are SparseVoxels at ``R / 2**levels`` (``levels = 2`` → 1/4) with
+``latent_channels`` features. The decoders up-sample onto the *known* fine band (the
+coordinate pyramid of the input), so they never invent voxels.
+
+* :class:`SDFAutoencoder`: features ``sdf / half_width`` (1 channel) → latent → sdf; L1.
+* :class:`NVFVAE`: features ``(d, s)`` — unit direction and ``s = sqrt(|t|)`` — plus
+  the SDF as geometry → Gaussian latent (mean, log-variance) → ``(d̂, ŝ)``; loss
+  ``L1(d) + L1(s) + λ_KL·KL`` with λ_KL = 1e-3.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .sparse import SparseConv3d, SparseVoxels, downsample, neighbour_map, upsample
+from .weights import register
+
+
+class ResBlock(nn.Module):
+    """x + conv(SiLU(norm(conv(SiLU(norm(x)))))) on the active voxels."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.n1, self.n2 = nn.LayerNorm(c), nn.LayerNorm(c)
+        self.c1, self.c2 = SparseConv3d(c, c), SparseConv3d(c, c)
+
+    def forward(self, x: SparseVoxels, nmap) -> SparseVoxels:
+        h = self.c1(x.with_feats(nn.functional.silu(self.n1(x.feats))), nmap)
+        h = self.c2(h.with_feats(nn.functional.silu(self.n2(h.feats))), nmap)
+        return x.with_feats(x.feats + h.feats)
+
+
+def pyramid(x: SparseVoxels, levels: int):
+    """Coordinates and neighbour maps of ``x`` and its ``levels`` stride-2 parents, plus
+    the child→parent index of each level."""
+    out = [(x, neighbour_map(x), None)]
+    cur = x
+    for _ in range(levels):
+        coarse, parent = downsample(cur.with_feats(cur.feats[:, :1]))
+        out.append((coarse, neighbour_map(coarse), parent))
+        cur = coarse
+    return out
+
+
+class _Encoder(nn.Module):
+    def __init__(self, c_in, widths, c_out):
+        super().__init__()
+        self.inp = nn.Linear(c_in, widths[0])
+        self.blocks = nn.ModuleList([ResBlock(w) for w in widths])
+        self.down = nn.ModuleList([nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:])])
+        self.out = nn.Linear(widths[-1], c_out)
+
+    def forward(self, x: SparseVoxels, pyr):
+        h = x.with_feats(self.inp(x.feats))
+        for lvl, block in enumerate(self.blocks):
+            h = block(h, pyr[lvl][1])
+            if lvl < len(self.down):
+                coarse, parent = downsample(h)
+                h = coarse.with_feats(self.down[lvl](coarse.feats))
+        return h.with_feats(self.out(h.feats))
+
+
+class _Decoder(nn.Module):
+    def __init__(self, c_lat, widths, c_out):
+        super().__init__()
+        widths = list(widths)[::-1]                        # coarse → fine
+        self.inp = nn.Linear(c_lat, widths[0])
+        self.blocks = nn.ModuleList([ResBlock(w) for w in widths])
+        self.up = nn.ModuleList([nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:])])
+        self.out = nn.Linear(widths[-1], c_out)
+
+    def forward(self, z: SparseVoxels, pyr):
+        h = z.with_feats(self.inp(z.feats))
+        levels = len(pyr) - 1
+        for j, block in enumerate(self.blocks):
+            lvl = levels - j
+            h = block(h, pyr[lvl][1])
+            if j < len(self.up):
+                fine = pyr[lvl - 1][0]
+                h = upsample(h, fine.coords, fine.resolution)
+                h = h.with_feats(self.up[j](h.feats))
+        return h.with_feats(self.out(h.feats))
+
+
+@register
+class SDFAutoencoder(nn.Module):
+    def __init__(self, widths=(16, 32, 48), latent_channels: int = 8):
+        super().__init__()
+        self.levels = len(widths) - 1
+        self.enc = _Encoder(1, widths, latent_channels)
+        self.dec = _Decoder(latent_channels, widths, 1)
+
+    def encode(self, x: SparseVoxels, pyr=None):
+        pyr = pyr or pyramid(x, self.levels)
+        return self.enc(x, pyr), pyr
+
+    def forward(self, x: SparseVoxels):
+        z, pyr = self.encode(x)
+        return self.dec(z, pyr), z
+
+    def loss(self, x: SparseVoxels):
+        y, _ = self(x)
+        return (y.feats - x.feats).abs().mean()
+
+
+@register
+class NVFVAE(nn.Module):
+    def __init__(self, widths=(16, 32, 48), latent_channels: int = 8, kl_weight: float = 1e-3):
+        super().__init__()
+        self.levels = len(widths) - 1
+        self.kl_weight = kl_weight
+        self.enc = _Encoder(5, widths, 2 * latent_channels)    # (d, s, sdf) → (mean, logvar)
+        self.dec = _Decoder(latent_channels, widths, 4)        # → (d, s)
+
+    @staticmethod
+    def features(nvf: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
+        """``(N,5)`` encoder input from vectors ``nvf (N,3)`` and ``sdf (N,)`` (voxel units)."""
+        n = nvf.norm(dim=1, keepdim=True)
+        d = nvf / n.clamp_min(1e-6)
+        return torch.cat([d, n.sqrt(), sdf[:, None]], 1)
+
+    def encode(self, x: SparseVoxels, pyr=None):
+        pyr = pyr or pyramid(x, self.levels)
+        h = self.enc(x, pyr)
+        mean, logvar = h.feats.chunk(2, dim=1)
+        return mean, logvar.clamp(-20, 10), h, pyr
+
+    def decode(self, z: SparseVoxels, pyr):
+        y = self.dec(z, pyr).feats
+        d = y[:, :3] / y[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
+        return d, nn.functional.softplus(y[:, 3])
+
+    def loss(self, x: SparseVoxels, generator: torch.Generator):
+        mean, logvar, h, pyr = self.encode(x)
+        eps = torch.randn(mean.shape, generator=generator, device=generator.device).to(mean)
+        z = h.with_feats(mean + (0.5 * logvar).exp() * eps)
+        d, s = self.decode(z, pyr)
+        kl = 0.5 * (mean ** 2 + logvar.exp() - 1.0 - logvar).sum(1).mean()
+        rec = (d - x.feats[:, :3]).abs().mean() + (s - x.feats[:, 3]).abs().mean()
+        return rec + self.kl_weight * kl, rec
