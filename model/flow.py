@@ -36,12 +36,16 @@ def time_grid(steps: int, device=None) -> torch.Tensor:
     return torch.linspace(1.0, 0.0, steps + 1, device=device)
 
 
-def training_pair(z0: torch.Tensor, generator: torch.Generator):
-    """``(z_i, i, v)`` for one training step: noisy latents, their times (one per
-    leading batch row) and the target velocity."""
+def training_pair(z0: torch.Tensor, generator: torch.Generator, batch_index=None):
+    """``(z_i, i, v)`` for one training step: noisy latents, their times and the
+    target velocity. Without ``batch_index`` each leading row gets its own time; with
+    ``batch_index (N,)`` (sparse latents) each batch item does, and ``i`` is per item."""
     eps = torch.randn(z0.shape, generator=generator, device=generator.device).to(z0)
-    i = sample_times(z0.shape[0], generator).to(z0)
-    return interpolate(z0, eps, i), i, target_velocity(z0, eps)
+    if batch_index is None:
+        i = sample_times(z0.shape[0], generator).to(z0)
+        return interpolate(z0, eps, i), i, target_velocity(z0, eps)
+    i = sample_times(int(batch_index.max()) + 1, generator).to(z0)
+    return interpolate(z0, eps, i[batch_index]), i, target_velocity(z0, eps)
 
 
 @torch.no_grad()
