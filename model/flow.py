@@ -49,14 +49,16 @@ def training_pair(z0: torch.Tensor, generator: torch.Generator, batch_index=None
 
 
 @torch.no_grad()
-def sample(velocity, shape, steps: int, generator: torch.Generator, device=None, dtype=torch.float32):
+def sample(velocity, shape, steps: int, generator: torch.Generator, device=None,
+           dtype=torch.float32, items: int | None = None):
     """Euler integration of ``velocity(z, i) → dz/di`` from noise (i = 1) to data (i = 0).
 
     ``velocity`` is any callable (a model with its conditioning bound); ``shape`` the
-    latent shape. Same generator state → same result."""
+    latent shape; ``i`` has one entry per leading row, or ``items`` entries (one per
+    batch item of a sparse latent). Same generator state → same result."""
     z = torch.randn(shape, generator=generator, device=generator.device).to(device=device, dtype=dtype)
     ts = time_grid(steps, device=z.device)
     for a, b in zip(ts[:-1], ts[1:]):
-        i = torch.full((shape[0],), float(a), device=z.device, dtype=dtype)
+        i = torch.full((shape[0] if items is None else items,), float(a), device=z.device, dtype=dtype)
         z = z + (b - a) * velocity(z, i)
     return z
