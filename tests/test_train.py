@@ -1,0 +1,65 @@
+"""The training loop: loss falls, resume continues, two gloo processes stay in sync (CPU)."""
+
+import os
+import socket
+from pathlib import Path
+
+import torch
+import torch.multiprocessing as mp
+
+from triflow.model import data, weights
+from triflow.model.train import train
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train"
+FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply"]
+
+
+def _pack(tmp_path):
+    paths = [data.prepare_file(str(DATA / f), str(tmp_path / "cache"), 32) for f in FILES]
+    data.pack(paths, str(tmp_path / "pack.npz"))
+    return str(tmp_path / "pack.npz")
+
+
+def _cfg(tmp_path, pack, steps, name="ae", model="SDFAutoencoder"):
+    return {"model": model, "args": {"widths": [8, 16, 16], "latent_channels": 4}, "pack": pack,
+            "steps": steps, "batch": 2, "lr": 3e-3, "seed": 0, "out": str(tmp_path / "out"),
+            "name": name, "ckpt_every": 5}
+
+
+def test_loss_falls_and_training_resumes(tmp_path):
+    pack = _pack(tmp_path)
+    r = train(_cfg(tmp_path, pack, 30))
+    assert r["step"] == 30
+    assert sum(r["losses"][-5:]) < 0.7 * sum(r["losses"][:5])
+    r2 = train(_cfg(tmp_path, pack, 35))                    # resumes at step 30
+    assert r2["step"] == 35 and len(r2["losses"]) == 35 and r2["losses"][:30] == r["losses"]
+    model, cfg = weights.load(str(tmp_path / "out"), "ae")
+    assert cfg["steps"] == 35 and cfg["resolution"] == 32
+    vae = train(_cfg(tmp_path, pack, 3, name="vae", model="NVFVAE"))
+    assert vae["step"] == 3
+
+
+def _worker(rank, world, cfg, port, outdir):
+    os.environ["MASTER_ADDR"] = "127.0.0.1"
+    os.environ["MASTER_PORT"] = str(port)
+    torch.set_num_threads(1)
+    r = train(cfg, rank, world)
+    torch.save({k: v.detach() for k, v in r["model"].state_dict().items()},
+               os.path.join(outdir, f"rank{rank}.pt"))
+    torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_replicas_agree(tmp_path):
+    pack = _pack(tmp_path)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = _cfg(tmp_path, pack, 4, name="ddp")
+    mp.spawn(_worker, args=(2, cfg, port, str(tmp_path)), nprocs=2, join=True)
+    a = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    init = train({**_cfg(tmp_path, pack, 0, name="init"), "out": str(tmp_path / "o2")})["model"]
+    assert any(not torch.allclose(a[k], v) for k, v in init.state_dict().items())  # it trained
