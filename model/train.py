@@ -3,7 +3,7 @@
 Data form: a JSON config (``model``: a registered class name, ``args``, ``pack``: a
 tensor pack from :func:`~.data.pack`, ``steps``, ``batch`` samples per step and
 process, ``lr``, ``seed``, ``out``/``name``, ``ckpt_every``) in; ``out/name.safetensors``
-+ ``name.json`` (the bundled-weights format) and a resumable ``out/name.ckpt.pt``
++ ``name.json`` (the bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt``
 (model, optimiser, step and loss history; loaded with ``weights_only=True``) out.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from . import nets  # noqa: F401  (registers the model classes)
+from .plot import loss_curve
 from .sparse import SparseVoxels
 from .weights import REGISTRY, save
 
@@ -98,6 +99,8 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
                         "losses": losses}, ckpt + ".tmp")
             os.replace(ckpt + ".tmp", ckpt)
     if rank == 0:
+        os.makedirs(out, exist_ok=True)
+        loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
         save(model, out, name, cfg.get("args", {}), resolution=resolution, steps=step,
              data=os.path.basename(cfg["pack"]), samples=n_samples,
              hardware=f"{world}× {device.type} ({platform.machine()})")

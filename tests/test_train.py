@@ -2,6 +2,7 @@
 
 import os
 import socket
+import struct
 from pathlib import Path
 
 import torch
@@ -33,6 +34,8 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert sum(r["losses"][-5:]) < 0.7 * sum(r["losses"][:5])
     r2 = train(_cfg(tmp_path, pack, 35))                    # resumes at step 30
     assert r2["step"] == 35 and len(r2["losses"]) == 35 and r2["losses"][:30] == r["losses"]
+    png = (tmp_path / "out" / "ae.loss.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", png[16:24]) == (640, 240)
     model, cfg = weights.load(str(tmp_path / "out"), "ae")
     assert cfg["steps"] == 35 and cfg["resolution"] == 32
     vae = train(_cfg(tmp_path, pack, 3, name="vae", model="NVFVAE"))
@@ -63,3 +66,19 @@ def test_two_gloo_replicas_agree(tmp_path):
         torch.testing.assert_close(a[k], b[k])
     init = train({**_cfg(tmp_path, pack, 0, name="init"), "out": str(tmp_path / "o2")})["model"]
     assert any(not torch.allclose(a[k], v) for k, v in init.state_dict().items())  # it trained
+
+
+def test_loss_curve_png_has_the_curve(tmp_path):
+    import zlib
+    import numpy as np
+    from triflow.model.plot import loss_curve
+    loss_curve(np.exp(-np.linspace(0, 3, 200)) + 0.01, str(tmp_path / "c.png"), 200, 100)
+    raw = (tmp_path / "c.png").read_bytes()
+    idat = raw[raw.index(b"IDAT") + 4: raw.index(b"IEND") - 8]
+    px = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(100, 1 + 200 * 3)[:, 1:]
+    px = px.reshape(100, 200, 3)
+    blue = (px[..., 2] == 200) & (px[..., 0] == 40)
+    assert blue.sum() > 150                                   # a line across the plot
+    cols = np.flatnonzero(blue.any(axis=0))
+    # decreasing curve: high on the left (small row index), low on the right
+    assert np.flatnonzero(blue[:, cols[0]]).min() < np.flatnonzero(blue[:, cols[-1]]).min()
