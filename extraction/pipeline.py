@@ -107,9 +107,10 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
 
     The guide's exact NVF is computed on the target's band voxels (regions by the
     guide's barycentric argmax, each target being the guide vertex snapped to the
-    closest point of the target surface) and extracted on the target's proxy. Where every guide vertex maps to its own region and the
-    extracted faces are the guide's, the result is the guide's own faces and vertex
-    order with new positions (so UVs, weights and shape keys survive).
+    closest point of the target surface) and extracted on the target's proxy. Where
+    every guide vertex maps to its own region and the extracted faces are the guide's,
+    the result is the guide's own faces and vertex order with new positions (so UVs,
+    weights and shape keys survive).
     """
     progress = progress or _silent
     gV, gF = check_mesh(guide_V, guide_F, name="guide mesh")
@@ -123,15 +124,14 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
     progress("sdf", 1.0)
     progress("nvf", 0.0)
     t0 = time.perf_counter()
-    gVv = frame.to_voxel(gV)
-    _, vid = mesh_nvf(gVv, gF, sdf.centres())
+    gVv, tVv, P = frame.to_voxel(gV), frame.to_voxel(tV), sdf.centres()
+    _, vid = mesh_nvf(gVv, gF, P)
     # each guide vertex is snapped onto the target surface: regions come from the
     # guide, positions from the new geometry (identity when guide = target)
-    _, _, snapped = igl.point_mesh_squared_distance(gVv, frame.to_voxel(tV), tF)
+    _, _, snapped = igl.point_mesh_squared_distance(gVv, tVv, tF)
     targets = snapped[vid]
     if sdf.thickened:
-        targets = offset_to_shell(targets, sdf.centres(), frame.to_voxel(tV), tF,
-                                  sdf.closest_face, sdf.sheet)
+        targets = offset_to_shell(targets, P, tVv, tF, sdf.closest_face, sdf.sheet)
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)

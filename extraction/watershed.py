@@ -69,8 +69,8 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = 0.5,
             cand = cand[dist > tau]
         is_root[cand] = True
     # roots that point at the same place (targets within τ) and lie within 3 voxels
-    # of each other seed one region even when the τ box meets the proxy in two
-    # patches (a crease rounded by marching cubes)
+    # of each other seed one region: adjacent roots, and also the two patches where
+    # the τ box meets the proxy at a crease rounded by marching cubes
     r_idx = np.flatnonzero(is_root)
     pairs = np.zeros((0, 2), np.int64)
     if len(r_idx) > 1:
@@ -154,20 +154,9 @@ def _heap_pop(hc, hv, hr, size):  # pragma: no cover - numba
 @nb.njit(cache=True)
 def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numba
     n = X.shape[0]
-    # 1) root clusters: adjacent roots with targets within tau
+    # 1) root clusters: the given root pairs (targets within tau, positions within
+    # 3 voxels, which includes every pair of adjacent roots: proxy edges are < √3)
     parent = np.arange(n)
-    for v in range(n):
-        if not is_root[v]:
-            continue
-        for j in range(indptr[v], indptr[v + 1]):
-            w = nbr[j]
-            if w > v and is_root[w]:
-                d = np.sqrt(((X[v] - X[w]) ** 2).sum())
-                if d <= tau:
-                    a = _find(parent, v)
-                    b = _find(parent, w)
-                    if a != b:
-                        parent[b] = a
     for p in range(pairs.shape[0]):
         a = _find(parent, pairs[p, 0])
         b = _find(parent, pairs[p, 1])
