@@ -1,4 +1,4 @@
-"""Command line: ``python -m triflow {transfer,densify,example} ...``.
+"""Command line: ``python -m triflow {retopo,transfer,densify,example} ...``.
 
 Reads and writes what trimesh reads/writes (obj, ply, glb, stl, off); prints one
 progress line per stage on stderr; a :class:`TriflowError` prints its message and
@@ -27,6 +27,28 @@ class _Progress:
         else:
             dt = time.perf_counter() - self.t0.get(stage, time.perf_counter())
             print(f" done in {dt:6.2f} s", file=self.stream, flush=True)
+
+
+def _cmd_retopo(a) -> int:
+    from .extraction.meshfile import read_mesh, write_mesh
+    from .retopo import retopo
+
+    V, F = read_mesh(a.input)
+    print(f"retopo: {a.input} ({len(F):,} tris) → {a.faces:,} faces, quad ratio {a.quad_ratio}, "
+          f"extraction at {a.resolution}³, seed {a.seed}, {a.steps} steps", file=sys.stderr)
+    r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
+               max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
+               weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress())
+    for w in r.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    write_mesh(a.output, r.V, r.F, protect=(a.input,))
+    ex = r.extraction
+    print(f"wrote {a.output}: {len(r.V):,} vertices, {len(r.F):,} triangles "
+          f"({ex.regions:,} regions; stopped by {ex.qem.reached}; {sum(r.timings.values()):.1f} s)")
+    if ex.thickened:
+        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
+              file=sys.stderr)
+    return 0
 
 
 def _cmd_transfer(a) -> int:
@@ -79,6 +101,20 @@ def _cmd_example(a) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("retopo", help="retopologise a mesh with the learned model")
+    r.add_argument("input")
+    r.add_argument("output")
+    r.add_argument("--faces", type=int, required=True, help="target triangle count (conditions the model)")
+    r.add_argument("--max-faces", type=int, default=None, help="hard cap on triangles")
+    r.add_argument("--quad-ratio", type=float, default=0.95, help="target quad ratio in [0, 1]")
+    r.add_argument("--resolution", type=int, default=256, help="extraction grid")
+    r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--steps", type=int, default=25, help="flow sampling steps")
+    r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
+    r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
+    r.add_argument("--lambda-t", type=float, default=0.1, help="pull towards targets")
+    r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")
     t.add_argument("input", help="the new (dense) geometry")

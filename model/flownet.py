@@ -3,7 +3,9 @@
 Data form: the noisy NVF latent ``z (N,C)`` and the SDF latent ``c (N,C_sdf)`` on the
 same latent voxels (a :class:`~.sparse.SparseVoxels` gives their coordinates), times
 ``i (B,)``, target face counts ``faces (B,)`` (embedded as ``log(faces)``) and quad
-ratios ``quad (B,)``. Out: the velocity ``(N,C)``. Every block is shifted-window
+ratios ``quad (B,)``. The flow runs on latents normalised per channel
+(``latent_mean``/``latent_std``, measured by the trainer and kept in the args). Out: the
+velocity ``(N,C)``. Every block is shifted-window
 self-attention plus an MLP, both modulated (AdaLN: scale, shift, gate) by the sum of
 the time, face-count and quad-ratio embeddings of each voxel's batch item.
 """
@@ -49,8 +51,12 @@ class _Block(nn.Module):
 @register
 class LatentFlow(nn.Module):
     def __init__(self, latent_channels: int = 8, sdf_channels: int = 8, width: int = 64,
-                 depth: int = 4, heads: int = 4, window: int = 8):
+                 depth: int = 4, heads: int = 4, window: int = 8, latent_mean=None, latent_std=None):
         super().__init__()
+        mean = torch.zeros(latent_channels) if latent_mean is None else torch.tensor(latent_mean, dtype=torch.float32)
+        std = torch.ones(latent_channels) if latent_std is None else torch.tensor(latent_std, dtype=torch.float32)
+        self.register_buffer("latent_mean", mean)
+        self.register_buffer("latent_std", std)
         self.inp = nn.Linear(latent_channels + sdf_channels, width)
         self.pos = nn.Linear(3 * 16, width)
         self.t_emb = nn.Sequential(nn.Linear(64, width), nn.SiLU(), nn.Linear(width, width))
@@ -62,6 +68,13 @@ class LatentFlow(nn.Module):
         self.out = nn.Linear(width, latent_channels)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+
+    def normalise(self, z: torch.Tensor) -> torch.Tensor:
+        """NVF-VAE latent → the unit-scale latent the flow runs on."""
+        return (z - self.latent_mean) / self.latent_std
+
+    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.latent_std + self.latent_mean
 
     def forward(self, z: SparseVoxels, sdf_latent: torch.Tensor, i: torch.Tensor,
                 faces: torch.Tensor, quad: torch.Tensor) -> torch.Tensor:

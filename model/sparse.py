@@ -101,9 +101,9 @@ class SparseConv3d(nn.Module):
             nmap = neighbour_map(x)
         f = x.feats
         pad = torch.cat([f, f.new_zeros(1, f.shape[1])])     # row −1 → zeros
-        out = f.new_zeros(f.shape[0], self.weight.shape[2])
-        for k in range(27):
-            out = out + pad[nmap[k]] @ self.weight[k]
+        # one gather of all 27 neighbours and one GEMM (implicit-GEMM convolution)
+        cols = pad[nmap.T.reshape(-1)].view(f.shape[0], 27 * f.shape[1])
+        out = cols @ self.weight.view(27 * f.shape[1], self.weight.shape[2])
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out)

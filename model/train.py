@@ -1,10 +1,23 @@
-"""Training loop for the sparse autoencoders, single-process or data-parallel.
+"""Training loop for the three networks, single-process or data-parallel.
 
-Data form: a JSON config (``model``: a registered class name, ``args``, ``pack``: a
-tensor pack from :func:`~.data.pack`, ``steps``, ``batch`` samples per step and
-process, ``lr``, ``seed``, ``out``/``name``, ``ckpt_every``) in; ``out/name.safetensors``
-+ ``name.json`` (the bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt``
-(model, optimiser, step and loss history; loaded with ``weights_only=True``) out.
+Data form: a JSON config in — ``model`` (a registered class name: ``SDFAutoencoder``,
+``NVFVAE`` or ``LatentFlow``), ``args``, ``pack`` (a mesh pack from
+:func:`~.data.pack_meshes`), ``resolution`` (the model grid), ``cache`` (where prepared
+samples are kept, outside the repository), ``split`` (default "train"), ``steps``,
+``batch`` (samples per step and process), ``lr``, ``seed``, ``augment`` (probability
+of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``workers``
+(preparation processes), ``limit`` (first samples only, for tests); for
+``LatentFlow`` also ``sdf_model`` and ``nvf_model`` (``[directory, name]`` of trained,
+frozen autoencoders). Out: ``out/name.safetensors`` + ``name.json`` (the
+bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
+optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
+checkpoint is missing but whose ``out/name.safetensors`` exists continues from those
+weights (the committed ones) with a fresh optimiser.
+
+The flow model learns the velocity of :mod:`.flow`'s path on the NVF VAE's posterior
+mean (normalised per channel by statistics measured on the first training samples and
+stored in its args), conditioned on the SDF autoencoder's latent, the artist mesh's
+triangle count and quad ratio.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
 with ``rank``/``world``); gradients are averaged by ``DistributedDataParallel`` over
@@ -18,76 +31,142 @@ import argparse
 import json
 import os
 import platform
+import time
 
 import numpy as np
 import torch
 from torch import nn
 
-from . import nets  # noqa: F401  (registers the model classes)
+from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
+from .data import augment, materialise
 from .plot import loss_curve
 from .sparse import SparseVoxels
-from .weights import REGISTRY, save
+from .weights import REGISTRY, load, save
+
+SDF_SCALE = 1.75   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
+
+
+def sdf_features(sdf: torch.Tensor) -> torch.Tensor:
+    return (sdf / SDF_SCALE)[:, None]
+
+
+def batch(samples, indices, model_name: str, resolution: int, rng: np.random.Generator | None = None,
+          augment_p: float = 0.0) -> tuple[SparseVoxels, SparseVoxels | None, dict]:
+    """The sparse batch of ``samples[indices]``: SDF features, NVF-VAE features (or
+    ``None``) on the same sorted voxels, and labels ``faces``/``quad (B,)``."""
+    coords, sdfs, nvfs, faces, quads = [], [], [], [], []
+    for b, i in enumerate(indices):
+        s = samples[i]
+        if rng is not None and augment_p > 0 and rng.random() < augment_p:
+            s = augment(s, rng)
+        c = torch.from_numpy(s["coords"].astype(np.int64))
+        coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.long), c], 1))
+        sdfs.append(torch.from_numpy(s["sdf"].astype(np.float32)))
+        nvfs.append(torch.from_numpy(s["nvf"].astype(np.float32)))
+        faces.append(float(s["faces"]))
+        quads.append(float(s["quad_ratio"]))
+    coords, sdf, nvf = torch.cat(coords), torch.cat(sdfs), torch.cat(nvfs)
+    x_sdf = SparseVoxels.create(coords, sdf_features(sdf), resolution)
+    x_nvf = None
+    if model_name != "SDFAutoencoder":
+        x_nvf = SparseVoxels.create(coords, nets.NVFVAE.features(nvf, sdf), resolution)
+    return x_sdf, x_nvf, {"faces": torch.tensor(faces), "quad": torch.tensor(quads)}
 
 
 class _LossModule(nn.Module):
-    """DDP needs the loss inside ``forward``; this wraps a model's ``loss``."""
+    """DDP needs the loss inside ``forward``; this wraps each model's loss."""
 
     def __init__(self, model):
         super().__init__()
         self.model = model
 
-    def forward(self, x, generator):
-        if isinstance(self.model, nets.NVFVAE):
-            return self.model.loss(x, generator)[0]
-        return self.model.loss(x)
+    def forward(self, x_sdf, x_nvf, labels, generator, frozen=None):
+        m = self.model
+        if isinstance(m, nets.SDFAutoencoder):
+            return m.loss(x_sdf)
+        if isinstance(m, nets.NVFVAE):
+            return m.loss(x_nvf, generator)[0]
+        sdf_ae, vae = frozen
+        with torch.no_grad():
+            c, _ = sdf_ae.encode(x_sdf)
+            mean, _, h, _ = vae.encode(x_nvf)
+        z0 = m.normalise(mean)
+        zi, i, v = flow.training_pair(z0, generator, c.coords[:, 0])
+        pred = m(h.with_feats(zi), c.feats, i, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
+        return (pred - v).abs().mean()
 
 
-def batch_from_pack(pack: dict, indices, model_name: str, resolution: int) -> SparseVoxels:
-    """One sparse batch of the pack's samples ``indices`` with the model's input features."""
-    coords, feats = [], []
-    for b, i in enumerate(indices):
-        a, e = int(pack["offsets"][i]), int(pack["offsets"][i + 1])
-        c = torch.from_numpy(pack["coords"][a:e].astype(np.int64))
-        coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.long), c], 1))
-        sdf = torch.from_numpy(pack["sdf"][a:e].astype(np.float32))
-        if model_name == "NVFVAE":
-            nvf = torch.from_numpy(pack["nvf"][a:e].astype(np.float32))
-            feats.append(nets.NVFVAE.features(nvf, sdf))
-        else:
-            feats.append(sdf[:, None] / 1.75)
-    return SparseVoxels.create(torch.cat(coords), torch.cat(feats), resolution)
+def latent_stats(samples, sdf_ae, vae, resolution, n: int = 32) -> tuple[list, list]:
+    """Per-channel mean and std of the NVF VAE's posterior mean over the first ``n`` samples."""
+    zs = []
+    with torch.no_grad():
+        for i in range(min(n, len(samples))):
+            _, x_nvf, _ = batch(samples, [i], "NVFVAE", resolution)
+            dev = next(vae.parameters()).device
+            x_nvf = SparseVoxels(x_nvf.coords.to(dev), x_nvf.feats.to(dev), x_nvf.resolution)
+            zs.append(vae.encode(x_nvf)[0].cpu())
+    z = torch.cat(zs)
+    return z.mean(0).tolist(), z.std(0).clamp_min(1e-3).tolist()
 
 
 def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
-    """Train (or resume) one model from ``cfg``; returns ``{"losses": [...], "step": n}``."""
+    """Train (or resume) one model from ``cfg``; returns ``{"losses", "step", "model"}``."""
     device = torch.device(cfg.get("device", "cpu"))
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
                                              rank=rank, world_size=world)
-    with np.load(cfg["pack"]) as z:
-        pack = {k: z[k] for k in z.files}
-    resolution = int(pack["resolution"][0])
-    n_samples = len(pack["offsets"]) - 1
+    cfg = {**cfg, **{k: os.path.expanduser(cfg[k]) for k in ("pack", "cache") if k in cfg}}
+    resolution = int(cfg["resolution"])
+    samples, report = materialise(cfg["pack"], resolution, cfg["cache"], cfg.get("split", "train"),
+                                  workers=cfg.get("workers", 1), limit=cfg.get("limit"))
+    if not samples:
+        raise ValueError(f"no training samples in {cfg['pack']} ({report})")
+    name_cls = cfg["model"]
+    args = dict(cfg.get("args", {}))
+    frozen = None
+    if name_cls == "LatentFlow":
+        sdf_ae, _ = load(*cfg["sdf_model"], device=device)
+        vae, _ = load(*cfg["nvf_model"], device=device)
+        if sdf_ae.levels != vae.levels:
+            raise ValueError("the SDF autoencoder and the NVF VAE must share their latent grid")
+        for m in (sdf_ae, vae):
+            m.requires_grad_(False)
+        frozen = (sdf_ae, vae)
+        if "latent_mean" not in args:
+            args["latent_mean"], args["latent_std"] = latent_stats(samples, sdf_ae, vae, resolution)
     torch.manual_seed(cfg.get("seed", 0))      # identical initial weights on every rank
-    model = REGISTRY[cfg["model"]](**cfg.get("args", {})).to(device)
+    model = REGISTRY[name_cls](**args).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))
     out, name = cfg["out"], cfg["name"]
     ckpt = os.path.join(out, f"{name}.ckpt.pt")
-    step, losses = 0, []
+    step, losses, seconds = 0, [], 0.0
     if os.path.exists(ckpt):
         state = torch.load(ckpt, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         step, losses = int(state["step"]), list(state["losses"])
+        seconds = float(state.get("seconds", 0.0))
+    elif os.path.exists(os.path.join(out, f"{name}.safetensors")):
+        prev, meta = load(out, name, device=device)        # continue from committed weights
+        model.load_state_dict(prev.state_dict())
+        step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
     wrapped = _LossModule(model)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)
+    model.train()
+    t0 = time.perf_counter()
     while step < cfg["steps"]:
-        g = torch.Generator().manual_seed(hash((cfg.get("seed", 0), step, rank)) % 2 ** 63)
-        idx = torch.randint(0, n_samples, (cfg.get("batch", 1),), generator=g).tolist()
-        x = batch_from_pack(pack, idx, cfg["model"], resolution)
-        x = SparseVoxels(x.coords.to(device), x.feats.to(device), x.resolution)
-        loss = wrapped(x, g)
+        seed = (cfg.get("seed", 0) * 1_000_003 + step) * 4099 + rank
+        g = torch.Generator().manual_seed(seed)
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
+        x_sdf, x_nvf, labels = batch(samples, idx, name_cls, resolution, rng, cfg.get("augment", 0.0))
+        x_sdf = SparseVoxels(x_sdf.coords.to(device), x_sdf.feats.to(device), resolution)
+        if x_nvf is not None:
+            x_nvf = SparseVoxels(x_nvf.coords.to(device), x_nvf.feats.to(device), resolution)
+        if device.type != "cpu":
+            g = torch.Generator(device).manual_seed(seed)
+        loss = wrapped(x_sdf, x_nvf, labels, g, frozen)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -96,27 +175,37 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         if rank == 0 and (step % cfg.get("ckpt_every", 100) == 0 or step == cfg["steps"]):
             os.makedirs(out, exist_ok=True)
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                        "losses": losses}, ckpt + ".tmp")
+                        "losses": losses, "seconds": seconds + time.perf_counter() - t0}, ckpt + ".tmp")
             os.replace(ckpt + ".tmp", ckpt)
+    seconds += time.perf_counter() - t0
     if rank == 0:
         os.makedirs(out, exist_ok=True)
-        loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
-        save(model, out, name, cfg.get("args", {}), resolution=resolution, steps=step,
-             data=os.path.basename(cfg["pack"]), samples=n_samples,
-             hardware=f"{world}× {device.type} ({platform.machine()})")
+        if losses:
+            loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
+        faces = np.array([float(s["faces"]) for s in samples])
+        save(model, out, name, args, resolution=resolution, steps=step, train_seconds=round(seconds, 1),
+             data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
+             samples=len(samples), filtered=report["dropped"], augment=cfg.get("augment", 0.0),
+             batch=cfg.get("batch", 1), world=world,
+             faces_range=[int(np.percentile(faces, 1)), int(np.percentile(faces, 99))],
+             hardware=f"{world}× {device.type} ({platform.machine()}, {torch.get_num_threads()} threads)")
     return {"losses": losses, "step": step, "model": model}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.model.train", description=__doc__.splitlines()[0])
     p.add_argument("config")
+    p.add_argument("--steps", type=int, help="override the config's total step count")
     a = p.parse_args(argv)
     with open(a.config) as fh:
         cfg = json.load(fh)
+    if a.steps:
+        cfg["steps"] = a.steps
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     r = train(cfg, rank, world)
     if rank == 0:
-        print(f"{cfg['name']}: {r['step']} steps, last loss {r['losses'][-1]:.4f}")
+        last = f"{r['losses'][-1]:.4f}" if r["losses"] else "-"
+        print(f"{cfg['name']}: {r['step']} steps, last loss {last}")
     if world > 1:
         torch.distributed.destroy_process_group()
     return 0

@@ -8,23 +8,24 @@ from pathlib import Path
 import torch
 import torch.multiprocessing as mp
 
+from test_data import tiny_data
 from triflow.model import data, weights
 from triflow.model.train import train
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train"
 FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply"]
 
 
 def _pack(tmp_path):
-    paths = [data.prepare_file(str(DATA / f), str(tmp_path / "cache"), 32) for f in FILES]
-    data.pack(paths, str(tmp_path / "pack.npz"))
+    if not (tmp_path / "pack.npz").exists():
+        data.pack_meshes(tiny_data(tmp_path, FILES), str(tmp_path / "pack.npz"))
     return str(tmp_path / "pack.npz")
 
 
-def _cfg(tmp_path, pack, steps, name="ae", model="SDFAutoencoder"):
+def _cfg(tmp_path, pack, steps, name="ae", model="SDFAutoencoder", **kw):
     return {"model": model, "args": {"widths": [8, 16, 16], "latent_channels": 4}, "pack": pack,
+            "resolution": 32, "cache": str(tmp_path / "cache"), "split": None,
             "steps": steps, "batch": 2, "lr": 3e-3, "seed": 0, "out": str(tmp_path / "out"),
-            "name": name, "ckpt_every": 5}
+            "name": name, "ckpt_every": 5, **kw}
 
 
 def test_loss_falls_and_training_resumes(tmp_path):
@@ -38,8 +39,20 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", png[16:24]) == (640, 240)
     model, cfg = weights.load(str(tmp_path / "out"), "ae")
     assert cfg["steps"] == 35 and cfg["resolution"] == 32
-    vae = train(_cfg(tmp_path, pack, 3, name="vae", model="NVFVAE"))
-    assert vae["step"] == 3
+    vae = train(_cfg(tmp_path, pack, 30, name="vae", model="NVFVAE", augment=0.5))
+    assert sum(vae["losses"][-5:]) < 0.8 * sum(vae["losses"][:5])
+    # the flow model on the two frozen autoencoders' latents
+    fl = train(_cfg(tmp_path, pack, 40, name="flow", model="LatentFlow", lr=2e-3,
+                    args={"latent_channels": 4, "sdf_channels": 4, "width": 32, "depth": 2,
+                          "heads": 2, "window": 4},
+                    sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"]))
+    assert sum(fl["losses"][-8:]) < 0.9 * sum(fl["losses"][:8])
+    model, cfg = weights.load(str(tmp_path / "out"), "flow")
+    assert len(cfg["args"]["latent_std"]) == 4 and cfg["faces_range"][0] >= 4
+    # a run without a checkpoint continues from the committed weights
+    os.remove(tmp_path / "out" / "ae.ckpt.pt")
+    r3 = train(_cfg(tmp_path, pack, 37))
+    assert r3["step"] == 37 and len(r3["losses"]) == 2
 
 
 def _worker(rank, world, cfg, port, outdir):

@@ -1,0 +1,104 @@
+"""Sampling a nearest-vertex field for a mesh with the trained networks (paper §3.2).
+
+Data form: the input's band :class:`~triflow.extraction.sdf.SparseSDF` at the model
+grid in; an :class:`~triflow.extraction.field.NVFGrid` out (target *positions* in that
+grid's voxel units, on the same band voxels). The SDF autoencoder encodes the band
+into the latent grid, the flow model integrates the NVF latent from noise under the
+conditions (face count, quad ratio), and the NVF VAE decodes it onto the *known* band
+(``t = d̂·ŝ²``). Same generator seed → same field.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import TriflowError
+from ..extraction.field import NVFGrid
+from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
+from .sparse import SparseVoxels
+from .train import sdf_features
+from .weights import load
+
+#: The bundled weights (``sdf_ae``, ``nvf_vae``, ``flow``) ship in the package.
+BUNDLED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
+NAMES = ("sdf_ae", "nvf_vae", "flow")
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    """``auto`` → CUDA if available, else MPS, else CPU; a named device must exist."""
+    name = (name or "auto").lower()
+    cuda = torch.cuda.is_available()
+    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    if name == "auto":
+        return torch.device("cuda" if cuda else "mps" if mps else "cpu")
+    if name not in ("cpu", "cuda", "mps"):
+        raise TriflowError(f"device must be auto, cpu, cuda or mps, got {name!r}")
+    if (name == "cuda" and not cuda) or (name == "mps" and not mps):
+        raise TriflowError(f"device {name!r} is not available in this torch "
+                           f"({torch.__version__}); use --device cpu or auto")
+    return torch.device(name)
+
+
+@dataclass
+class Models:
+    sdf_ae: torch.nn.Module
+    nvf_vae: torch.nn.Module
+    flow: torch.nn.Module
+    resolution: int
+    faces_range: tuple[int, int]   # face counts the flow model was trained on (1st–99th pct)
+    device: torch.device
+    configs: dict
+
+
+def load_models(directory: str | None = None, device: str = "auto") -> Models:
+    """The three networks from ``directory`` (default: the bundled weights), sha256-checked."""
+    directory = directory or BUNDLED
+    dev = pick_device(device)
+    got = {n: load(directory, n, device=dev) for n in NAMES}
+    res = {n: c.get("resolution") for n, (_, c) in got.items()}
+    if len(set(res.values())) != 1:
+        raise TriflowError(f"the models in {directory} were trained at different resolutions: {res}")
+    if got["sdf_ae"][0].levels != got["nvf_vae"][0].levels:
+        raise TriflowError(f"the models in {directory} do not share a latent grid")
+    fr = got["flow"][1].get("faces_range", [1, 10 ** 9])
+    return Models(got["sdf_ae"][0], got["nvf_vae"][0], got["flow"][0], int(res["flow"]),
+                  (int(fr[0]), int(fr[1])), dev, {n: c for n, (_, c) in got.items()})
+
+
+@torch.no_grad()
+def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
+                generator: torch.Generator) -> NVFGrid:
+    """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions.
+
+    ``generator`` is a CPU ``torch.Generator``: the noise is drawn on the CPU, so one
+    seed gives the same field on every device (up to floating-point differences)."""
+    R = models.resolution
+    if sdf.frame.resolution != R:
+        raise TriflowError(f"the band is at {sdf.frame.resolution}³ but the model at {R}³")
+    dev = models.device
+    c = torch.from_numpy(np.asarray(sdf.coords, np.int64))
+    coords = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
+    x = SparseVoxels.create(coords, sdf_features(torch.from_numpy(sdf.values.astype(np.float32))), R)
+    x = SparseVoxels(x.coords.to(dev), x.feats.to(dev), R)
+    lat, pyr = models.sdf_ae.encode(x)
+    f = torch.tensor([float(faces)], device=dev)
+    q = torch.tensor([float(quad_ratio)], device=dev)
+
+    def velocity(z, i):
+        return models.flow(lat.with_feats(z), lat.feats, i, f, q)
+
+    shape = (len(lat.coords), models.flow.latent_mean.shape[0])
+    z = flow.sample(velocity, shape, steps, generator, device=dev, items=1)
+    d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr)
+    t = (d * (s ** 2)[:, None]).double().cpu().numpy()
+    P = x.coords[:, 1:].double().cpu().numpy() + 0.5
+    # back to the band's own voxel order
+    order = np.lexsort((P[:, 2], P[:, 1], P[:, 0]))
+    inv = np.lexsort((sdf.coords[:, 2], sdf.coords[:, 1], sdf.coords[:, 0]))
+    targets = np.empty_like(P)
+    targets[inv] = (P + t)[order]
+    return NVFGrid(np.asarray(sdf.coords, np.int32), targets, sdf.frame, None)

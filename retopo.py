@@ -1,0 +1,78 @@
+"""Retopology with the learned model: mesh in, artist-like mesh out (paper §3).
+
+Data form: world-space ``V (n,3) float64``, ``F (m,3) int64`` in and out.
+:func:`retopo` reads as its stages: the band SDF at the model's grid → the sampled
+NVF (:mod:`.model.generate`) → the band SDF at the extraction grid → :func:`extract`.
+torch is imported only when this runs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import TriflowError
+from .extraction.meshin import Frame, check_mesh, check_resolution
+from .extraction.pipeline import Extraction, extract
+from .extraction.sdf import voxel_sdf
+
+
+@dataclass
+class Retopo:
+    V: np.ndarray
+    F: np.ndarray
+    extraction: Extraction
+    warnings: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+
+def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
+    """The model's conditions as ``(int, float, int)`` or a :class:`TriflowError`."""
+    if isinstance(faces, bool) or not isinstance(faces, (int, np.integer)) or faces < 4:
+        raise TriflowError(f"faces must be an integer >= 4, got {faces!r}")
+    if not (isinstance(quad_ratio, (int, float, np.floating)) and 0.0 <= quad_ratio <= 1.0):
+        raise TriflowError(f"quad ratio must lie in [0, 1], got {quad_ratio!r}")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= 1000:
+        raise TriflowError(f"steps must be an integer in [1, 1000], got {steps!r}")
+    return int(faces), float(quad_ratio), int(steps)
+
+
+def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
+           max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
+           models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,
+           progress=None) -> Retopo:
+    """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
+    the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field."""
+    import torch
+
+    from .model.generate import load_models, predict_nvf
+
+    faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
+    V, F = check_mesh(V, F)
+    resolution = check_resolution(resolution)
+    progress = progress or (lambda stage, fraction: None)
+    timings, warnings = {}, []
+
+    def stage(name, fn, *args, **kw):
+        progress(name, 0.0)
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        timings[name] = time.perf_counter() - t0
+        progress(name, 1.0)
+        return out
+
+    models = models or stage("load", load_models, weights, device)
+    lo, hi = models.faces_range
+    if not lo <= faces <= hi:
+        warnings.append(f"{faces} faces is outside the range the model was trained on "
+                        f"({lo}–{hi}); the result may not follow it")
+    used = V[np.unique(F)]
+    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
+    gen = torch.Generator().manual_seed(int(seed))
+    grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen)
+    sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
+    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress)
+    timings.update(ex.timings)
+    return Retopo(ex.V, ex.F, ex, warnings, timings)

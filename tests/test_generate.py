@@ -1,0 +1,97 @@
+"""Sampling the field with the networks and the ``retopo`` pipeline, with tiny untrained
+models (CPU; CUDA and MPS where the machine has them, skipped visibly otherwise)."""
+
+import numpy as np
+import pytest
+import torch
+
+from triflow.errors import TriflowError
+from triflow.examples import beveled_cube, sculpted
+from triflow.extraction import metrics
+from triflow.extraction.meshin import Frame
+from triflow.extraction.sdf import voxel_sdf
+from triflow.model import flownet, nets, weights
+from triflow.model.generate import load_models, pick_device, predict_nvf
+from triflow.retopo import check_conditions, retopo
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        a = {"widths": [8, 16, 16], "latent_channels": 4}
+        fa = {"latent_channels": 4, "sdf_channels": 4, "width": 32, "depth": 2, "heads": 2, "window": 4}
+        flow = flownet.LatentFlow(**fa)
+        torch.nn.init.normal_(flow.out.weight, std=0.1)   # a non-zero velocity that
+        for blk in flow.blocks:                             # depends on the conditions
+            torch.nn.init.normal_(blk.ada.weight, std=0.1)
+        for name, m, args in (("sdf_ae", nets.SDFAutoencoder(**a), a), ("nvf_vae", nets.NVFVAE(**a), a),
+                              ("flow", flow, fa)):
+            weights.save(m, str(d), name, args, resolution=32, faces_range=[50, 5000])
+    return str(d)
+
+
+def _band(R=32):
+    V, F = beveled_cube()
+    return V, F, voxel_sdf(V, F, frame=Frame.fit(V, R))
+
+
+def test_sampler_is_deterministic_per_seed(tiny):
+    models = load_models(tiny, "cpu")
+    V, F, sdf = _band()
+    a = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3))
+    b = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3))
+    c = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(4))
+    assert np.array_equal(a.targets, b.targets)
+    assert not np.allclose(a.targets, c.targets)
+    assert np.array_equal(a.coords, sdf.coords) and np.isfinite(a.targets).all()
+    # the conditions reach the field
+    d = predict_nvf(models, sdf, 4000, 0.9, 4, torch.Generator().manual_seed(3))
+    assert not np.allclose(a.targets, d.targets)
+
+
+def test_retopo_end_to_end_is_manifold_and_capped(tiny):
+    V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
+    models = load_models(tiny, "cpu")
+    r = retopo(V, F, 44, resolution=64, steps=3, models=models, max_faces=200)
+    assert 4 <= len(r.F) <= 200
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0.0
+    assert metrics.winding_consistency(r.F) == 1.0
+    assert set(r.timings) >= {"sdf (model)", "model", "sdf", "proxy", "watershed", "qem"}
+    r2 = retopo(V, F, 44, resolution=64, steps=3, models=models, max_faces=200)
+    assert np.array_equal(r.F, r2.F)                      # same seed, same mesh
+    assert retopo(V, F, 10, resolution=64, steps=1, models=models).warnings   # outside 50–5000
+
+
+def test_conditions_and_devices_are_checked(tiny):
+    with pytest.raises(TriflowError, match="faces must be an integer >= 4"):
+        check_conditions(2, 0.9, 10)
+    with pytest.raises(TriflowError, match="quad ratio must lie in"):
+        check_conditions(100, 1.5, 10)
+    with pytest.raises(TriflowError, match="steps must be"):
+        check_conditions(100, 0.5, 0)
+    with pytest.raises(TriflowError, match="device must be"):
+        pick_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(TriflowError, match="not available"):
+            pick_device("cuda")
+    assert pick_device("cpu").type == "cpu"
+
+
+def _same_on(device, tiny):
+    V, F, sdf = _band()
+    cpu = predict_nvf(load_models(tiny, "cpu"), sdf, 44, 0.9, 3, torch.Generator().manual_seed(0))
+    dev = predict_nvf(load_models(tiny, device), sdf, 44, 0.9, 3, torch.Generator().manual_seed(0))
+    assert np.abs(cpu.targets - dev.targets).max() < 1e-2
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_matches_cpu(tiny):
+    _same_on("cuda", tiny)
+
+
+@pytest.mark.skipif(not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()),
+                    reason="no MPS device on this machine")
+def test_mps_matches_cpu(tiny):
+    _same_on("mps", tiny)
