@@ -17,7 +17,8 @@ weights (the committed ones) with a fresh optimiser.
 The flow model learns the velocity of :mod:`.flow`'s path on the NVF VAE's posterior
 mean (normalised per channel by statistics measured on the first training samples and
 stored in its args), conditioned on the SDF autoencoder's latent, the artist mesh's
-triangle count and quad ratio.
+triangle count and quad ratio. The un-augmented latents of all samples are encoded once
+at the start; a sample drawn for augmentation is distorted and encoded on the fly.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
 with ``rank``/``world``); gradients are averaged by ``DistributedDataParallel`` over
@@ -86,14 +87,35 @@ class _LossModule(nn.Module):
             return m.loss(x_sdf)
         if isinstance(m, nets.NVFVAE):
             return m.loss(x_nvf, generator)[0]
-        sdf_ae, vae = frozen
-        with torch.no_grad():
-            c, _ = sdf_ae.encode(x_sdf)
-            mean, _, h, _ = vae.encode(x_nvf)
-        z0 = m.normalise(mean)
-        zi, i, v = flow.training_pair(z0, generator, c.coords[:, 0])
-        pred = m(h.with_feats(zi), c.feats, i, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
+        z, c = frozen                                      # latents from encode_latents
+        z0 = m.normalise(z.feats)
+        zi, i, v = flow.training_pair(z0, generator, z.coords[:, 0])
+        pred = m(z.with_feats(zi), c, i, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
         return (pred - v).abs().mean()
+
+
+@torch.no_grad()
+def encode_latents(sdf_ae, vae, x_sdf: SparseVoxels, x_nvf: SparseVoxels):
+    """``(z, c)``: the NVF VAE's posterior mean as SparseVoxels on the latent grid and
+    the SDF autoencoder's latent features on the same rows."""
+    c, _ = sdf_ae.encode(x_sdf)
+    mean, _, h, _ = vae.encode(x_nvf)
+    return h.with_feats(mean), c.feats
+
+
+def _latent_batch(cache, indices, device):
+    zs, cs, coords = [], [], []
+    for b, i in enumerate(indices):
+        z, c = cache[i]
+        co = z.coords.clone()
+        co[:, 0] = b
+        coords.append(co)
+        zs.append(z.feats)
+        cs.append(c)
+    co = torch.cat(coords)
+    order = torch.argsort(co[:, 0], stable=True)          # rows stay sorted by key
+    z = SparseVoxels(co[order].to(device), torch.cat(zs)[order].to(device), cache[indices[0]][0].resolution)
+    return z, torch.cat(cs)[order].to(device)
 
 
 def latent_stats(samples, sdf_ae, vae, resolution, n: int = 32) -> tuple[list, list]:
@@ -107,6 +129,10 @@ def latent_stats(samples, sdf_ae, vae, resolution, n: int = 32) -> tuple[list, l
             zs.append(vae.encode(x_nvf)[0].cpu())
     z = torch.cat(zs)
     return z.mean(0).tolist(), z.std(0).clamp_min(1e-3).tolist()
+
+
+def _to(x: SparseVoxels | None, device) -> SparseVoxels | None:
+    return None if x is None else SparseVoxels(x.coords.to(device), x.feats.to(device), x.resolution)
 
 
 def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
@@ -134,6 +160,12 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         frozen = (sdf_ae, vae)
         if "latent_mean" not in args:
             args["latent_mean"], args["latent_std"] = latent_stats(samples, sdf_ae, vae, resolution)
+        # the un-augmented latents of every sample, once; augmented ones are encoded on the fly
+        cache = []
+        for k in range(len(samples)):
+            xs, xn, _ = batch(samples, [k], name_cls, resolution)
+            z, c = encode_latents(sdf_ae, vae, _to(xs, device), _to(xn, device))
+            cache.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
     torch.manual_seed(cfg.get("seed", 0))      # identical initial weights on every rank
     model = REGISTRY[name_cls](**args).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))
@@ -160,13 +192,26 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         g = torch.Generator().manual_seed(seed)
         rng = np.random.default_rng(seed)
         idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
-        x_sdf, x_nvf, labels = batch(samples, idx, name_cls, resolution, rng, cfg.get("augment", 0.0))
-        x_sdf = SparseVoxels(x_sdf.coords.to(device), x_sdf.feats.to(device), resolution)
-        if x_nvf is not None:
-            x_nvf = SparseVoxels(x_nvf.coords.to(device), x_nvf.feats.to(device), resolution)
+        if frozen is None:
+            x_sdf, x_nvf, labels = batch(samples, idx, name_cls, resolution, rng, cfg.get("augment", 0.0))
+            x_sdf, x_nvf = _to(x_sdf, device), _to(x_nvf, device)
+            lat = None
+        else:
+            x_sdf = x_nvf = None
+            labels = {"faces": torch.tensor([float(samples[i]["faces"]) for i in idx]),
+                      "quad": torch.tensor([float(samples[i]["quad_ratio"]) for i in idx])}
+            use = []
+            for i in idx:
+                if rng.random() < cfg.get("augment", 0.0):
+                    xs, xn, _ = batch(samples, [i], name_cls, resolution, rng, 1.0)
+                    z, c = encode_latents(*frozen, _to(xs, device), _to(xn, device))
+                    use.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
+                else:
+                    use.append(cache[i])
+            lat = _latent_batch(use, list(range(len(use))), device)
         if device.type != "cpu":
             g = torch.Generator(device).manual_seed(seed)
-        loss = wrapped(x_sdf, x_nvf, labels, g, frozen)
+        loss = wrapped(x_sdf, x_nvf, labels, g, lat)
         opt.zero_grad()
         loss.backward()
         opt.step()
