@@ -5,7 +5,9 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
 
-.PHONY: setup test demo bench clean
+DATA   ?= ../shared/data/train
+
+.PHONY: setup test demo bench train evaluate clean
 
 setup: $(STAMP)
 
@@ -23,8 +25,22 @@ test: setup
 
 demo: setup
 	$(PY) -m triflow example out/demo
-	$(PY) -m triflow transfer --guide out/demo/guide.obj out/demo/dense.ply out/demo/retopo.obj --resolution 256
-	@echo "result: $(CURDIR)/out/demo/retopo.obj (guide: out/demo/guide.obj, dense input: out/demo/dense.ply)"
+	$(PY) -m triflow retopo out/demo/dense.ply out/demo/retopo.obj --faces 300 --resolution 256
+	$(PY) -m triflow transfer --guide out/demo/guide.obj out/demo/dense.ply out/demo/transfer.obj --resolution 256
+	@echo "result: $(CURDIR)/out/demo/retopo.obj (learned model; topology transfer of the cage: out/demo/transfer.obj; dense input: out/demo/dense.ply)"
+
+# the mesh pack (all meshes, ~23 MiB) and the three networks, each resumable
+out/meshes.npz: | setup
+	mkdir -p out
+	$(PY) -m triflow.model.data pack $(DATA) $@
+
+train: setup out/meshes.npz
+	$(PY) -m triflow.model.train configs/sdf_ae.json
+	$(PY) -m triflow.model.train configs/nvf_vae.json
+	$(PY) -m triflow.model.train configs/flow.json
+
+evaluate: setup
+	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
 
 bench: setup
 	$(PY) -m triflow.bench --out out/bench.md

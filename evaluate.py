@@ -5,7 +5,8 @@ stdout and ``OUT/results.csv`` (one row per input and method) + ``OUT/summary.md
 
 Two parts.
 
-1. **Networks** on the prepared validation samples at the model grid: SDF-AE error
+1. **Networks** on the prepared samples of *all* validation meshes (after the training
+   filters) at the model grid: SDF-AE error
    (mean |ŝdf − sdf| in voxels over the band), NVF-VAE direction cosine
    (mean cos(d̂, d) over band voxels, decoding the posterior mean), also where
    |t| ≤ 1.5 voxels (near a vertex).
@@ -205,7 +206,8 @@ def main(argv=None) -> int:
     if not a.no_networks:
         from .model.data import load_sample
         cache = os.path.expanduser(a.cache)
-        samples = [load_sample(prepare_file(f, cache, models.resolution)) for f in files]
+        samples = [load_sample(prepare_file(f, cache, models.resolution))
+                   for f in validation_files(a.data)]          # every validation mesh: cheap
         net = network_quality(models, [s for s in samples if keep(s) is None])
         print(f"networks: {net}", file=sys.stderr)
     rows = []

@@ -241,11 +241,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.model.train", description=__doc__.splitlines()[0])
     p.add_argument("config")
     p.add_argument("--steps", type=int, help="override the config's total step count")
+    p.add_argument("--device", help="override the config's device (cpu, cuda)")
+    p.add_argument("--workers", type=int, help="processes preparing samples")
     a = p.parse_args(argv)
     with open(a.config) as fh:
         cfg = json.load(fh)
-    if a.steps:
-        cfg["steps"] = a.steps
+    for k in ("steps", "device", "workers"):
+        if getattr(a, k):
+            cfg[k] = getattr(a, k)
+    if cfg.get("device") == "cuda":      # one process per GPU under torchrun
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+        cfg["device"] = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     r = train(cfg, rank, world)
     if rank == 0:

@@ -1,0 +1,75 @@
+"""The bundled weights: they load, pass their checksums, fit the size limits, and a
+corrupted or truncated copy is refused; ``python -m triflow retopo`` runs with them."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from triflow.errors import TriflowError
+from triflow.extraction import metrics
+from triflow.extraction.meshfile import read_mesh
+from triflow.model import weights
+from triflow.model.generate import BUNDLED, NAMES, load_models
+
+
+def test_bundled_weights_load_and_are_documented():
+    m = load_models(device="cpu")
+    assert m.resolution == 64
+    total = 0
+    for n in NAMES:
+        size = os.path.getsize(os.path.join(BUNDLED, f"{n}.safetensors"))
+        assert size <= 16 * 2 ** 20
+        total += size + os.path.getsize(os.path.join(BUNDLED, f"{n}.json"))
+        cfg = m.configs[n]
+        for key in ("class", "args", "resolution", "sha256", "data", "steps", "hardware", "samples"):
+            assert key in cfg, (n, key)
+        assert cfg["steps"] > 0 and cfg["sha256"] == weights.sha256_file(os.path.join(BUNDLED, f"{n}.safetensors"))
+    assert total <= 50e6
+    assert 4 <= m.faces_range[0] < m.faces_range[1]
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-and-rehash"])
+def test_damaged_weights_are_refused(tmp_path, damage):
+    d = tmp_path / "w"
+    shutil.copytree(BUNDLED, d, ignore=shutil.ignore_patterns("*.ckpt.pt", "*.png"))
+    st = d / "nvf_vae.safetensors"
+    raw = bytearray(st.read_bytes())
+    if damage == "flip":
+        raw[len(raw) // 2] ^= 0xFF
+    else:
+        raw = raw[: len(raw) // 2]
+    st.write_bytes(bytes(raw))
+    if damage == "truncate-and-rehash":        # the checksum matches, the file is still broken
+        cfg = json.loads((d / "nvf_vae.json").read_text())
+        cfg["sha256"] = weights.sha256_file(str(st))
+        (d / "nvf_vae.json").write_text(json.dumps(cfg))
+        match = "cannot read"
+    else:
+        match = "does not match its recorded sha256"
+    with pytest.raises(TriflowError, match=match):
+        load_models(str(d), "cpu")
+
+
+def test_cli_retopo_with_the_bundled_model(tmp_path):
+    from triflow.examples import beveled_cube, sculpted
+    from triflow.extraction.meshfile import write_mesh
+    V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
+    src = tmp_path / "dense.ply"
+    write_mesh(str(src), V, F)
+    before = src.read_bytes()
+    out = tmp_path / "retopo.obj"
+    r = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(src), str(out), "--faces", "300",
+                        "--resolution", "64", "--steps", "5", "--device", "cpu"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "model" in r.stderr and "qem" in r.stderr        # the per-stage progress
+    Vo, Fo = read_mesh(str(out))
+    assert len(Fo) >= 4 and metrics.edge_stats(Fo)["nonmanifold_edge_ratio"] == 0.0
+    assert src.read_bytes() == before
+    bad = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(src), str(tmp_path / "x.obj"),
+                          "--faces", "2"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "faces must be an integer >= 4" in bad.stderr
