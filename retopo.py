@@ -39,6 +39,46 @@ def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
     return int(faces), float(quad_ratio), int(steps)
 
 
+def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int = 25,
+         seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
+         tau: float = 0.5, lambda_t: float = 0.1, progress=None) -> list[Retopo]:
+    """One mesh per triangle budget in ``budgets``: each sampled for its own face count
+    and capped at it (``max_faces``), all reusing the two band SDFs, the SDF latent's
+    input and the proxy."""
+    import torch
+
+    from .extraction.proxy import proxy_mesh
+    from .model.generate import load_models, predict_nvf
+
+    budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
+    if not budgets:
+        raise TriflowError("give at least one LOD budget")
+    V, F = check_mesh(V, F)
+    resolution = check_resolution(resolution)
+    progress = progress or (lambda stage, fraction: None)
+    models = models or load_models(weights, device)
+    used = V[np.unique(F)]
+    progress("sdf", 0.0)
+    sdf_m = voxel_sdf(V, F, frame=Frame.fit(used, models.resolution))
+    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, resolution))
+    progress("sdf", 1.0)
+    progress("proxy", 0.0)
+    proxy = proxy_mesh(sdf_e)
+    progress("proxy", 1.0)
+    out = []
+    for k, b in enumerate(budgets):
+        progress(f"LOD{k}", 0.0)
+        t0 = time.perf_counter()
+        gen = torch.Generator().manual_seed(int(seed))
+        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen)
+        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
+        lo, hi = models.faces_range
+        warn = [] if lo <= b <= hi else [f"{b} faces is outside the range the model was trained on ({lo}–{hi})"]
+        out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
+        progress(f"LOD{k}", 1.0)
+    return out
+
+
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,

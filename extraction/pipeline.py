@@ -44,11 +44,13 @@ class Extraction:
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
-            max_faces: int | None = None, smooth: bool = True, progress=None) -> Extraction:
+            max_faces: int | None = None, smooth: bool = True, progress=None,
+            proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
-    pull towards predicted targets; ``max_faces`` is an optional hard cap.
+    pull towards predicted targets; ``max_faces`` is an optional hard cap; ``proxy``
+    an already computed ``proxy_mesh(sdf)`` (``(Vp, Fp)``, reused across LODs).
     """
     if tau <= 0 or not np.isfinite(tau):
         raise TriflowError(f"tau must be a positive number of voxels, got {tau}")
@@ -67,7 +69,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
         progress(name, 1.0)
         return out
 
-    Vp, Fp = stage("proxy", proxy_mesh, sdf)
+    Vp, Fp = proxy if proxy is not None else stage("proxy", proxy_mesh, sdf)
     if smooth:
         grid = stage("smoothing", smooth_targets, grid)
     X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
