@@ -1,0 +1,182 @@
+"""The Blender operators with the real bpy module (background mode, so ``execute``
+runs synchronously), registered from the source tree. Extraction at 64³ and 3 sampling
+steps keep each run to seconds; the bounds below hold at that resolution."""
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import triflow  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def addon():
+    triflow.register()
+    yield
+    triflow.unregister()
+
+
+@pytest.fixture()
+def scene():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    s = bpy.context.scene.triflow
+    s.resolution, s.steps, s.faces = 64, 3, 300
+    s.join_quads = False
+    return bpy.context.scene
+
+
+def _select(*objs, active=None):
+    bpy.ops.object.select_all(action="DESELECT")
+    for o in objs:
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = active or objs[0]
+
+
+def _data(obj):
+    me = obj.data
+    co = np.empty(3 * len(me.vertices))
+    me.vertices.foreach_get("co", co)
+    lv = np.empty(len(me.loops), np.int64)
+    me.loops.foreach_get("vertex_index", lv)
+    return co.tobytes() + lv.tobytes()
+
+
+def _tris(obj):
+    obj.data.calc_loop_triangles()
+    return len(obj.data.loop_triangles)
+
+
+def _valid(obj):
+    from triflow.extraction import metrics
+    me = obj.data
+    me.calc_loop_triangles()
+    F = np.empty(3 * len(me.loop_triangles), np.int64)
+    me.loop_triangles.foreach_get("vertices", F)
+    F = F.reshape(-1, 3)
+    assert len(F) >= 4 and metrics.edge_stats(F)["nonmanifold_edge_ratio"] == 0.0
+    assert not me.validate()
+
+
+def _suzanne():
+    bpy.ops.mesh.primitive_monkey_add(location=(1.0, 2.0, 0.5), rotation=(0.3, 0.0, 0.7))
+    ob = bpy.context.active_object
+    m = ob.modifiers.new("sub", "SUBSURF")
+    m.levels = 2
+    return ob
+
+
+def test_retopologize_suzanne_places_a_new_object_like_the_original(scene):
+    ob = _suzanne()
+    empty = bpy.data.objects.new("rig", None)
+    scene.collection.objects.link(empty)
+    empty.location = (0.0, 0.0, 3.0)
+    ob.parent = empty
+    before = _data(ob)
+    _select(ob)
+    assert bpy.ops.triflow.retopologize("INVOKE_DEFAULT") == {"FINISHED"}
+    new = bpy.data.objects["Suzanne_retopo"]
+    assert new.parent is empty and set(new.users_collection) == set(ob.users_collection)
+    assert np.allclose(np.array(new.matrix_world), np.array(ob.matrix_world))
+    _valid(new)
+    assert _tris(new) <= 1.1 * 300
+    assert _data(ob) == before and len(ob.modifiers) == 1
+    # geometry is where the original is, in world space
+    wn = np.array([new.matrix_world @ v.co for v in new.data.vertices])
+    ev = ob.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh()
+    wo = np.array([ob.matrix_world @ v.co for v in ev.vertices])
+    ext = np.ptp(wo, axis=0).max()
+    assert np.abs(wn.min(0) - wo.min(0)).max() < 0.05 * ext
+    assert np.abs(wn.max(0) - wo.max(0)).max() < 0.05 * ext
+
+
+def test_two_objects_curve_and_modifier_stack(scene):
+    bpy.ops.mesh.primitive_cube_add(location=(4, 0, 0))
+    cube = bpy.context.active_object
+    cube.modifiers.new("bevel", "BEVEL").width = 0.2
+    cube.modifiers.new("sub", "SUBSURF").levels = 1
+    bpy.ops.curve.primitive_bezier_circle_add(location=(-4, 0, 0))
+    curve = bpy.context.active_object
+    curve.data.bevel_depth = 0.3
+    _select(cube, curve)
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    for name in ("Cube_retopo", f"{curve.name}_retopo"):
+        _valid(bpy.data.objects[name])
+
+
+def test_lods_are_capped_and_collected(scene):
+    ob = _suzanne()
+    scene.triflow.lod_budgets = "400,120"
+    _select(ob)
+    assert bpy.ops.triflow.generate_lods() == {"FINISHED"}
+    coll = bpy.data.collections["Suzanne_LODs"]
+    names = sorted(o.name for o in coll.objects)
+    assert names == ["Suzanne_LOD0", "Suzanne_LOD1"]
+    assert _tris(bpy.data.objects["Suzanne_LOD0"]) <= 400
+    assert _tris(bpy.data.objects["Suzanne_LOD1"]) <= 120
+    for n in names:
+        _valid(bpy.data.objects[n])
+
+
+def test_transfer_keeps_the_guides_uvs(scene):
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    guide = bpy.context.active_object
+    guide.name = "cage"
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.quads_convert_to_tris()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    uv = np.empty(2 * len(guide.data.loops))
+    guide.data.uv_layers[0].data.foreach_get("uv", uv)
+    target = guide.copy()
+    target.data = guide.data.copy()
+    target.name = "sculpt"
+    scene.collection.objects.link(target)
+    target.modifiers.new("sub", "SUBSURF").levels = 3
+    target.modifiers["sub"].subdivision_type = "SIMPLE"
+    _select(target, guide, active=guide)
+    assert bpy.ops.triflow.transfer_topology() == {"FINISHED"}
+    out = bpy.data.objects["sculpt_retopo"]
+    assert len(out.data.polygons) == 12 and out.data.uv_layers
+    got = np.empty_like(uv)
+    out.data.uv_layers[0].data.foreach_get("uv", got)
+    assert np.array_equal(got, uv)
+
+
+@pytest.mark.parametrize("case", ["nothing", "camera", "empty mesh", "bad budgets"])
+def test_errors_leave_the_scene_unchanged(scene, case):
+    if case == "camera":
+        bpy.ops.object.camera_add()
+        _select(bpy.context.active_object)
+        match = "not geometry"
+    elif case == "empty mesh":
+        me = bpy.data.meshes.new("void")
+        ob = bpy.data.objects.new("void", me)
+        scene.collection.objects.link(ob)
+        _select(ob)
+        match = "no faces"
+    elif case == "bad budgets":
+        ob = _suzanne()
+        _select(ob)
+        scene.triflow.lod_budgets = "100,x"
+        match = "LOD budgets must be"
+    else:
+        bpy.ops.object.select_all(action="DESELECT")
+        match = "nothing selected"
+    names = sorted(o.name for o in bpy.data.objects)
+    meshes = len(bpy.data.meshes)
+    op = bpy.ops.triflow.generate_lods if case == "bad budgets" else bpy.ops.triflow.retopologize
+    with pytest.raises(RuntimeError, match=match):
+        op()
+    assert sorted(o.name for o in bpy.data.objects) == names and len(bpy.data.meshes) == meshes
+
+
+def test_undo_removes_the_result(scene):
+    ob = _suzanne()
+    _select(ob)
+    bpy.ops.ed.undo_push(message="before TriFlow")
+    # the UI runs operators with an undo push; from Python that is the second argument
+    assert bpy.ops.triflow.retopologize("EXEC_DEFAULT", True) == {"FINISHED"}
+    assert "Suzanne_retopo" in bpy.data.objects
+    with bpy.context.temp_override(window=bpy.context.window_manager.windows[0]):
+        bpy.ops.ed.undo()
+    assert "Suzanne_retopo" not in bpy.data.objects and "Suzanne" in bpy.data.objects

@@ -1,0 +1,261 @@
+"""The three operators: Retopologize, Generate LODs, Transfer Topology.
+
+Data form: the selection in, new objects out. Each operator first gathers every
+input (arrays through :mod:`.bridge`) and checks it, then runs the jobs, and only then
+creates objects — so an error leaves the scene exactly as it was. ``execute`` runs
+synchronously (background mode and batch, where timers never fire); ``invoke`` in the
+UI runs each job in a worker process (:mod:`.jobs`) under a modal timer with progress
+in the status bar, and ESC kills the worker and leaves the scene as it was.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import bpy
+
+from ..errors import TriflowError
+from . import bridge, prefs, props
+
+
+class _Request:
+    """One job: ``kind``, ``params``, ``arrays`` and what to build from its result."""
+
+    def __init__(self, kind, params, arrays, build):
+        self.kind, self.params, self.arrays, self.build = kind, params, arrays, build
+
+
+def _common(context) -> dict:
+    p = props.params(context.scene.triflow)
+    pr = prefs.get(context)
+    if pr is not None and pr.weights:
+        p["weights"] = bpy.path.abspath(pr.weights)
+    return p
+
+
+def _geometry_selection(context) -> list:
+    objs = list(context.selected_objects)
+    if not objs:
+        raise TriflowError("nothing selected: select one or more objects with geometry")
+    for o in objs:
+        bridge.check_object(o)
+    return objs
+
+
+def _finish(context, obj, src, V, F, arrays):
+    s = context.scene.triflow
+    if s.transfer_data:
+        bridge.assign_materials(obj, src, V, F, arrays["V"], arrays["F"], arrays["mat"])
+    bridge.finish(obj, src, quads=s.join_quads, sharp_angle=s.sharp_angle if s.mark_sharp else None,
+                  transfer=s.transfer_data)
+    if s.hide_original:
+        src.hide_set(True)
+
+
+class _TriflowOperator:
+    bl_options = {"REGISTER", "UNDO"}
+
+    def requests(self, context) -> list[_Request]:
+        raise NotImplementedError
+
+    # -- synchronous path ---------------------------------------------------------
+    def execute(self, context):
+        from ..tasks import run_task
+        try:
+            reqs = self.requests(context)
+            self._threads(context)
+            results = []
+            wm = context.window_manager
+            wm.progress_begin(0, len(reqs))
+            try:
+                for k, r in enumerate(reqs):
+                    results.append(run_task(r.kind, r.params, r.arrays, self._print_progress))
+                    wm.progress_update(k + 1)
+            finally:
+                wm.progress_end()
+        except TriflowError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self._build(context, reqs, results)
+
+    def _build(self, context, reqs, results):
+        made = []
+        for r, res in zip(reqs, results):
+            made += r.build(context, res)
+        for w in {str(w) for res in results for w in res.get("warnings", [])}:
+            self.report({"WARNING"}, w)
+        bpy.ops.object.select_all(action="DESELECT")
+        for o in made:
+            o.select_set(True)
+        if made:
+            context.view_layer.objects.active = made[0]
+        self.report({"INFO"}, f"TriFlow: made {', '.join(o.name for o in made)}")
+        return {"FINISHED"}
+
+    @staticmethod
+    def _print_progress(stage, fraction):
+        if bpy.app.background and fraction <= 0.0:
+            print(f"  triflow: {stage} ...", flush=True)
+
+    @staticmethod
+    def _threads(context):
+        pr = prefs.get(context)
+        if pr is not None and pr.threads:
+            import torch
+            torch.set_num_threads(int(pr.threads))
+
+    # -- modal path -----------------------------------------------------------------
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        from .jobs import Job
+        try:
+            self._reqs = self.requests(context)
+        except TriflowError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        pr = prefs.get(context)
+        self._python = bpy.path.abspath(pr.external_python) if pr and pr.external_python else None
+        self._env = dict(os.environ, TRIFLOW_THREADS=str(pr.threads)) if pr and pr.threads else None
+        self._results, self._job = [], None
+        self._start_next()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _start_next(self):
+        from .jobs import Job
+        r = self._reqs[len(self._results)]
+        self._job = Job(r.kind, r.params, r.arrays, python=self._python, env=self._env).start()
+
+    def _stop(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._job.cancel()
+            self._job.cleanup()
+            self._stop(context)
+            self.report({"WARNING"}, "TriFlow: cancelled; nothing was changed")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        st = self._job.poll()
+        n = len(self._reqs)
+        done = (len(self._results) + st.fraction) / n
+        context.window_manager.progress_update(int(100 * done))
+        context.workspace.status_text_set(f"TriFlow: {st.stage} ({100 * done:.0f} %) — ESC to cancel")
+        if st.state == "running":
+            return {"RUNNING_MODAL"}
+        try:
+            self._results.append(self._job.result())
+        except TriflowError as exc:
+            self._stop(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        finally:
+            self._job.cleanup()
+        if len(self._results) < n:
+            self._start_next()
+            return {"RUNNING_MODAL"}
+        self._stop(context)
+        return self._build(context, self._reqs, self._results)
+
+
+class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
+    """Retopologize each selected object with the learned model into <name>_retopo
+    (at most 10 % above the target face count)"""
+    bl_idname = "triflow.retopologize"
+    bl_label = "Retopologize"
+
+    def requests(self, context):
+        dg = context.evaluated_depsgraph_get()
+        reqs = []
+        for src in _geometry_selection(context):
+            V, F, mat = bridge.mesh_arrays(src, dg)
+            arrays = {"V": V, "F": F, "mat": mat}
+
+            def build(context, res, src=src, arrays=arrays):
+                obj = bridge.new_object(src, f"{src.name}_retopo", res["V"], res["F"])
+                _finish(context, obj, src, res["V"], res["F"], arrays)
+                return [obj]
+            p = _common(context)
+            p["max_faces"] = int(math.ceil(1.1 * p["faces"]))     # the slider is a budget
+            reqs.append(_Request("retopo", p, arrays, build))
+        return reqs
+
+
+class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
+    """Generate <name>_LOD0..n, each sampled for its own budget and capped at it"""
+    bl_idname = "triflow.generate_lods"
+    bl_label = "Generate LODs"
+
+    def requests(self, context):
+        budgets = props.budgets(context.scene.triflow.lod_budgets)
+        dg = context.evaluated_depsgraph_get()
+        reqs = []
+        for src in _geometry_selection(context):
+            V, F, mat = bridge.mesh_arrays(src, dg)
+            arrays = {"V": V, "F": F, "mat": mat}
+            p = {**_common(context), "budgets": budgets}
+            p.pop("faces")
+
+            def build(context, res, src=src, arrays=arrays):
+                coll = bpy.data.collections.new(f"{src.name}_LODs")
+                parent = src.users_collection[0] if src.users_collection else context.scene.collection
+                parent.children.link(coll)
+                out = []
+                for k in range(len(budgets)):
+                    obj = bridge.new_object(src, f"{src.name}_LOD{k}", res[f"V{k}"], res[f"F{k}"], coll)
+                    _finish(context, obj, src, res[f"V{k}"], res[f"F{k}"], arrays)
+                    out.append(obj)
+                return out
+            reqs.append(_Request("lods", p, arrays, build))
+        return reqs
+
+
+class TRIFLOW_OT_transfer_topology(_TriflowOperator, bpy.types.Operator):
+    """Re-fit the active object's topology (the guide) onto each other selected object"""
+    bl_idname = "triflow.transfer_topology"
+    bl_label = "Transfer Topology"
+
+    def requests(self, context):
+        guide = context.view_layer.objects.active
+        if guide is None or guide.type != "MESH":
+            raise TriflowError("the active object must be the guide mesh (an existing low-poly)")
+        targets = [o for o in context.selected_objects if o is not guide]
+        if not targets:
+            raise TriflowError("select the new geometry, then the guide mesh last (active)")
+        for o in targets:
+            bridge.check_object(o)
+        dg = context.evaluated_depsgraph_get()
+        gV, gF, _ = bridge.mesh_arrays(guide, dg)
+        if len(guide.data.polygons) != len(gF) or any(p.loop_total != 3 for p in guide.data.polygons):
+            keep_ok = False                    # quads in the guide: its faces cannot come back as is
+        else:
+            keep_ok = not guide.modifiers
+        p = _common(context)
+        params = {k: p[k] for k in ("resolution", "tau", "lambda_t")}
+        reqs = []
+        for src in targets:
+            V, F, mat = bridge.mesh_arrays(src, dg)
+            arrays = {"guide_V": gV, "guide_F": gF, "V": V, "F": F, "mat": mat}
+
+            def build(context, res, src=src, arrays=arrays):
+                name = f"{src.name}_retopo"
+                if keep_ok and bool(res["guide_faces_kept"][0]):
+                    return [bridge.copy_with_positions(guide, name, res["V"])]
+                obj = bridge.new_object(src, name, res["V"], res["F"])
+                _finish(context, obj, src, res["V"], res["F"], arrays)
+                return [obj]
+            reqs.append(_Request("transfer", params, arrays, build))
+        return reqs
+
+
+CLASSES = (TRIFLOW_OT_retopologize, TRIFLOW_OT_generate_lods, TRIFLOW_OT_transfer_topology)
