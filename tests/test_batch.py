@@ -1,0 +1,60 @@
+"""``batch.py`` under the bpy module: a folder of mixed formats with one broken file
+(extraction at 64³, 3 sampling steps)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("bpy")
+
+from triflow.examples import beveled_cube, sculpted  # noqa: E402
+from triflow.extraction import metrics  # noqa: E402
+from triflow.extraction.meshfile import read_mesh, write_mesh  # noqa: E402
+
+BATCH = Path(__file__).resolve().parents[1] / "batch.py"
+
+
+def _folder(tmp_path):
+    d = tmp_path / "in"
+    d.mkdir()
+    V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
+    for name, s in (("a.obj", 1.0), ("b.ply", 2.0), ("c.stl", 0.5), ("d.glb", 1.0)):
+        write_mesh(str(d / name), V * s, F)
+    (d / "broken.obj").write_text("v 1 2\nf 1 2 3 4 5\nthis is not an obj file\n")
+    return d
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, str(BATCH), "--", *args], capture_output=True, text=True,
+                          timeout=900, cwd=os.path.dirname(BATCH))
+
+
+def test_batch_mixed_formats_reports_the_broken_file(tmp_path):
+    d = _folder(tmp_path)
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+    out = tmp_path / "out"
+    r = _run("--input", str(d), "--output", str(out), "--faces", "300", "--resolution", "64", "--steps", "3")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAILED" in r.stdout and "broken.obj" in r.stdout
+    assert "batch: 4 of 5 assets done, 1 failed" in r.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["a_retopo.obj", "b_retopo.ply", "c_retopo.stl",
+                                                     "d_retopo.glb"]
+    for p in out.iterdir():
+        V, F = read_mesh(str(p))
+        assert 4 <= len(F) <= 330 and metrics.edge_stats(F)["nonmanifold_edge_ratio"] == 0.0
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == before
+
+
+def test_batch_shards_and_lods(tmp_path):
+    d = _folder(tmp_path)
+    out = tmp_path / "out"
+    r = _run("--input", str(d / "a.obj"), str(d / "b.ply"), str(d / "c.stl"), "--output", str(out),
+             "--lods", "200,60", "--resolution", "64", "--steps", "3", "--shard", "1/2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["b_LOD0.ply", "b_LOD1.ply"]
+    assert len(read_mesh(str(out / "b_LOD1.ply"))[1]) <= 60
+    bad = _run("--input", str(d), "--output", str(out), "--shard", "2/2")
+    assert bad.returncode == 2 and "--shard K/N needs 0 <= K < N" in bad.stderr

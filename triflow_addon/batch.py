@@ -1,0 +1,164 @@
+"""The batch job behind ``batch.py`` (module doc there): one line per asset, a
+summary, non-zero exit when any asset failed; a failing asset never stops the rest.
+
+Data form: file paths in and out; each asset is imported into an empty scene, its mesh
+objects' evaluated geometry merged in world space, retopologized in this process and
+exported with only the results selected.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import bpy
+
+from ..errors import TriflowError
+from . import bridge
+
+IMPORT = {".obj": ("wm", "obj_import"), ".ply": ("wm", "ply_import"), ".stl": ("wm", "stl_import"),
+          ".glb": ("import_scene", "gltf"), ".gltf": ("import_scene", "gltf"),
+          ".fbx": ("import_scene", "fbx")}
+
+
+def _op(pair):
+    return getattr(getattr(bpy.ops, pair[0]), pair[1])
+
+
+def export(path: str) -> None:
+    """Write the selected objects to ``path`` in the format of its extension."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".obj":
+        bpy.ops.wm.obj_export(filepath=path, export_selected_objects=True, export_materials=False)
+    elif ext == ".ply":
+        bpy.ops.wm.ply_export(filepath=path, export_selected_objects=True)
+    elif ext == ".stl":
+        bpy.ops.wm.stl_export(filepath=path, export_selected_objects=True)
+    elif ext in (".glb", ".gltf"):
+        bpy.ops.export_scene.gltf(filepath=path, use_selection=True,
+                                  export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE")
+    elif ext == ".fbx":
+        bpy.ops.export_scene.fbx(filepath=path, use_selection=True)
+    else:
+        raise TriflowError(f"cannot write {ext} files")
+
+
+def inputs(spec: list[str]) -> list[str]:
+    out = []
+    for s in spec:
+        if os.path.isdir(s):
+            out += sorted(os.path.join(s, f) for f in os.listdir(s) if os.path.splitext(f)[1].lower() in IMPORT)
+        else:
+            out.append(s)
+    return out
+
+
+def shard(items: list, text: str | None) -> list:
+    if not text:
+        return items
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise TriflowError(f"--shard must be K/N, got {text!r}") from None
+    if not (n >= 1 and 0 <= k < n):
+        raise TriflowError(f"--shard K/N needs 0 <= K < N, got {text!r}")
+    return items[k::n]
+
+
+def _merged(objs):
+    dg = bpy.context.evaluated_depsgraph_get()
+    Vs, Fs, off = [], [], 0
+    for o in objs:
+        V, F, _ = bridge.mesh_arrays(o, dg)
+        Vs.append(V)
+        Fs.append(F + off)
+        off += len(V)
+    import numpy as np
+    return np.concatenate(Vs), np.concatenate(Fs)
+
+
+def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
+    """Retopologize the geometry of ``objs`` as one asset; returns the written paths."""
+    from ..tasks import run_task
+    objs = [o for o in objs if o.type in bridge.GEOMETRY_TYPES]
+    if not objs:
+        raise TriflowError("no geometry in it")
+    V, F = _merged(objs)
+    common = {"resolution": a.resolution, "steps": a.steps, "seed": a.seed, "device": a.device,
+              "quad_ratio": a.quad_ratio, "weights": a.weights}
+    if a.lods:
+        budgets = [int(x) for x in a.lods.split(",")]
+        res = run_task("lods", {**common, "budgets": budgets}, {"V": V, "F": F})
+        meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"]) for k in range(len(budgets))]
+    else:
+        cap = a.max_faces or int(-(-11 * a.faces // 10))      # like the operator: ≤ 10 % over
+        res = run_task("retopo", {**common, "faces": a.faces, "max_faces": cap}, {"V": V, "F": F})
+        meshes = [(f"{stem}_retopo", res["V"], res["F"])]
+    written = []
+    for name, Vo, Fo in meshes:
+        me = bpy.data.meshes.new(name)
+        bridge.write_mesh(me, Vo, Fo)                     # world space: the asset's own frame
+        ob = bpy.data.objects.new(name, me)
+        bpy.context.scene.collection.objects.link(ob)
+        bpy.ops.object.select_all(action="DESELECT")
+        ob.select_set(True)
+        bpy.context.view_layer.objects.active = ob
+        path = os.path.join(outdir, name + ext)
+        export(path)
+        written.append(path)
+    return written
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[sys.argv.index("--") + 1:] if argv is None and "--" in sys.argv else (argv or [])
+    p = argparse.ArgumentParser(prog="blender -b --python batch.py --", description=__doc__.splitlines()[0])
+    p.add_argument("--input", nargs="*", default=None, help="mesh files or folders (default: the scene)")
+    p.add_argument("--output", required=True)
+    p.add_argument("--faces", type=int, default=6000)
+    p.add_argument("--max-faces", type=int, default=None, help="hard cap (default: faces + 10 %%)")
+    p.add_argument("--lods", default=None, help="comma-separated triangle caps")
+    p.add_argument("--quad-ratio", type=float, default=0.95)
+    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--weights", default=None)
+    p.add_argument("--shard", default=None, help="K/N: take every N-th asset from K")
+    p.add_argument("--format", default=".glb", help="output format for scene objects")
+    a = p.parse_args(argv)
+    os.makedirs(a.output, exist_ok=True)
+    try:
+        if a.input:
+            jobs = [(f, os.path.splitext(os.path.basename(f))[0], os.path.splitext(f)[1].lower())
+                    for f in shard(inputs(a.input), a.shard)]
+        else:
+            objs = [o for o in bpy.context.scene.objects if o.type in bridge.GEOMETRY_TYPES]
+            jobs = [(o.name, o.name, a.format) for o in shard(objs, a.shard)]
+    except TriflowError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    failed = 0
+    for k, (src, stem, ext) in enumerate(jobs):
+        t0 = time.perf_counter()
+        try:
+            if a.input:
+                if ext not in IMPORT:
+                    raise TriflowError(f"cannot read {ext or 'extension-less'} files")
+                bpy.ops.wm.read_factory_settings(use_empty=True)
+                try:
+                    _op(IMPORT[ext])(filepath=os.path.abspath(src))
+                except RuntimeError as exc:             # the importer's own report
+                    raise TriflowError(f"could not import: {str(exc).strip().splitlines()[-1]}") from None
+                objs = list(bpy.context.scene.objects)
+            else:
+                objs = [bpy.context.scene.objects[src]]
+            written = run_asset(objs, stem, ext, a.output, a)
+            print(f"[{k + 1}/{len(jobs)}] ok     {src} → {', '.join(os.path.basename(w) for w in written)} "
+                  f"({time.perf_counter() - t0:.1f} s)", flush=True)
+        except TriflowError as exc:
+            failed += 1
+            print(f"[{k + 1}/{len(jobs)}] FAILED {src}: {exc}", flush=True)
+    print(f"batch: {len(jobs) - failed} of {len(jobs)} assets done, {failed} failed", flush=True)
+    return 1 if failed else 0
