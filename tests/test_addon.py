@@ -180,3 +180,23 @@ def test_undo_removes_the_result(scene):
     with bpy.context.temp_override(window=bpy.context.window_manager.windows[0]):
         bpy.ops.ed.undo()
     assert "Suzanne_retopo" not in bpy.data.objects and "Suzanne" in bpy.data.objects
+
+
+def test_weights_that_fail_to_load_are_reported(scene, tmp_path, monkeypatch):
+    import shutil
+    from types import SimpleNamespace
+    from triflow.model.generate import BUNDLED
+    from triflow.triflow_addon import prefs
+    bad = tmp_path / "w"
+    shutil.copytree(BUNDLED, bad, ignore=shutil.ignore_patterns("*.ckpt.pt", "*.png"))
+    raw = bytearray((bad / "flow.safetensors").read_bytes())
+    raw[100] ^= 0xFF
+    (bad / "flow.safetensors").write_bytes(bytes(raw))
+    monkeypatch.setattr(prefs, "get", lambda context: SimpleNamespace(
+        weights=str(bad), threads=0, external_python="", device="CPU"))
+    ob = _suzanne()
+    _select(ob)
+    names = sorted(o.name for o in bpy.data.objects)
+    with pytest.raises(RuntimeError, match="does not match its recorded sha256"):
+        bpy.ops.triflow.retopologize()
+    assert sorted(o.name for o in bpy.data.objects) == names

@@ -31,6 +31,8 @@ def _common(context) -> dict:
     pr = prefs.get(context)
     if pr is not None and pr.weights:
         p["weights"] = bpy.path.abspath(pr.weights)
+    if pr is not None and p["device"] == "auto":
+        p["device"] = pr.device.lower()
     return p
 
 

@@ -7,7 +7,7 @@ the add-on's package, whatever name Blender gives it).
 from __future__ import annotations
 
 import bpy
-from bpy.props import IntProperty, StringProperty
+from bpy.props import EnumProperty, IntProperty, StringProperty
 
 ADDON = __package__.rpartition(".")[0]
 
@@ -15,6 +15,11 @@ ADDON = __package__.rpartition(".")[0]
 class TriflowPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON
 
+    device: EnumProperty(name="Default Device", default="AUTO",
+                         items=[("AUTO", "Auto", "CUDA, then MPS, then CPU"), ("CPU", "CPU", ""),
+                                ("CUDA", "CUDA", "NVIDIA (needs a CUDA torch: see External Python)"),
+                                ("MPS", "MPS", "Apple GPU")],
+                         description="Used when the panel's device is Auto")
     threads: IntProperty(name="Threads", default=0, min=0, max=256,
                          description="CPU threads for the model (0 = all)")
     external_python: StringProperty(
@@ -25,6 +30,7 @@ class TriflowPreferences(bpy.types.AddonPreferences):
 
     def draw(self, context):
         col = self.layout.column()
+        col.prop(self, "device")
         col.prop(self, "threads")
         col.prop(self, "external_python")
         col.prop(self, "weights")
