@@ -16,7 +16,7 @@ import numpy as np
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
 from .extraction.pipeline import Extraction, extract
-from .extraction.sdf import voxel_sdf
+from .extraction.sdf import thin_voxels, voxel_sdf
 
 
 @dataclass
@@ -26,6 +26,16 @@ class Retopo:
     extraction: Extraction
     warnings: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+
+
+def thin_warning(sdf) -> list[str]:
+    """A warning when parts of the input are thinner than ~2 voxels of ``sdf``'s grid."""
+    n = thin_voxels(sdf)
+    inside = int(np.count_nonzero(sdf.values < 0))
+    if n == 0 or n < 0.005 * max(inside, 1):
+        return []
+    return [f"parts thinner than ~2 voxels at {sdf.resolution}³ ({n:,} voxels) cannot be resolved "
+            f"and may merge or vanish; raise the resolution (512 resolves half as thin)"]
 
 
 def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
@@ -74,6 +84,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
         lo, hi = models.faces_range
         warn = [] if lo <= b <= hi else [f"{b} faces is outside the range the model was trained on ({lo}–{hi})"]
+        warn += thin_warning(sdf_e) if k == 0 else []
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
@@ -113,6 +124,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     gen = torch.Generator().manual_seed(int(seed))
     grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen)
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
+    warnings += thin_warning(sdf_e)
     ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress)
     timings.update(ex.timings)
     return Retopo(ex.V, ex.F, ex, warnings, timings)

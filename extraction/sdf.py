@@ -331,3 +331,31 @@ def _face_components(F, n_vertices):
                    shape=(n_vertices, n_vertices))
     lab_v = connected_components(g, directed=False)[1]
     return lab_v[F[:, 0]].astype(np.int64)
+
+
+def thin_voxels(sdf: SparseSDF) -> int:
+    """Inside band voxels on a run of at most 2 inside voxels bounded by outside band
+    voxels along some axis: the solid there is thinner than about 2 voxels, so the grid
+    cannot resolve it. Thickened open sheets are not counted."""
+    keys = sdf.keys()
+    order = np.argsort(keys)
+    sk, sv = keys[order], sdf.values[order]
+    inside = sdf.values < 0
+    if sdf.sheet is not None:
+        inside &= ~sdf.sheet
+    c = sdf.coords[inside].astype(np.int64)
+    R = sdf.resolution
+
+    def outside(ax, step):
+        q = c.copy()
+        q[:, ax] += step
+        ok = (q[:, ax] >= 0) & (q[:, ax] < R)
+        k = linear_keys(np.clip(q, 0, R - 1), R)
+        pos = np.searchsorted(sk, k).clip(0, len(sk) - 1)
+        return ok & (sk[pos] == k) & (sv[pos] > 0)
+
+    thin = np.zeros(len(c), bool)
+    for ax in range(3):
+        o = {d: outside(ax, d) for d in (-2, -1, 1, 2)}
+        thin |= (o[-1] & o[1]) | (o[-1] & o[2]) | (o[-2] & o[1])
+    return int(np.count_nonzero(thin))

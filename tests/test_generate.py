@@ -95,3 +95,11 @@ def test_cuda_matches_cpu(tiny):
                     reason="no MPS device on this machine")
 def test_mps_matches_cpu(tiny):
     _same_on("mps", tiny)
+
+
+def test_thin_input_is_warned_about(tiny):
+    import trimesh
+    plate = trimesh.creation.box(extents=(1.0, 1.0, 0.02))   # ~1 voxel at 64³
+    r = retopo(np.asarray(plate.vertices, float), np.asarray(plate.faces, np.int64), 100,
+               resolution=64, steps=1, models=load_models(tiny, "cpu"))
+    assert any("thinner than ~2 voxels at 64³" in w for w in r.warnings)

@@ -226,3 +226,14 @@ def test_qem_report_counts_what_it_did():
     assert rep.faces == len(r.F) == rep.faces_after_regions
     assert rep.collapses > 0 and rep.passes[0] >= 1 and rep.passes[1] == 0
     assert set(rep.rejected) == {"link", "tetrahedron", "fold", "stale"}
+
+
+def test_thin_parts_are_counted_at_64():
+    import trimesh
+    from triflow.extraction.sdf import thin_voxels
+    thin = trimesh.creation.box(extents=(1.0, 1.0, 0.02))       # ~1 voxel at 64³
+    thick = trimesh.creation.box(extents=(1.0, 1.0, 0.3))       # ~17 voxels
+    a = voxel_sdf(np.asarray(thin.vertices, float), np.asarray(thin.faces, np.int64), 64)
+    b = voxel_sdf(np.asarray(thick.vertices, float), np.asarray(thick.faces, np.int64), 64)
+    assert thin_voxels(a) == int(np.count_nonzero(a.values < 0)) > 0
+    assert thin_voxels(b) == 0
