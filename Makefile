@@ -47,3 +47,11 @@ bench: setup
 
 clean:
 	rm -rf $(VENV) .numba_cache out
+
+# Blender extension zips, one per platform (wheels cached in out/wheels; see tools/build_extension.py)
+EXT_PLATFORMS ?= linux-x64,windows-x64,macos-arm64
+EXT_OUT       ?= out/extension
+
+.PHONY: extension
+extension: setup
+	$(PY) tools/build_extension.py --platforms $(EXT_PLATFORMS) --out $(EXT_OUT)

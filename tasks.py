@@ -8,7 +8,7 @@ dict of arrays in; a dict of arrays out. World-space ``V (n,3) float64``,
   ``resolution``, ``max_faces``, ``steps``, ``seed``, ``device``, ``weights``,
   ``tau``, ``lambda_t`` → ``V, F``.
 * ``lods``: arrays ``V, F``; params ``budgets`` (list of ints) and the same options →
-  ``V0, F0, V1, F1, …``.
+  ``V0, F0, V1, F1, …`` (and ``warnings``, as for ``retopo``).
 * ``transfer``: arrays ``guide_V, guide_F, V, F``; params optional ``resolution``,
   ``max_faces``, ``tau``, ``lambda_t`` → ``V, F`` and ``guide_faces_kept (1,) bool``.
 
@@ -37,9 +37,11 @@ def run_task(kind: str, params: dict, arrays: dict, progress=None) -> dict:
         return {"V": r.V, "F": r.F, "warnings": np.array(r.warnings, dtype=str)}
     if kind == "lods":
         from .retopo import lods
-        out = {}
+        out, warn = {}, []
         for k, r in enumerate(lods(arrays["V"], arrays["F"], params["budgets"], progress=progress, **opts)):
             out[f"V{k}"], out[f"F{k}"] = r.V, r.F
+            warn += [w for w in r.warnings if w not in warn]
+        out["warnings"] = np.array(warn, dtype=str)
         return out
     from .extraction.pipeline import transfer_topology
     t = transfer_topology(arrays["guide_V"], arrays["guide_F"], arrays["V"], arrays["F"],
