@@ -55,3 +55,8 @@ EXT_OUT       ?= out/extension
 .PHONY: extension
 extension: setup
 	$(PY) tools/build_extension.py --platforms $(EXT_PLATFORMS) --out $(EXT_OUT)
+
+# click-to-object time in Blender (bpy module) beside Decimate and QuadriFlow
+.PHONY: bench-blender
+bench-blender: setup
+	$(PY) -m triflow.triflow_addon.bench_blender --faces 500000 --target 5000 --out out/bench_blender.md
