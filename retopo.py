@@ -16,6 +16,7 @@ import numpy as np
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
 from .extraction.pipeline import Extraction, extract
+from .extraction.proxy import proxy_mesh
 from .extraction.sdf import thin_voxels, voxel_sdf
 
 
@@ -57,7 +58,6 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     input and the proxy."""
     import torch
 
-    from .extraction.proxy import proxy_mesh
     from .model.generate import load_models, predict_nvf
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
@@ -93,9 +93,15 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,
-           progress=None) -> Retopo:
+           progress=None, reuse: dict | None = None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
-    the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field."""
+    the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field.
+
+    ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
+    the proxy of the last call; a call with the same input and conditions only
+    re-extracts (a new λ_t or cap takes a second)."""
+    import hashlib
+
     import torch
 
     from .model.generate import load_models, predict_nvf
@@ -114,6 +120,13 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
         progress(name, 1.0)
         return out
 
+    key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
+           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device))
+    if reuse is not None and reuse.get("key") == key:
+        sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
+        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
+                     proxy=proxy)
+        return Retopo(ex.V, ex.F, ex, warnings, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
     lo, hi = models.faces_range
     if not lo <= faces <= hi:
@@ -125,6 +138,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen)
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
-    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress)
+    proxy = stage("proxy", proxy_mesh, sdf_e)
+    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
+                 proxy=proxy)
+    if reuse is not None:
+        reuse.clear()
+        reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))
     timings.update(ex.timings)
     return Retopo(ex.V, ex.F, ex, warnings, timings)

@@ -25,15 +25,17 @@ KINDS = ("retopo", "lods", "transfer")
 _MODEL_OPTS = ("quad_ratio", "resolution", "steps", "seed", "device", "weights", "tau", "lambda_t")
 
 
-def run_task(kind: str, params: dict, arrays: dict, progress=None) -> dict:
-    """Run one job (module doc) and return its arrays."""
+def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict | None = None) -> dict:
+    """Run one job (module doc) and return its arrays. ``reuse`` (retopo only): see
+    :func:`triflow.retopo.retopo` — a repeated call with new ``lambda_t``/``max_faces``
+    only re-extracts."""
     if kind not in KINDS:
         raise TriflowError(f"unknown job kind {kind!r}; expected one of {', '.join(KINDS)}")
     opts = {k: params[k] for k in _MODEL_OPTS if params.get(k) is not None}
     if kind == "retopo":
         from .retopo import retopo
         r = retopo(arrays["V"], arrays["F"], params["faces"], max_faces=params.get("max_faces"),
-                   progress=progress, **opts)
+                   progress=progress, reuse=reuse, **opts)
         return {"V": r.V, "F": r.F, "warnings": np.array(r.warnings, dtype=str)}
     if kind == "lods":
         from .retopo import lods

@@ -200,3 +200,20 @@ def test_weights_that_fail_to_load_are_reported(scene, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="does not match its recorded sha256"):
         bpy.ops.triflow.retopologize()
     assert sorted(o.name for o in bpy.data.objects) == names
+
+
+def test_redo_with_a_new_lambda_reuses_the_field(scene, monkeypatch):
+    ob = _suzanne()
+    _select(ob)
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    first = bpy.data.objects["Suzanne_retopo"]
+    n1 = len(first.data.polygons)
+    bpy.data.objects.remove(first)
+    # the second run must not sample again: make sampling impossible
+    from triflow.model import generate
+    monkeypatch.setattr(generate, "predict_nvf", lambda *a, **k: (_ for _ in ()).throw(AssertionError))
+    _select(bpy.data.objects["Suzanne"])
+    assert bpy.ops.triflow.retopologize(lambda_t=2.0, join_quads=True, mark_sharp=False) == {"FINISHED"}
+    again = bpy.data.objects["Suzanne_retopo"]
+    _valid(again)
+    assert any(len(p.vertices) == 4 for p in again.data.polygons) or len(again.data.polygons) != n1

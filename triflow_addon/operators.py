@@ -8,22 +8,28 @@ UI runs each job in a worker process (:mod:`.jobs`) under a modal timer with pro
 in the status bar, and ESC kills the worker and leaves the scene as it was.
 """
 
-from __future__ import annotations
 
 import math
 import os
 
 import bpy
+from bpy.props import BoolProperty, FloatProperty
 
 from ..errors import TriflowError
 from . import bridge, prefs, props
 
 
 class _Request:
-    """One job: ``kind``, ``params``, ``arrays`` and what to build from its result."""
+    """One job: ``kind``, ``params``, ``arrays`` and what to build from its result;
+    ``reuse`` keeps a retopo job's field, band and proxy for the redo panel."""
 
-    def __init__(self, kind, params, arrays, build):
+    def __init__(self, kind, params, arrays, build, reuse=None):
         self.kind, self.params, self.arrays, self.build = kind, params, arrays, build
+        self.reuse = reuse
+
+
+#: per source object, the last synchronous retopo's sampled field, band and proxy
+_REUSE: dict = {}
 
 
 def _common(context) -> dict:
@@ -45,11 +51,13 @@ def _geometry_selection(context) -> list:
     return objs
 
 
-def _finish(context, obj, src, V, F, arrays):
+def _finish(context, obj, src, V, F, arrays, op=None):
     s = context.scene.triflow
+    quads = op.setting(context, "join_quads") if op else s.join_quads
+    sharp = op.setting(context, "mark_sharp") if op else s.mark_sharp
     if s.transfer_data:
         bridge.assign_materials(obj, src, V, F, arrays["V"], arrays["F"], arrays["mat"])
-    bridge.finish(obj, src, quads=s.join_quads, sharp_angle=s.sharp_angle if s.mark_sharp else None,
+    bridge.finish(obj, src, quads=quads, sharp_angle=s.sharp_angle if sharp else None,
                   transfer=s.transfer_data)
     if s.hide_original:
         src.hide_set(True)
@@ -72,7 +80,8 @@ class _TriflowOperator:
             wm.progress_begin(0, len(reqs))
             try:
                 for k, r in enumerate(reqs):
-                    results.append(run_task(r.kind, r.params, r.arrays, self._print_progress))
+                    results.append(run_task(r.kind, r.params, r.arrays, self._print_progress,
+                                            **({"reuse": r.reuse} if r.reuse is not None else {})))
                     wm.progress_update(k + 1)
             finally:
                 wm.progress_end()
@@ -176,6 +185,22 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
     bl_idname = "triflow.retopologize"
     bl_label = "Retopologize"
 
+    # the redo panel offers only what re-uses the cached field (a re-extraction in a
+    # second); a new face count, seed or resolution goes through the panel again
+    lambda_t: FloatProperty(name="λt (topology weight)", default=0.1, min=0.0, max=10.0)
+    join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
+    mark_sharp: BoolProperty(name="Smooth by Angle", default=True)
+
+    def setting(self, context, name):
+        """The operator's value once set (redo panel, invoke), else the scene's."""
+        return getattr(self, name) if self.properties.is_property_set(name) else getattr(context.scene.triflow, name)
+
+    def invoke(self, context, event):
+        for name in ("lambda_t", "join_quads", "mark_sharp"):
+            if not self.properties.is_property_set(name):
+                setattr(self, name, getattr(context.scene.triflow, name))
+        return super().invoke(context, event)
+
     def requests(self, context):
         dg = context.evaluated_depsgraph_get()
         reqs = []
@@ -185,11 +210,12 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
 
             def build(context, res, src=src, arrays=arrays):
                 obj = bridge.new_object(src, f"{src.name}_retopo", res["V"], res["F"])
-                _finish(context, obj, src, res["V"], res["F"], arrays)
+                _finish(context, obj, src, res["V"], res["F"], arrays, self)
                 return [obj]
             p = _common(context)
             p["max_faces"] = int(math.ceil(1.1 * p["faces"]))     # the slider is a budget
-            reqs.append(_Request("retopo", p, arrays, build))
+            p["lambda_t"] = float(self.setting(context, "lambda_t"))
+            reqs.append(_Request("retopo", p, arrays, build, _REUSE.setdefault(src.name, {})))
         return reqs
 
 
