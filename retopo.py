@@ -90,16 +90,31 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     return out
 
 
+def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
+    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy)
+    best, t = ex, tau
+    while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
+        t *= 2
+        ex = extract(sdf_e, grid, tau=t, lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy)
+        if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
+            best = ex
+    return best
+
+
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,
-           progress=None, reuse: dict | None = None) -> Retopo:
+           progress=None, reuse: dict | None = None, match_faces: bool = False) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field.
 
     ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
     the proxy of the last call; a call with the same input and conditions only
-    re-extracts (a new λ_t or cap takes a second)."""
+    re-extracts (a new λ_t or cap takes a second).
+
+    ``match_faces``: when the field implies fewer than 90 % of ``faces``, re-extract the
+    same field with larger root thresholds (2τ, 4τ, … up to 4 voxels: more roots, more
+    vertices) and keep the extraction closest to ``faces``; the cap still holds."""
     import hashlib
 
     import torch
@@ -124,8 +139,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
-                     proxy=proxy)
+        ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
         return Retopo(ex.V, ex.F, ex, warnings, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
     lo, hi = models.faces_range
@@ -139,8 +153,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_mesh, sdf_e)
-    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
-                 proxy=proxy)
+    ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))

@@ -6,7 +6,7 @@ dict of arrays in; a dict of arrays out. World-space ``V (n,3) float64``,
 
 * ``retopo``: arrays ``V, F``; params ``faces``, optional ``quad_ratio``,
   ``resolution``, ``max_faces``, ``steps``, ``seed``, ``device``, ``weights``,
-  ``tau``, ``lambda_t`` → ``V, F``.
+  ``tau``, ``lambda_t``, ``match_faces`` → ``V, F``.
 * ``lods``: arrays ``V, F``; params ``budgets`` (list of ints) and the same options →
   ``V0, F0, V1, F1, …`` (and ``warnings``, as for ``retopo``).
 * ``transfer``: arrays ``guide_V, guide_F, V, F``; params optional ``resolution``,
@@ -23,6 +23,7 @@ from .errors import TriflowError
 
 KINDS = ("retopo", "lods", "transfer")
 _MODEL_OPTS = ("quad_ratio", "resolution", "steps", "seed", "device", "weights", "tau", "lambda_t")
+_RETOPO_OPTS = ("match_faces",)
 
 
 def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict | None = None) -> dict:
@@ -34,8 +35,9 @@ def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict |
     opts = {k: params[k] for k in _MODEL_OPTS if params.get(k) is not None}
     if kind == "retopo":
         from .retopo import retopo
+        extra = {k: params[k] for k in _RETOPO_OPTS if params.get(k) is not None}
         r = retopo(arrays["V"], arrays["F"], params["faces"], max_faces=params.get("max_faces"),
-                   progress=progress, reuse=reuse, **opts)
+                   progress=progress, reuse=reuse, **opts, **extra)
         return {"V": r.V, "F": r.F, "warnings": np.array(r.warnings, dtype=str)}
     if kind == "lods":
         from .retopo import lods

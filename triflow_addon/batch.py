@@ -94,7 +94,8 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
         meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"]) for k in range(len(budgets))]
     else:
         cap = a.max_faces or int(-(-11 * a.faces // 10))      # like the operator: ≤ 10 % over
-        res = run_task("retopo", {**common, "faces": a.faces, "max_faces": cap}, {"V": V, "F": F})
+        res = run_task("retopo", {**common, "faces": a.faces, "max_faces": cap, "match_faces": True},
+                       {"V": V, "F": F})
         meshes = [(f"{stem}_retopo", res["V"], res["F"])]
     written = []
     for name, Vo, Fo in meshes:

@@ -214,6 +214,7 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
                 return [obj]
             p = _common(context)
             p["max_faces"] = int(math.ceil(1.1 * p["faces"]))     # the slider is a budget
+            p["match_faces"] = True                                 # and a target: ±10 %
             p["lambda_t"] = float(self.setting(context, "lambda_t"))
             reqs.append(_Request("retopo", p, arrays, build, _REUSE.setdefault(src.name, {})))
         return reqs
