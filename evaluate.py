@@ -14,7 +14,9 @@ Two parts.
    ``--densify`` ³, default 256); TriFlow's ``retopo`` (asked for the artist mesh's
    triangle count, *no* cap) and each peer (fast-simplification, meshoptimizer's
    ``simplify`` with an unbounded error, so it always reaches the budget) get that
-   dense mesh and that budget. Per method: the share of outputs with 0 non-manifold
+   dense mesh and that budget; "triflow (matched, cap +10 %)" is the same sampled field
+   extracted as the Blender operator does (root thresholds raised until ≥ 90 % of the
+   budget, capped 10 % above it; its time includes the first run's). Per method: the share of outputs with 0 non-manifold
    edges, face-count error ``(faces − budget) / budget`` (mean and mean absolute),
    Chamfer to the artist mesh (the metrics module's definition: mean two-sided surface
    distance, units of the artist mesh's bounding-box size), quad ratio (metrics
@@ -124,14 +126,21 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
     name = os.path.splitext(os.path.basename(path))[0]
     rows = []
     t0 = time.perf_counter()
+    reuse = {}
     try:
-        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models)
+        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse)
         row = {"method": "triflow", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
                **{f"t_{k}": v for k, v in r.timings.items()}}
     except TriflowError as exc:
         row = {"method": "triflow", "failed": str(exc)}
     row["seconds"] = time.perf_counter() - t0
     rows.append(row)
+    if reuse:       # the same field, as the Blender operator uses it: matched to the budget, capped
+        t0 = time.perf_counter()
+        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
+                   reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True)
+        rows.append({"method": "triflow (matched, cap +10 %)", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
+                     "seconds": time.perf_counter() - t0 + rows[-1]["seconds"]})
     for peer, fn in PEERS.items():
         t0 = time.perf_counter()
         try:

@@ -143,7 +143,7 @@ def test_transfer_keeps_the_guides_uvs(scene):
     assert np.array_equal(got, uv)
 
 
-@pytest.mark.parametrize("case", ["nothing", "camera", "empty mesh", "bad budgets"])
+@pytest.mark.parametrize("case", ["nothing", "camera", "empty mesh", "degenerate mesh", "bad budgets"])
 def test_errors_leave_the_scene_unchanged(scene, case):
     if case == "camera":
         bpy.ops.object.camera_add()
@@ -155,6 +155,13 @@ def test_errors_leave_the_scene_unchanged(scene, case):
         scene.collection.objects.link(ob)
         _select(ob)
         match = "no faces"
+    elif case == "degenerate mesh":
+        me = bpy.data.meshes.new("flat")
+        me.from_pydata([(0, 0, 0), (1, 0, 0), (2, 0, 0), (3, 0, 0)], [], [(0, 1, 2), (1, 2, 3)])
+        ob = bpy.data.objects.new("flat", me)
+        scene.collection.objects.link(ob)
+        _select(ob)
+        match = "degenerate"
     elif case == "bad budgets":
         ob = _suzanne()
         _select(ob)
