@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
-from .extraction.pipeline import Extraction, extract
+from .extraction.pipeline import Extraction, extract, stager
 from .extraction.proxy import proxy_mesh
 from .extraction.sdf import thin_voxels, voxel_sdf
 
@@ -124,16 +124,8 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
     V, F = check_mesh(V, F)
     resolution = check_resolution(resolution)
-    progress = progress or (lambda stage, fraction: None)
     timings, warnings = {}, []
-
-    def stage(name, fn, *args, **kw):
-        progress(name, 0.0)
-        t0 = time.perf_counter()
-        out = fn(*args, **kw)
-        timings[name] = time.perf_counter() - t0
-        progress(name, 1.0)
-        return out
+    stage = stager(timings, progress)
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
            faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device))

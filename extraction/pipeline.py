@@ -28,6 +28,21 @@ def _silent(stage: str, fraction: float) -> None:
     pass
 
 
+def stager(timings: dict, progress=None):
+    """``stage(name, fn, *args, **kw)``: calls ``fn`` between ``progress(name, 0)`` and
+    ``progress(name, 1)`` and records its wall time in ``timings[name]``."""
+    progress = progress or _silent
+
+    def stage(name, fn, *args, **kw):
+        progress(name, 0.0)
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        timings[name] = time.perf_counter() - t0
+        progress(name, 1.0)
+        return out
+    return stage
+
+
 @dataclass
 class Extraction:
     """Result of :func:`extract`: world-space ``V (n,3)``, ``F (m,3)`` and what happened."""
@@ -58,17 +73,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
         raise TriflowError(f"lambda_t must be >= 0, got {lambda_t}")
     if max_faces is not None and (int(max_faces) != max_faces or max_faces < 4):
         raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
-    progress = progress or _silent
     timings = {}
-
-    def stage(name, fn, *args, **kw):
-        progress(name, 0.0)
-        t0 = time.perf_counter()
-        out = fn(*args, **kw)
-        timings[name] = time.perf_counter() - t0
-        progress(name, 1.0)
-        return out
-
+    stage = stager(timings, progress)
     Vp, Fp = proxy if proxy is not None else stage("proxy", proxy_mesh, sdf)
     if smooth:
         grid = stage("smoothing", smooth_targets, grid)

@@ -77,7 +77,12 @@ def new_object(src, name: str, V, F, collection=None):
     (same parent, transform and collections, or ``collection`` when given)."""
     me = bpy.data.meshes.new(name)
     write_mesh(me, _to_local(src, V), F)
-    obj = bpy.data.objects.new(name, me)
+    return _place(bpy.data.objects.new(name, me), src, collection)
+
+
+def _place(obj, src, collection=None):
+    """Link ``obj`` into ``collection`` (default: ``src``'s collections) with ``src``'s
+    parent and transform."""
     colls = [collection] if collection is not None else (list(src.users_collection) or
                                                          [bpy.context.scene.collection])
     for c in colls:
@@ -105,13 +110,7 @@ def copy_with_positions(guide, name: str, V):
             kb.data.foreach_set("co", (new + (cur - old)).astype(np.float32))
     me.vertices.foreach_set("co", np.ascontiguousarray(_to_local(guide, V), np.float32).ravel())
     me.update()
-    obj = bpy.data.objects.new(name, me)
-    for c in (list(guide.users_collection) or [bpy.context.scene.collection]):
-        c.objects.link(obj)
-    obj.parent = guide.parent
-    obj.parent_type = guide.parent_type
-    obj.matrix_parent_inverse = guide.matrix_parent_inverse.copy()
-    obj.matrix_basis = guide.matrix_basis.copy()
+    obj = _place(bpy.data.objects.new(name, me), guide)
     for vg in guide.vertex_groups:
         obj.vertex_groups.new(name=vg.name)
     return obj
