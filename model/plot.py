@@ -6,25 +6,9 @@ values are positive, a grey frame, the curve in blue, a running mean in orange).
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import numpy as np
 
-
-def _png(path: str, img: np.ndarray) -> None:
-    h, w, _ = img.shape
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
-
-    def chunk(tag, data):
-        return (struct.pack(">I", len(data)) + tag + data
-                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
-
-    with open(path, "wb") as fh:
-        fh.write(b"\x89PNG\r\n\x1a\n")
-        fh.write(chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)))
-        fh.write(chunk(b"IDAT", zlib.compress(raw, 6)))
-        fh.write(chunk(b"IEND", b""))
+from ..render import write_png as _png
 
 
 def _line(img, x0, y0, x1, y1, color):
