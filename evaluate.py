@@ -1,7 +1,9 @@
 """``python -m triflow.evaluate``: the learned model and its peers on the validation split.
 
 Data form: artist meshes (the committed split's validation files) in; a table on
-stdout and ``OUT/results.csv`` (one row per input and method) + ``OUT/summary.md`` out.
+stdout and ``OUT/results.csv`` (one row per input and method), ``OUT/summary.md`` and
+``OUT/sheets/<input>.png`` (artist mesh, dense input and every output, shaded with a black
+wireframe, through one camera) out.
 
 Two parts.
 
@@ -116,8 +118,10 @@ def network_quality(models, samples) -> dict:
 
 
 # ---------------------------------------------------------------- end to end
-def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0) -> list[dict]:
-    """Rows (one per method) for one artist mesh."""
+def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
+                  sheet_dir: str | None = None) -> list[dict]:
+    """Rows (one per method) for one artist mesh; with ``sheet_dir``, also its contact
+    sheet ``sheet_dir/<name>.png`` (artist mesh, dense input, each method; one camera)."""
     from .extraction.pipeline import densify
     from .retopo import retopo
     Vref, Fref = check_mesh(*read_mesh(path))
@@ -125,12 +129,14 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
     Vd, Fd = densify(Vref, Fref, densify_res)
     name = os.path.splitext(os.path.basename(path))[0]
     rows = []
+    outputs = {"artist mesh": (Vref, Fref), "dense input": (Vd, Fd)}
     t0 = time.perf_counter()
     reuse = {}
     try:
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse)
         row = {"method": "triflow", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
                **{f"t_{k}": v for k, v in r.timings.items()}}
+        outputs["triflow"] = (r.V, r.F)
     except TriflowError as exc:
         row = {"method": "triflow", "failed": str(exc)}
     row["seconds"] = time.perf_counter() - t0
@@ -141,18 +147,39 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
                    reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True)
         rows.append({"method": "triflow (matched, cap +10 %)", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
                      "seconds": time.perf_counter() - t0 + rows[-1]["seconds"]})
+        outputs["triflow (matched, cap +10 %)"] = (r.V, r.F)
     for peer, fn in PEERS.items():
         t0 = time.perf_counter()
         try:
             Vs, Fs = fn(Vd, Fd, budget)
             row = {"method": peer, **mesh_metrics(Vs, Fs, Vref, Fref, budget)}
+            outputs[peer] = (Vs, Fs)
         except Exception as exc:  # a peer's own failure is a recorded result, not a crash
             row = {"method": peer, "failed": f"{type(exc).__name__}: {exc}"}
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)
     for r_ in rows:
         r_.update(input=name, budget=budget, dense_faces=len(Fd))
+    if sheet_dir:
+        write_sheet(os.path.join(sheet_dir, f"{name}.png"), outputs, rows)
     return rows
+
+
+def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> None:
+    """One row of pictures: each mesh of ``outputs`` ({label: (V, F)}) through the
+    artist mesh's camera, captioned with its triangle count and Chamfer."""
+    from .render import View, render, sheet, write_png
+    view = View.fit(outputs["artist mesh"][0][np.unique(outputs["artist mesh"][1])])
+    by = {r["method"]: r for r in rows}
+    imgs, caps = [], []
+    for label, (V, F) in outputs.items():
+        imgs.append(render(V, F, view, size))
+        r = by.get(label, {})
+        sub = f"{len(F)} tris" + (f" ch {r['chamfer']:.4f}" if "chamfer" in r else "")
+        caps.append([label.replace("fast-simplification", "fast-simpl").replace(" (matched, cap +10 %)",
+                                                                              " matched"), sub])
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    write_png(path, sheet(imgs, caps))
 
 
 def summarise(rows) -> list[dict]:
@@ -205,6 +232,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--cache", default="~/.cache/triflow/samples", help="prepared samples (networks part)")
     p.add_argument("--no-networks", action="store_true")
+    p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
     a = p.parse_args(argv)
     from .model.data import keep, prepare_file
     from .model.generate import load_models
@@ -221,7 +249,8 @@ def main(argv=None) -> int:
         print(f"networks: {net}", file=sys.stderr)
     rows = []
     for k, f in enumerate(files):
-        rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed)
+        rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
+                           None if a.no_sheets else os.path.join(a.out, "sheets"))
         rows += rs
         print(f"[{k + 1}/{len(files)}] {os.path.basename(f)} budget {rs[0]['budget']}: " + "; ".join(
             f"{r['method']} {r.get('faces', 'FAILED')} f, ch {r.get('chamfer', float('nan')):.4f}, "
