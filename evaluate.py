@@ -22,7 +22,9 @@ Two parts.
    edges, face-count error ``(faces − budget) / budget`` (mean and mean absolute),
    Chamfer to the artist mesh (the metrics module's definition: mean two-sided surface
    distance, units of the artist mesh's bounding-box size), quad ratio (metrics
-   module), and wall time; for TriFlow also the time per stage.
+   module), share of slivers (smallest angle < 10°), share of valence-6 vertices (the
+   full valence histogram 0…≥12 is in results.csv) and wall time; for TriFlow also the
+   time per stage.
 
 ``--limit K --seed S`` takes a seeded subset of the validation files.
 """
@@ -83,12 +85,14 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
     """The per-output numbers of the module doc."""
     if len(F) == 0:
         return {"faces": 0, "manifold": False, "face_error": -1.0, "chamfer": float("nan"),
-                "quad_ratio": 0.0}
+                "quad_ratio": 0.0, "slivers": 1.0, "valence6": 0.0, "valence_hist": ""}
     es = metrics.edge_stats(F)
     ch, _ = metrics.chamfer_hausdorff(V, F, Vref, Fref, n_samples=10000, seed=0)
+    hist = metrics.valence_histogram(F, 12)
     return {"faces": int(len(F)), "manifold": es["nonmanifold_edge_ratio"] == 0.0,
             "face_error": (len(F) - budget) / budget, "chamfer": float(ch),
-            "quad_ratio": float(metrics.quad_ratio(V, F))}
+            "quad_ratio": float(metrics.quad_ratio(V, F)), "slivers": metrics.sliver_share(V, F),
+            "valence6": float(hist[6] / max(hist.sum(), 1)), "valence_hist": " ".join(map(str, hist))}
 
 
 # --------------------------------------------------------------- networks
@@ -194,6 +198,7 @@ def summarise(rows) -> list[dict]:
                     "face_error_mean": float(np.mean(fe)), "face_error_mean_abs": float(np.mean(np.abs(fe))),
                     "chamfer_mean": float(np.nanmean([r["chamfer"] for r in ok])) if ok else np.nan,
                     "quad_ratio_mean": float(np.mean([r["quad_ratio"] for r in ok])) if ok else np.nan,
+                    "slivers_mean": float(np.mean([r["slivers"] for r in ok])) if ok else np.nan,
                     "seconds_mean": float(np.mean([r["seconds"] for r in rs]))})
     return out
 
@@ -207,12 +212,13 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str)
                   f"| {net['samples']} | {net['sdf_error_voxels']:.3f} | {net['nvf_cosine']:.3f} | "
                   f"{net['nvf_cosine_near']:.3f} |", ""]
     lines += ["## End to end (dense marching-cubes input, the artist mesh's triangle budget)", "",
-              "| method | inputs | failed | 0 non-manifold edges | face error mean | mean abs | Chamfer | quad ratio | s / input |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| method | inputs | failed | 0 non-manifold edges | face error mean | mean abs | Chamfer | quad ratio | slivers | s / input |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in summ:
         lines.append(f"| {s['method']} | {s['inputs']} | {s['failed']} | {100 * s['manifold_share']:.0f} % | "
                      f"{100 * s['face_error_mean']:+.1f} % | {100 * s['face_error_mean_abs']:.1f} % | "
-                     f"{s['chamfer_mean']:.5f} | {s['quad_ratio_mean']:.3f} | {s['seconds_mean']:.1f} |")
+                     f"{s['chamfer_mean']:.5f} | {s['quad_ratio_mean']:.3f} | {100 * s['slivers_mean']:.0f} % | "
+                     f"{s['seconds_mean']:.1f} |")
     if stage_times:
         lines += ["", "TriFlow mean CPU time per stage (s): " +
                   ", ".join(f"{k} {v:.2f}" for k, v in stage_times.items())]

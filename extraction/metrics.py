@@ -371,6 +371,42 @@ def components(F):
     return int(len(np.unique(lab[np.unique(F)])))
 
 
+def sliver_share(V, F, min_angle_deg=10.0):
+    """Fraction of faces whose smallest interior angle is below ``min_angle_deg``.
+
+    Angles from the edge vectors at each corner (``arccos`` of the normalised dot
+    product); a degenerate face (a zero-length edge) counts as a sliver. An empty
+    ``F`` gives 0.0.
+    """
+    V, F = _check_mesh(V, F)
+    if len(F) == 0:
+        return 0.0
+    P = V[F]
+    ang = []
+    for k in range(3):
+        a = P[:, (k + 1) % 3] - P[:, k]
+        b = P[:, (k + 2) % 3] - P[:, k]
+        na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        c = np.einsum("ij,ij->i", a, b) / np.maximum(na * nb, 1e-300)
+        ang.append(np.where((na > 0) & (nb > 0), np.degrees(np.arccos(np.clip(c, -1, 1))), 0.0))
+    return float(np.mean(np.min(ang, axis=0) < min_angle_deg))
+
+
+def valence_histogram(F, max_valence=12):
+    """``(max_valence+1,) int64`` counts of referenced vertices by valence (number of
+    distinct neighbours along edges); the last bin holds valence ≥ ``max_valence``."""
+    F = _check_faces(F)
+    out = np.zeros(max_valence + 1, np.int64)
+    if len(F) == 0:
+        return out
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    e = e[e[:, 0] != e[:, 1]]
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    val = np.bincount(e.ravel(), minlength=int(F.max()) + 1)[np.unique(F)]
+    np.add.at(out, np.minimum(val, max_valence), 1)
+    return out
+
+
 def winding_consistency(F):
     """Fraction of manifold interior edges with consistently oriented faces.
 

@@ -420,3 +420,21 @@ def test_kernels_run_as_plain_python():
     kern = getattr(metrics._forest_matching_kernel, "py_func", metrics._forest_matching_kernel)
     sel = kern(n, indptr, nbr, eid, q)
     assert int(sel.sum()) == nx_reference(n, edges, q)[0]
+
+
+def test_sliver_share_and_valence_by_hand():
+    from triflow.extraction.metrics import sliver_share, valence_histogram
+    # an equilateral triangle (60° everywhere) and a 5°-sharp one
+    V = np.array([[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0],
+                  [0, 0, 1], [1, 0, 1], [0.5, np.tan(np.radians(5.0)) * 0.5, 1]], float)
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    assert sliver_share(V, F) == 0.5
+    assert sliver_share(V, F, min_angle_deg=4.0) == 0.0
+    # tetrahedron: four vertices of valence 3
+    T = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    h = valence_histogram(T, max_valence=6)
+    assert h.tolist() == [0, 0, 0, 4, 0, 0, 0]
+    # a fan of 8 triangles around vertex 0: valence 8 in the ≥ 6 bin, rim vertices 4 (closed fan)
+    fan = np.array([[0, 1 + k, 1 + (k + 1) % 8] for k in range(8)])
+    h = valence_histogram(fan, max_valence=6)
+    assert h[6] == 1 and h[3] == 8

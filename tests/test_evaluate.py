@@ -1,0 +1,35 @@
+"""The evaluation's bookkeeping on a tiny input at 64³: every method gets a row, a
+failing peer is recorded as failed (not a crash), the sheet is a real picture, and the
+summary numbers are the rows' means."""
+
+import numpy as np
+
+from triflow import evaluate
+from triflow.examples import beveled_cube
+from triflow.extraction.meshfile import write_mesh
+from triflow.model.generate import load_models
+
+
+def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
+    V, F = beveled_cube()
+    src = tmp_path / "cage.ply"
+    write_mesh(str(src), V, F)
+
+    def broken(V, F, faces):
+        raise RuntimeError("this peer always fails")
+    monkeypatch.setitem(evaluate.PEERS, "broken-peer", broken)
+    rows = evaluate.evaluate_file(str(src), load_models(device="cpu"), densify_res=64, resolution=64,
+                                  steps=3, sheet_dir=str(tmp_path / "sheets"))
+    methods = [r["method"] for r in rows]
+    assert methods[0] == "triflow" and "meshoptimizer" in methods and "broken-peer" in methods
+    bad = next(r for r in rows if r["method"] == "broken-peer")
+    assert bad["failed"] == "RuntimeError: this peer always fails"
+    ok = [r for r in rows if "failed" not in r]
+    assert all(r["budget"] == 44 and 0.0 <= r["slivers"] <= 1.0 for r in ok)
+    png = (tmp_path / "sheets" / "cage.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    summ = {s["method"]: s for s in evaluate.summarise(rows)}
+    assert summ["broken-peer"]["failed"] == 1 and summ["broken-peer"]["inputs"] == 1
+    mo = next(r for r in rows if r["method"] == "meshoptimizer")
+    assert np.isclose(summ["meshoptimizer"]["face_error_mean"], mo["face_error"])
+    assert "| broken-peer | 1 | 1 |" in evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
