@@ -26,7 +26,11 @@ Two parts.
    full valence histogram 0…≥12 is in results.csv) and wall time; for TriFlow also the
    time per stage.
 
-``--limit K --seed S`` takes a seeded subset of the validation files.
+``python -m triflow.evaluate [DIR_OR_FILES] [--faces N | --reference] [--densify R]
+[--limit K --seed S] [--resume]``: without inputs, the validation split (reference
+mode); ``--faces N`` takes the inputs as dense meshes with budget N; ``--limit K --seed
+S`` takes a seeded subset; results.csv is rewritten after every input and ``--resume``
+skips the inputs already in it.
 """
 
 from __future__ import annotations
@@ -123,17 +127,25 @@ def network_quality(models, samples) -> dict:
 
 # ---------------------------------------------------------------- end to end
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
-                  sheet_dir: str | None = None) -> list[dict]:
-    """Rows (one per method) for one artist mesh; with ``sheet_dir``, also its contact
-    sheet ``sheet_dir/<name>.png`` (artist mesh, dense input, each method; one camera)."""
+                  sheet_dir: str | None = None, faces: int | None = None) -> list[dict]:
+    """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
+    ``sheet_dir/<name>.png`` (reference, dense input, each method; one camera).
+
+    Without ``faces`` the input is an artist mesh (reference mode): it is densified at
+    ``densify_res``³ and the budget is its own triangle count. With ``faces`` the input
+    *is* the dense mesh, the budget is ``faces`` and outputs are compared with it."""
     from .extraction.pipeline import densify
     from .retopo import retopo
     Vref, Fref = check_mesh(*read_mesh(path))
-    budget = len(Fref)
-    Vd, Fd = densify(Vref, Fref, densify_res)
+    if faces is None:
+        budget = len(Fref)
+        Vd, Fd = densify(Vref, Fref, densify_res)
+        outputs = {"artist mesh": (Vref, Fref), "dense input": (Vd, Fd)}
+    else:
+        budget, (Vd, Fd) = int(faces), (Vref, Fref)
+        outputs = {"input": (Vref, Fref)}
     name = os.path.splitext(os.path.basename(path))[0]
     rows = []
-    outputs = {"artist mesh": (Vref, Fref), "dense input": (Vd, Fd)}
     t0 = time.perf_counter()
     reuse = {}
     try:
@@ -173,7 +185,8 @@ def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> 
     """One row of pictures: each mesh of ``outputs`` ({label: (V, F)}) through the
     artist mesh's camera, captioned with its triangle count and Chamfer."""
     from .render import View, render, sheet, write_png
-    view = View.fit(outputs["artist mesh"][0][np.unique(outputs["artist mesh"][1])])
+    ref = next(iter(outputs.values()))
+    view = View.fit(ref[0][np.unique(ref[1])])
     by = {r["method"]: r for r in rows}
     imgs, caps = [], []
     for label, (V, F) in outputs.items():
@@ -225,8 +238,39 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str)
     return "\n".join(lines) + "\n"
 
 
+def _write_csv(path: str, rows: list[dict]) -> None:
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path + ".tmp", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
+def _typed(r: dict) -> dict:
+    """A results.csv row with its numbers and booleans back; empty cells dropped."""
+    out = {}
+    for k, v in r.items():
+        if v == "":
+            continue
+        if v in ("True", "False"):
+            out[k] = v == "True"
+            continue
+        try:
+            out[k] = float(v) if k not in ("input", "method", "failed", "valence_hist") else v
+        except ValueError:
+            out[k] = v
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("inputs", nargs="*", help="mesh files or folders (default: the validation split)")
+    p.add_argument("--faces", type=int, default=None,
+                   help="the inputs are dense meshes and this is every method's budget")
+    p.add_argument("--reference", action="store_true",
+                   help="the inputs are artist meshes: densify each, budget = its triangle count (default)")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run from OUT/results.csv")
     p.add_argument("--data", default=DEFAULT_DATA, help="the training data directory (its meshes/)")
     p.add_argument("--out", default="out/eval")
     p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation files")
@@ -243,33 +287,49 @@ def main(argv=None) -> int:
     from .model.data import keep, prepare_file
     from .model.generate import load_models
     models = load_models(a.weights, a.device)
-    files = validation_files(a.data, a.limit, a.seed)
+    if a.faces is not None and a.reference:
+        p.error("--faces and --reference exclude each other")
+    if a.inputs:
+        files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
+                       if os.path.splitext(f)[1].lower() in (".obj", ".ply", ".stl", ".glb", ".off"))
+        files += [f for f in a.inputs if not os.path.isdir(f)]
+        if a.limit and a.limit < len(files):
+            files = sorted(np.random.default_rng(a.seed).choice(files, a.limit, replace=False).tolist())
+    else:
+        files = validation_files(a.data, a.limit, a.seed)
     os.makedirs(a.out, exist_ok=True)
+    results = os.path.join(a.out, "results.csv")
+    done_rows = []
+    if a.resume and os.path.exists(results):
+        with open(results, newline="") as fh:
+            done_rows = [_typed(r) for r in csv.DictReader(fh)]
+    done = {r["input"] for r in done_rows}
     net = None
-    if not a.no_networks:
+    if not a.no_networks and not a.inputs:
         from .model.data import load_sample
         cache = os.path.expanduser(a.cache)
         samples = [load_sample(prepare_file(f, cache, models.resolution))
                    for f in validation_files(a.data)]          # every validation mesh: cheap
         net = network_quality(models, [s for s in samples if keep(s) is None])
         print(f"networks: {net}", file=sys.stderr)
-    rows = []
+    rows = list(done_rows)
     for k, f in enumerate(files):
+        if os.path.splitext(os.path.basename(f))[0] in done:
+            continue
         rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
-                           None if a.no_sheets else os.path.join(a.out, "sheets"))
+                           None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces)
         rows += rs
+        _write_csv(results, rows)                       # after every input: --resume can continue
         print(f"[{k + 1}/{len(files)}] {os.path.basename(f)} budget {rs[0]['budget']}: " + "; ".join(
             f"{r['method']} {r.get('faces', 'FAILED')} f, ch {r.get('chamfer', float('nan')):.4f}, "
             f"q {r.get('quad_ratio', float('nan')):.2f}" for r in rs), file=sys.stderr, flush=True)
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(os.path.join(a.out, "results.csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
-    header = (f"{len(files)} validation meshes of `model/split.csv` (seed {a.seed}, limit {a.limit}); "
-              f"densified at {a.densify}³; TriFlow extraction at {a.resolution}³, {a.steps} steps; "
+    what = (f"{len(files)} inputs, every method asked for {a.faces} triangles" if a.faces else
+            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `model/split.csv`'} "
+            f"(seed {a.seed}, limit {a.limit}), densified at {a.densify}³, budget = the artist mesh's count")
+    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps} steps; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
     md = markdown(net, summarise(rows), stage, header)
     with open(os.path.join(a.out, "summary.md"), "w") as fh:

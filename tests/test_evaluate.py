@@ -33,3 +33,20 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
     mo = next(r for r in rows if r["method"] == "meshoptimizer")
     assert np.isclose(summ["meshoptimizer"]["face_error_mean"], mo["face_error"])
     assert "| broken-peer | 1 | 1 |" in evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
+
+
+def test_dense_inputs_and_resume(tmp_path):
+    import csv
+    from triflow.examples import sculpted
+    V, F = sculpted(*beveled_cube(), subdivisions=2, seed=0)
+    (tmp_path / "in").mkdir()
+    write_mesh(str(tmp_path / "in" / "blob.ply"), V, F)
+    args = [str(tmp_path / "in"), "--faces", "60", "--resolution", "64", "--steps", "2",
+            "--out", str(tmp_path / "out"), "--no-sheets"]
+    assert evaluate.main(args) == 0
+    rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
+    assert {r["budget"] for r in rows} == {"60"} and {r["input"] for r in rows} == {"blob"}
+    n = len(rows)
+    assert evaluate.main(args + ["--resume"]) == 0          # nothing left to do
+    assert len(list(csv.DictReader(open(tmp_path / "out" / "results.csv")))) == n
+    assert "every method asked for 60 triangles" in (tmp_path / "out" / "summary.md").read_text()
