@@ -29,6 +29,12 @@ class _Progress:
             print(f" done in {dt:6.2f} s", file=self.stream, flush=True)
 
 
+def _thickened_note(ex) -> None:
+    if ex.thickened:
+        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
+              file=sys.stderr)
+
+
 def _cmd_retopo(a) -> int:
     from .extraction.meshfile import read_mesh, write_mesh
     from .retopo import retopo
@@ -45,9 +51,7 @@ def _cmd_retopo(a) -> int:
     ex = r.extraction
     print(f"wrote {a.output}: {len(r.V):,} vertices, {len(r.F):,} triangles "
           f"({ex.regions:,} regions; stopped by {ex.qem.reached}; {sum(r.timings.values()):.1f} s)")
-    if ex.thickened:
-        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
-              file=sys.stderr)
+    _thickened_note(ex)
     return 0
 
 
@@ -67,9 +71,7 @@ def _cmd_transfer(a) -> int:
     print(f"wrote {a.output}: {len(r.V):,} vertices, {len(r.F):,} triangles ({kept}; "
           f"{r.kept_vertices}/{len(gV)} guide vertices, {r.kept_faces}/{len(gF)} guide faces; "
           f"stopped by {ex.qem.reached})")
-    if ex.thickened:
-        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
-              file=sys.stderr)
+    _thickened_note(ex)
     return 0
 
 

@@ -29,6 +29,15 @@ class Retopo:
     timings: dict = field(default_factory=dict)
 
 
+def range_warning(models, faces: int) -> list[str]:
+    """A warning when ``faces`` is outside the face counts the model was trained on."""
+    lo, hi = models.faces_range
+    if lo <= faces <= hi:
+        return []
+    return [f"{faces} faces is outside the range the model was trained on ({lo}–{hi}); "
+            f"the result may not follow it"]
+
+
 def thin_warning(sdf) -> list[str]:
     """A warning when parts of the input are thinner than ~2 voxels of ``sdf``'s grid."""
     n = thin_voxels(sdf)
@@ -82,9 +91,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         gen = torch.Generator().manual_seed(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen)
         ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
-        lo, hi = models.faces_range
-        warn = [] if lo <= b <= hi else [f"{b} faces is outside the range the model was trained on ({lo}–{hi})"]
-        warn += thin_warning(sdf_e) if k == 0 else []
+        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else [])
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
@@ -134,10 +141,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
         ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
         return Retopo(ex.V, ex.F, ex, warnings, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
-    lo, hi = models.faces_range
-    if not lo <= faces <= hi:
-        warnings.append(f"{faces} faces is outside the range the model was trained on "
-                        f"({lo}–{hi}); the result may not follow it")
+    warnings += range_warning(models, faces)
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
     gen = torch.Generator().manual_seed(int(seed))

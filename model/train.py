@@ -118,16 +118,10 @@ def _latent_batch(cache, indices, device):
     return z, torch.cat(cs)[order].to(device)
 
 
-def latent_stats(samples, sdf_ae, vae, resolution, n: int = 32) -> tuple[list, list]:
-    """Per-channel mean and std of the NVF VAE's posterior mean over the first ``n`` samples."""
-    zs = []
-    with torch.no_grad():
-        for i in range(min(n, len(samples))):
-            _, x_nvf, _ = batch(samples, [i], "NVFVAE", resolution)
-            dev = next(vae.parameters()).device
-            x_nvf = SparseVoxels(x_nvf.coords.to(dev), x_nvf.feats.to(dev), x_nvf.resolution)
-            zs.append(vae.encode(x_nvf)[0].cpu())
-    z = torch.cat(zs)
+def latent_stats(cache, n: int = 32) -> tuple[list, list]:
+    """Per-channel mean and std of the NVF VAE's posterior mean over the first ``n``
+    encoded samples of ``cache`` (``[(z, c), …]`` from :func:`encode_latents`)."""
+    z = torch.cat([zc[0].feats for zc in cache[:n]])
     return z.mean(0).tolist(), z.std(0).clamp_min(1e-3).tolist()
 
 
@@ -158,14 +152,14 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         for m in (sdf_ae, vae):
             m.requires_grad_(False)
         frozen = (sdf_ae, vae)
-        if "latent_mean" not in args:
-            args["latent_mean"], args["latent_std"] = latent_stats(samples, sdf_ae, vae, resolution)
         # the un-augmented latents of every sample, once; augmented ones are encoded on the fly
         cache = []
         for k in range(len(samples)):
             xs, xn, _ = batch(samples, [k], name_cls, resolution)
             z, c = encode_latents(sdf_ae, vae, _to(xs, device), _to(xn, device))
             cache.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
+        if "latent_mean" not in args:
+            args["latent_mean"], args["latent_std"] = latent_stats(cache)
     torch.manual_seed(cfg.get("seed", 0))      # identical initial weights on every rank
     model = REGISTRY[name_cls](**args).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))

@@ -120,7 +120,6 @@ class _TriflowOperator:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        from .jobs import Job
         try:
             self._reqs = self.requests(context)
         except TriflowError as exc:
