@@ -7,7 +7,7 @@ export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
 
 DATA   ?= ../shared/data/train
 
-.PHONY: setup test demo bench train evaluate clean
+.PHONY: setup test demo bench train evaluate eval clean
 
 setup: $(STAMP)
 
@@ -41,6 +41,14 @@ train: setup out/meshes.npz
 
 evaluate: setup
 	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
+	$(PY) tools/readme_eval.py out/eval --block validation40 \
+	    --command "python -m triflow.evaluate --limit 40 --seed 0 --out out/eval"
+
+# the bundled evaluation set (eval_meshes/, 4 artist meshes); rewrites the README's table and sheet
+eval: setup
+	$(PY) -m triflow.evaluate eval_meshes --out out/eval-bundled
+	$(PY) tools/readme_eval.py out/eval-bundled --block bundled --command "make eval" \
+	    --sheet 0ad__skeletal_rhino
 
 bench: setup
 	$(PY) -m triflow.bench --out out/bench.md

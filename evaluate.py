@@ -1,36 +1,33 @@
-"""``python -m triflow.evaluate``: the learned model and its peers on the validation split.
+"""``python -m triflow.evaluate``: TriFlow beside its peers, in numbers and pictures.
 
-Data form: artist meshes (the committed split's validation files) in; a table on
-stdout and ``OUT/results.csv`` (one row per input and method), ``OUT/summary.md`` and
-``OUT/sheets/<input>.png`` (artist mesh, dense input and every output, shaded with a black
-wireframe, through one camera) out.
+Data form: mesh files in (artist meshes, or dense meshes with ``--faces``); out, in
+``--out``: ``results.csv`` (one row per input and method, rewritten after every input),
+``summary.md`` (per method and metric: mean and median, failures, valences, every
+definition written out), ``sheets/<input>.png`` (reference, then each method, shaded
+with a black wireframe through one camera) and ``summary.png`` (the sheets as one grid).
 
 Two parts.
 
-1. **Networks** on the prepared samples of *all* validation meshes (after the training
-   filters) at the model grid: SDF-AE error
-   (mean |ŝdf − sdf| in voxels over the band), NVF-VAE direction cosine
-   (mean cos(d̂, d) over band voxels, decoding the posterior mean), also where
-   |t| ≤ 1.5 voxels (near a vertex).
-2. **End to end**: each artist mesh is densified (marching cubes of its SDF at
-   ``--densify`` ³, default 256); TriFlow's ``retopo`` (asked for the artist mesh's
-   triangle count, *no* cap) and each peer (fast-simplification, meshoptimizer's
-   ``simplify`` with an unbounded error, so it always reaches the budget) get that
-   dense mesh and that budget; "triflow (matched, cap +10 %)" is the same sampled field
-   extracted as the Blender operator does (root thresholds raised until ≥ 90 % of the
-   budget, capped 10 % above it; its time includes the first run's). Per method: the share of outputs with 0 non-manifold
-   edges, face-count error ``(faces − budget) / budget`` (mean and mean absolute),
-   Chamfer to the artist mesh (the metrics module's definition: mean two-sided surface
-   distance, units of the artist mesh's bounding-box size), quad ratio (metrics
-   module), share of slivers (smallest angle < 10°), share of valence-6 vertices (the
-   full valence histogram 0…≥12 is in results.csv) and wall time; for TriFlow also the
-   time per stage.
+1. **Networks** (validation split only) on the prepared samples of *all* validation
+   meshes (after the training filters) at the model grid: SDF-AE error (mean
+   |ŝdf − sdf| in voxels over the band), NVF-VAE direction cosine (mean cos(d̂, d) over
+   band voxels, decoding the posterior mean), also where |t| ≤ 1.5 voxels.
+2. **End to end**: every method gets the same dense mesh and the same triangle budget:
+   TriFlow's ``retopo`` (no cap), "triflow (matched, cap +10 %)" (the same sampled field
+   extracted as the Blender operator does), and the peers of :data:`PEERS` —
+   fast-simplification, meshoptimizer's ``simplify`` (unbounded error), Instant Meshes
+   and Blender's QuadriFlow (each asked for budget / 2 quads), ACVD (budget / 2
+   clusters) and Blender's Decimate (collapse). A peer whose module is missing is
+   skipped with a note in the summary; a peer that raises or refuses is a *failed* row.
+   The metrics and their definitions are :data:`METRICS` (also written into summary.md);
+   wall time and peak memory come from :class:`measured`.
 
-``python -m triflow.evaluate [DIR_OR_FILES] [--faces N | --reference] [--densify R]
-[--limit K --seed S] [--resume]``: without inputs, the validation split (reference
-mode); ``--faces N`` takes the inputs as dense meshes with budget N; ``--limit K --seed
-S`` takes a seeded subset; results.csv is rewritten after every input and ``--resume``
-skips the inputs already in it.
+Inputs: without any, the committed split's validation meshes. In reference mode (the
+default, ``--reference``) each input is an artist mesh: it is densified (marching cubes
+of its SDF at ``--densify``³, default 256), the budget is its triangle count and every
+output is compared with it. With ``--faces N`` the inputs are the dense meshes, the
+budget is N and outputs are compared with their input. ``--limit K --seed S`` takes a
+seeded subset; ``--resume`` skips the inputs already in results.csv.
 """
 
 from __future__ import annotations
@@ -82,21 +79,172 @@ def meshoptimizer(V, F, faces):
     return V[used], Fs.reshape(-1, 3)
 
 
-PEERS = {"fast-simplification": fast_simplification, "meshoptimizer": meshoptimizer}
+def instant_meshes(V, F, faces):
+    """Instant Meshes (``pyinstantmeshes``), quad-dominant, asked for ``faces // 2`` quads;
+    deterministic mode; its console output silenced; the result comes back triangulated."""
+    import pyinstantmeshes as pim
+    with _quiet_stdout():
+        Vs, Fs = pim.remesh(np.ascontiguousarray(V, np.float32), np.ascontiguousarray(F, np.int32),
+                            target_face_count=max(1, faces // 2), deterministic=True)
+    Fs = np.asarray(Fs, np.int64)
+    if Fs.ndim != 2 or Fs.shape[1] != 3:
+        raise ValueError(f"Instant Meshes returned faces of shape {Fs.shape}")
+    return np.asarray(Vs, np.float64), Fs
+
+
+def acvd(V, F, faces):
+    """ACVD (``pyacvd``): ``faces // 2`` Voronoi clusters (a closed genus-0 surface with
+    n vertices has 2n − 4 triangles)."""
+    import warnings
+    import pyacvd
+    import pyvista as pv
+    cells = np.hstack([np.full((len(F), 1), 3, np.int64), np.asarray(F, np.int64)]).ravel()
+    with warnings.catch_warnings():          # pyacvd 0.4.0 uses a deprecated pyvista accessor
+        warnings.simplefilter("ignore")
+        cl = pyacvd.Clustering(pv.PolyData(np.asarray(V, np.float64), cells))
+        cl.cluster(max(4, faces // 2))
+        out = cl.create_mesh()
+    Fs = np.asarray(out.faces, np.int64).reshape(-1, 4)
+    if not (Fs[:, 0] == 3).all():
+        raise ValueError("ACVD returned non-triangles")
+    return np.asarray(out.points, np.float64), Fs[:, 1:]
+
+
+def blender_decimate(V, F, faces):
+    """Blender's Decimate modifier (collapse), through the bpy module."""
+    from .triflow_addon import peers
+    return peers.decimate(V, F, faces)
+
+
+def blender_quadriflow(V, F, faces):
+    """Blender's QuadriFlow remesh, ``faces // 2`` quads after a merge by distance; a
+    refusal raises and is recorded as a failure."""
+    from .triflow_addon import peers
+    return peers.quadriflow(V, F, faces)
+
+
+#: name -> (function, the module it needs): every peer gets the dense input and the budget
+PEERS = {"fast-simplification": (fast_simplification, "fast_simplification"),
+         "meshoptimizer": (meshoptimizer, "meshoptimizer"),
+         "instant meshes": (instant_meshes, "pyinstantmeshes"),
+         "acvd": (acvd, "pyacvd"),
+         "blender decimate": (blender_decimate, "bpy"),
+         "blender quadriflow": (blender_quadriflow, "bpy")}
+
+
+def available_peers() -> tuple[dict, list[str]]:
+    """``({name: function}, notes)``: the peers whose module imports here; a note for
+    each one skipped (never replaced by anything else)."""
+    import importlib.util
+    ok, notes = {}, []
+    for name, (fn, module) in PEERS.items():
+        if importlib.util.find_spec(module) is None:
+            notes.append(f"{name} skipped: the module `{module}` is not installed here")
+        else:
+            ok[name] = fn
+    return ok, notes
+
+
+class _quiet_stdout:
+    """Silence a C library's prints to file descriptor 1 for the ``with`` block."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 1)
+        os.close(null)
+
+    def __exit__(self, *exc):
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+
+
+class measured:
+    """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``,
+    the peak resident set size during the block above the resident size at its start
+    (Linux: the kernel's high-water mark, reset at entry through ``/proc/self/clear_refs``,
+    so memory of C/C++ libraries counts). Where that is unavailable, the peak of the
+    allocations Python's ``tracemalloc`` sees (numpy's included, C++ libraries' not);
+    ``.how`` says which."""
+
+    def __enter__(self):
+        self.how = "rss"
+        try:
+            _trim_heap()
+            self._base = _status_kib("VmRSS")
+            with open("/proc/self/clear_refs", "w") as fh:
+                fh.write("5")
+        except OSError:
+            import tracemalloc
+            self.how = "tracemalloc"
+            tracemalloc.start()
+            tracemalloc.reset_peak()
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.seconds = time.perf_counter() - self._t0
+        if self.how == "rss":
+            self.peak_mib = max(0, _status_kib("VmHWM") - self._base) / 1024.0
+        else:
+            import tracemalloc
+            self.peak_mib = tracemalloc.get_traced_memory()[1] / 2**20
+            tracemalloc.stop()
+
+
+def _trim_heap() -> None:
+    """Give freed heap memory back to the system (glibc ``malloc_trim``), so a method's
+    allocations show in the resident size instead of reusing pages an earlier one freed."""
+    import ctypes
+    import ctypes.util
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+_WARM: set = set()
+
+
+def warm_up(models, peers: dict) -> None:
+    """Run every method once on a tiny mesh (per process), so no method's first
+    measured call pays imports, library set-up or numba's cache loading."""
+    from .examples import beveled_cube
+    from .retopo import retopo
+    V, F = beveled_cube()
+    if "triflow" not in _WARM:
+        retopo(V, F, 40, resolution=64, steps=2, models=models)
+        _WARM.add("triflow")
+    for name, fn in peers.items():
+        if name not in _WARM:
+            try:
+                fn(V, F, 20)
+            except Exception:       # its real calls record their own failures
+                pass
+            _WARM.add(name)
+
+
+def _status_kib(field: str) -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise OSError(f"no {field} in /proc/self/status")
 
 
 def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
     """The per-output numbers of the module doc."""
     if len(F) == 0:
         return {"faces": 0, "manifold": False, "face_error": -1.0, "chamfer": float("nan"),
-                "quad_ratio": 0.0, "slivers": 1.0, "valence6": 0.0, "valence_hist": ""}
+                "hausdorff": float("nan"), "quad_ratio": 0.0, "slivers": 1.0, "valence_hist": ""}
     es = metrics.edge_stats(F)
-    ch, _ = metrics.chamfer_hausdorff(V, F, Vref, Fref, n_samples=10000, seed=0)
+    ch, hd = metrics.chamfer_hausdorff(V, F, Vref, Fref, n_samples=10000, seed=0)
     hist = metrics.valence_histogram(F, 12)
     return {"faces": int(len(F)), "manifold": es["nonmanifold_edge_ratio"] == 0.0,
-            "face_error": (len(F) - budget) / budget, "chamfer": float(ch),
+            "face_error": (len(F) - budget) / budget, "chamfer": float(ch), "hausdorff": float(hd),
             "quad_ratio": float(metrics.quad_ratio(V, F)), "slivers": metrics.sliver_share(V, F),
-            "valence6": float(hist[6] / max(hist.sum(), 1)), "valence_hist": " ".join(map(str, hist))}
+            "valence_hist": " ".join(map(str, hist))}
 
 
 # --------------------------------------------------------------- networks
@@ -145,35 +293,44 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
         budget, (Vd, Fd) = int(faces), (Vref, Fref)
         outputs = {"input": (Vref, Fref)}
     name = os.path.splitext(os.path.basename(path))[0]
-    rows = []
-    t0 = time.perf_counter()
-    reuse = {}
-    try:
+    peers, _ = available_peers()
+    warm_up(models, peers)
+    rows, reuse = [], {}
+
+    def run(method, fn, catch):
+        """One method under :class:`measured` (its metrics computed outside the timing)."""
+        row, outputs[method] = {"method": method}, None
+        with measured() as m:
+            try:
+                Vs, Fs, extra = fn()
+            except catch as exc:     # a method's own failure is a recorded result, not a crash
+                row["failed"] = f"{type(exc).__name__}: {exc}"
+        if "failed" not in row:
+            try:
+                row.update(mesh_metrics(Vs, Fs, Vref, Fref, budget), **extra)
+                outputs[method] = (Vs, Fs)
+            except ValueError as exc:           # e.g. an output without area
+                row["failed"] = f"unmeasurable output: {exc}"
+        row.update(seconds=m.seconds, peak_mib=m.peak_mib)
+        rows.append(row)
+
+    def triflow():
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse)
-        row = {"method": "triflow", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
-               **{f"t_{k}": v for k, v in r.timings.items()}}
-        outputs["triflow"] = (r.V, r.F)
-    except TriflowError as exc:
-        row = {"method": "triflow", "failed": str(exc)}
-    row["seconds"] = time.perf_counter() - t0
-    rows.append(row)
-    if reuse:       # the same field, as the Blender operator uses it: matched to the budget, capped
-        t0 = time.perf_counter()
+        return r.V, r.F, {f"t_{k}": v for k, v in r.timings.items()}
+
+    def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped
+        if not reuse:
+            raise TriflowError("no sampled field to match: the unconstrained run failed")
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
                    reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True)
-        rows.append({"method": "triflow (matched, cap +10 %)", **mesh_metrics(r.V, r.F, Vref, Fref, budget),
-                     "seconds": time.perf_counter() - t0 + rows[-1]["seconds"]})
-        outputs["triflow (matched, cap +10 %)"] = (r.V, r.F)
-    for peer, fn in PEERS.items():
-        t0 = time.perf_counter()
-        try:
-            Vs, Fs = fn(Vd, Fd, budget)
-            row = {"method": peer, **mesh_metrics(Vs, Fs, Vref, Fref, budget)}
-            outputs[peer] = (Vs, Fs)
-        except Exception as exc:  # a peer's own failure is a recorded result, not a crash
-            row = {"method": peer, "failed": f"{type(exc).__name__}: {exc}"}
-        row["seconds"] = time.perf_counter() - t0
-        rows.append(row)
+        return r.V, r.F, {}
+
+    run("triflow", triflow, TriflowError)
+    run(MATCHED, matched, TriflowError)
+    rows[-1]["seconds"] += rows[0]["seconds"]          # it needs the first run's field
+    rows[-1]["peak_mib"] = max(rows[-1]["peak_mib"], rows[0]["peak_mib"])
+    for peer, fn in peers.items():
+        run(peer, lambda fn=fn: (*fn(Vd, Fd, budget), {}), Exception)
     for r_ in rows:
         r_.update(input=name, budget=budget, dense_faces=len(Fd))
     if sheet_dir:
@@ -181,60 +338,181 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
     return rows
 
 
+#: the short labels of the pictures (a caption holds ~30 characters)
+SHORT = {"fast-simplification": "fast-simpl", "blender decimate": "decimate",
+         "blender quadriflow": "quadriflow"}
+MATCHED = "triflow (matched, cap +10 %)"
+SHORT[MATCHED] = "triflow matched"
+
+
 def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> None:
-    """One row of pictures: each mesh of ``outputs`` ({label: (V, F)}) through the
-    artist mesh's camera, captioned with its triangle count and Chamfer."""
-    from .render import View, render, sheet, write_png
+    """One row of pictures: each mesh of ``outputs`` ({label: (V, F) or None for a
+    failed method}) through the first mesh's camera, captioned with its triangle count
+    and Chamfer; a failed method is a blank picture captioned "failed"."""
+    from .render import View, caption, render, sheet, write_png
     ref = next(iter(outputs.values()))
     view = View.fit(ref[0][np.unique(ref[1])])
     by = {r["method"]: r for r in rows}
     imgs, caps = [], []
-    for label, (V, F) in outputs.items():
-        imgs.append(render(V, F, view, size))
+    for label, mesh in outputs.items():
         r = by.get(label, {})
-        sub = f"{len(F)} tris" + (f" ch {r['chamfer']:.4f}" if "chamfer" in r else "")
-        caps.append([label.replace("fast-simplification", "fast-simpl").replace(" (matched, cap +10 %)",
-                                                                              " matched"), sub])
+        if mesh is None:
+            blank = np.full((size, size, 3), 255, np.uint8)
+            caption(blank, "failed", size // 2 - 24, size // 2 - 5)
+            imgs.append(blank)
+            caps.append([SHORT.get(label, label), "failed"])
+            continue
+        imgs.append(render(*mesh, view, size))
+        sub = f"{len(mesh[1])} tris" + (f" ch {r['chamfer']:.4f}" if "chamfer" in r else "")
+        caps.append([SHORT.get(label, label), sub])
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    write_png(path, sheet(imgs, caps))
+    write_png(path, sheet(imgs, caps, columns=SHEET_COLUMNS))
+
+
+#: pictures per row of a contact sheet
+SHEET_COLUMNS = 5
+
+
+def write_grid(path: str, sheets: list[tuple[str, str]], labels: list[str], rows: int = 12,
+               size: int = 256, strip: int = 30) -> None:
+    """The summary grid: up to ``rows`` contact sheets (``[(input name, sheet path)]``,
+    pictures of ``size`` px under ``strip`` px captions, :data:`SHEET_COLUMNS` a row),
+    one input per line at half size, with one header of method ``labels`` and a name
+    strip per input instead of the captions."""
+    from .render import caption, read_png, write_png
+    cells = []
+    for name, sp in sheets[:rows]:
+        im = read_png(sp)
+        pics = [im[r * (size + strip) + strip:(r + 1) * (size + strip), c * size:(c + 1) * size]
+                for r in range(im.shape[0] // (size + strip)) for c in range(im.shape[1] // size)]
+        line = np.concatenate(pics[:len(labels)], axis=1).astype(np.float32)
+        h, w = line.shape[0] // 2 * 2, line.shape[1] // 2 * 2
+        line = line[:h, :w].reshape(h // 2, 2, w // 2, 2, 3).mean((1, 3)).astype(np.uint8)
+        cells.append((name, line))
+    if not cells:
+        return
+    width = max(c.shape[1] for _, c in cells)
+    cell = size // 2
+    head = np.full((16, width, 3), 255, np.uint8)
+    for k, lab in enumerate(labels):
+        caption(head, lab[: cell // 8 - 1], k * cell + 4, 3)
+    parts = [head]
+    for name, im in cells:
+        band = np.full((14, width, 3), 235, np.uint8)
+        caption(band, name[: width // 8], 4, 2)
+        body = np.full((im.shape[0], width, 3), 255, np.uint8)
+        body[:, :im.shape[1]] = im
+        parts += [band, body]
+    write_png(path, np.concatenate(parts))
+
+
+#: (key, column, format, definition) of the numbers summarised per method
+METRICS = [
+    ("face_error", "face error", "{:+.1%}",
+     "(triangles out − budget) / budget; \\|face error\\| is its absolute value"),
+    ("chamfer", "Chamfer", "{:.5f}",
+     "mean two-sided distance between the output and the artist mesh (reference mode) or the "
+     "input: 10,000 area-uniform samples on each, exact point-to-triangle distances, both meshes "
+     "scaled so the reference's bounding box has longest side 1 (`extraction.metrics.chamfer_hausdorff`)"),
+    ("hausdorff", "Hausdorff", "{:.4f}", "the largest of those sampled distances, same units"),
+    ("quad_ratio", "quad ratio", "{:.3f}",
+     "share of the triangles that pair into near-planar (≤ 5°) convex quads in a maximum "
+     "matching, as in the TriFlow paper (`extraction.metrics.quad_ratio`)"),
+    ("slivers", "slivers", "{:.1%}", "share of triangles whose smallest angle is below 10°"),
+    ("seconds", "seconds", "{:.2f}", "wall time of the method alone on this machine (metrics not included)"),
+    ("peak_mib", "peak MiB", "{:.0f}",
+     "peak resident memory during the method above the process's resident memory at its "
+     "start (Linux: the kernel's high-water mark, reset per method; elsewhere the peak of "
+     "the allocations Python's tracemalloc sees)"),
+]
+VALENCE_BINS = ["≤2", "3", "4", "5", "6", "7", "≥8"]
+
+
+def _valence_shares(rows) -> list[float]:
+    """Pooled vertex-valence histogram of ``rows`` as shares of :data:`VALENCE_BINS`."""
+    tot = np.zeros(13)
+    for r in rows:
+        if r.get("valence_hist"):
+            tot += np.array(str(r["valence_hist"]).split(), float)
+    tot /= max(tot.sum(), 1.0)
+    return [float(tot[:3].sum()), *map(float, tot[3:8]), float(tot[8:].sum())]
 
 
 def summarise(rows) -> list[dict]:
-    """Per method: n, failed, manifold share, face error mean / mean-abs, Chamfer, quad ratio, time."""
+    """Per method: inputs, failed, outputs with 0 non-manifold edges, and for every key
+    of :data:`METRICS` its mean and median over the successful outputs (``<key>_mean``,
+    ``<key>_median``), the mean absolute face error, and the pooled valence shares."""
     out = []
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]
         ok = [r for r in rs if "failed" not in r]
-        fe = np.array([r["face_error"] for r in ok]) if ok else np.array([np.nan])
-        out.append({"method": m, "inputs": len(rs), "failed": len(rs) - len(ok),
-                    "manifold_share": float(np.mean([r["manifold"] for r in ok])) if ok else 0.0,
-                    "face_error_mean": float(np.mean(fe)), "face_error_mean_abs": float(np.mean(np.abs(fe))),
-                    "chamfer_mean": float(np.nanmean([r["chamfer"] for r in ok])) if ok else np.nan,
-                    "quad_ratio_mean": float(np.mean([r["quad_ratio"] for r in ok])) if ok else np.nan,
-                    "slivers_mean": float(np.mean([r["slivers"] for r in ok])) if ok else np.nan,
-                    "seconds_mean": float(np.mean([r["seconds"] for r in rs]))})
+        s = {"method": m, "inputs": len(rs), "failed": len(rs) - len(ok),
+             "manifold": sum(bool(r["manifold"]) for r in ok)}
+        for key, *_ in METRICS:
+            v = np.array([float(r[key]) for r in ok if key in r], float)
+            v = v[np.isfinite(v)]
+            s[f"{key}_mean"] = float(v.mean()) if len(v) else float("nan")
+            s[f"{key}_median"] = float(np.median(v)) if len(v) else float("nan")
+        fe = np.array([float(r["face_error"]) for r in ok], float)
+        s["face_error_mean_abs"] = float(np.abs(fe).mean()) if len(fe) else float("nan")
+        s["valence"] = _valence_shares(ok)
+        out.append(s)
     return out
 
 
-def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str) -> str:
-    lines = [f"# TriFlow evaluation", "", header, ""]
+def _fmt(fmt: str, v: float) -> str:
+    return "—" if not np.isfinite(v) else fmt.format(v)
+
+
+def table(summ: list[dict]) -> str:
+    """The per-method table (mean / median per metric) as markdown."""
+    head = ["method", "inputs", "failed", "0 non-manifold edges", "\\|face error\\| mean"]
+    head += [f"{col} mean / median" for _, col, _, _ in METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summ:
+        ok = s["inputs"] - s["failed"]
+        cells = [s["method"], str(s["inputs"]), str(s["failed"]), f"{s['manifold']} / {ok}",
+                 _fmt("{:.1%}", s["face_error_mean_abs"])]
+        cells += [f"{_fmt(fmt, s[key + '_mean'])} / {_fmt(fmt, s[key + '_median'])}"
+                  for key, _, fmt, _ in METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def valence_table(summ: list[dict]) -> str:
+    """Pooled vertex valences per method as markdown (shares of all output vertices)."""
+    lines = ["| method | " + " | ".join(f"valence {b}" for b in VALENCE_BINS) + " |",
+             "|" + "---|" * (len(VALENCE_BINS) + 1)]
+    for s in summ:
+        lines.append(f"| {s['method']} | " + " | ".join(f"{v:.1%}" for v in s["valence"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str, notes=()) -> str:
+    lines = ["# TriFlow evaluation", "", header, ""]
     if net:
         lines += ["## Networks (validation samples at the model grid)", "",
                   "| samples | SDF-AE error (voxels) | NVF-VAE cosine | cosine where \\|t\\| ≤ 1.5 |",
                   "|---|---|---|---|",
                   f"| {net['samples']} | {net['sdf_error_voxels']:.3f} | {net['nvf_cosine']:.3f} | "
                   f"{net['nvf_cosine_near']:.3f} |", ""]
-    lines += ["## End to end (dense marching-cubes input, the artist mesh's triangle budget)", "",
-              "| method | inputs | failed | 0 non-manifold edges | face error mean | mean abs | Chamfer | quad ratio | slivers | s / input |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for s in summ:
-        lines.append(f"| {s['method']} | {s['inputs']} | {s['failed']} | {100 * s['manifold_share']:.0f} % | "
-                     f"{100 * s['face_error_mean']:+.1f} % | {100 * s['face_error_mean_abs']:.1f} % | "
-                     f"{s['chamfer_mean']:.5f} | {s['quad_ratio_mean']:.3f} | {100 * s['slivers_mean']:.0f} % | "
-                     f"{s['seconds_mean']:.1f} |")
+    lines += ["## End to end (every method: the same dense input, the same triangle budget)", "",
+              table(summ), "Vertex valences (all outputs pooled; a regular quad mesh has valence 4, a "
+              "regular triangle mesh 6):", "", valence_table(summ)]
     if stage_times:
-        lines += ["", "TriFlow mean CPU time per stage (s): " +
-                  ", ".join(f"{k} {v:.2f}" for k, v in stage_times.items())]
+        lines += ["TriFlow mean CPU time per stage (s): " +
+                  ", ".join(f"{k} {v:.2f}" for k, v in stage_times.items()), ""]
+    lines += ["## Definitions", "",
+              "- *failed*: the method raised (a refusal included) or returned nothing measurable; its "
+              "other columns are over the successful outputs only.",
+              "- *0 non-manifold edges*: outputs in which every edge has at most two triangles."]
+    lines += [f"- *{col}*: {d}." for _, col, _, d in METRICS]
+    lines += ["- *valence*: the number of edges at a vertex.",
+              f"- *{MATCHED}*: TriFlow's sampled field extracted as the Blender operator does it "
+              "(root thresholds raised until at least 90 % of the budget, at most 10 % above it); "
+              "its time includes the first run's."]
+    if notes:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
 
@@ -263,6 +541,12 @@ def _typed(r: dict) -> dict:
     return out
 
 
+def read_results(path: str) -> list[dict]:
+    """The rows of a ``results.csv``, numbers and booleans typed back."""
+    with open(path, newline="") as fh:
+        return [_typed(r) for r in csv.DictReader(fh)]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("inputs", nargs="*", help="mesh files or folders (default: the validation split)")
@@ -284,11 +568,16 @@ def main(argv=None) -> int:
     p.add_argument("--no-networks", action="store_true")
     p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
     a = p.parse_args(argv)
+    if a.faces is not None and a.reference:
+        p.error("--faces and --reference exclude each other")
+    if a.faces is not None and a.faces < 4:
+        p.error(f"--faces must be at least 4, got {a.faces}")
+    missing = [f for f in a.inputs if not os.path.exists(f)]
+    if missing:
+        p.error(f"no such file or folder: {missing[0]}")
     from .model.data import keep, prepare_file
     from .model.generate import load_models
     models = load_models(a.weights, a.device)
-    if a.faces is not None and a.reference:
-        p.error("--faces and --reference exclude each other")
     if a.inputs:
         files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
                        if os.path.splitext(f)[1].lower() in (".obj", ".ply", ".stl", ".glb", ".off"))
@@ -299,10 +588,7 @@ def main(argv=None) -> int:
         files = validation_files(a.data, a.limit, a.seed)
     os.makedirs(a.out, exist_ok=True)
     results = os.path.join(a.out, "results.csv")
-    done_rows = []
-    if a.resume and os.path.exists(results):
-        with open(results, newline="") as fh:
-            done_rows = [_typed(r) for r in csv.DictReader(fh)]
+    done_rows = read_results(results) if a.resume and os.path.exists(results) else []
     done = {r["input"] for r in done_rows}
     net = None
     if not a.no_networks and not a.inputs:
@@ -312,12 +598,17 @@ def main(argv=None) -> int:
                    for f in validation_files(a.data)]          # every validation mesh: cheap
         net = network_quality(models, [s for s in samples if keep(s) is None])
         print(f"networks: {net}", file=sys.stderr)
-    rows = list(done_rows)
+    rows, skipped = list(done_rows), []
     for k, f in enumerate(files):
         if os.path.splitext(os.path.basename(f))[0] in done:
             continue
-        rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
-                           None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces)
+        try:
+            rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
+                               None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces)
+        except TriflowError as exc:                 # the input itself is unusable
+            skipped.append(f"input {os.path.basename(f)} skipped: {exc}")
+            print(skipped[-1], file=sys.stderr)
+            continue
         rows += rs
         _write_csv(results, rows)                       # after every input: --resume can continue
         print(f"[{k + 1}/{len(files)}] {os.path.basename(f)} budget {rs[0]['budget']}: " + "; ".join(
@@ -327,11 +618,21 @@ def main(argv=None) -> int:
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
     what = (f"{len(files)} inputs, every method asked for {a.faces} triangles" if a.faces else
-            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `model/split.csv`'} "
-            f"(seed {a.seed}, limit {a.limit}), densified at {a.densify}³, budget = the artist mesh's count")
+            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `model/split.csv`'}"
+            f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
+            f"{a.densify}³, budget = the artist mesh's triangle count")
     header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps} steps; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
-    md = markdown(net, summarise(rows), stage, header)
+    _, notes = available_peers()
+    md = markdown(net, summarise(rows), stage, header, notes + skipped)
+    if not a.no_sheets:
+        sheet_dir = os.path.join(a.out, "sheets")
+        names = list(dict.fromkeys(r["input"] for r in rows))
+        found = [(n, os.path.join(sheet_dir, f"{n}.png")) for n in names
+                 if os.path.exists(os.path.join(sheet_dir, f"{n}.png"))]
+        labels = (["input"] if a.faces else ["artist mesh", "dense input"]) + [
+            SHORT.get(m, m) for m in dict.fromkeys(r["method"] for r in rows)]
+        write_grid(os.path.join(a.out, "summary.png"), found, labels)
     with open(os.path.join(a.out, "summary.md"), "w") as fh:
         fh.write(md)
     print(md)

@@ -34,6 +34,31 @@ def write_png(path: str, img: np.ndarray) -> None:
         fh.write(chunk(b"IEND", b""))
 
 
+def read_png(path: str) -> np.ndarray:
+    """Read an 8-bit RGB, non-interlaced PNG whose rows all use filter 0 (what
+    :func:`write_png` writes) as ``(H,W,3) uint8``; anything else raises ``ValueError``."""
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError(f"{path}: not a PNG file")
+    pos, idat, head = 8, [], None
+    while pos < len(data):
+        n, tag = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if tag == b"IHDR":
+            head = struct.unpack(">IIBBBBB", body)
+        elif tag == b"IDAT":
+            idat.append(body)
+        pos += 12 + n
+    if head is None or head[2:] != (8, 2, 0, 0, 0):
+        raise ValueError(f"{path}: only 8-bit RGB non-interlaced PNGs are read")
+    w, h = head[0], head[1]
+    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + 3 * w)
+    if raw[:, 0].any():
+        raise ValueError(f"{path}: only PNG filter 0 is read")
+    return raw[:, 1:].reshape(h, w, 3).copy()
+
+
 @dataclass(frozen=True)
 class View:
     """Orthographic camera: rotation ``R (3,3)`` (rows: right, up, towards the viewer),

@@ -1,13 +1,17 @@
-"""The evaluation's bookkeeping on a tiny input at 64³: every method gets a row, a
-failing peer is recorded as failed (not a crash), the sheet is a real picture, and the
-summary numbers are the rows' means."""
+"""The evaluation's bookkeeping on tiny inputs at 64³: every method gets a row, a
+failing peer is recorded as failed (not a crash), a missing peer is skipped with a note,
+the per-output numbers match hand-computed values, the summary's means and medians are
+the rows', the sheets and the grid are real pictures of the expected size, and memory
+is really measured."""
 
 import numpy as np
+import pytest
 
 from triflow import evaluate
 from triflow.examples import beveled_cube
 from triflow.extraction.meshfile import write_mesh
 from triflow.model.generate import load_models
+from triflow.render import read_png
 
 
 def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
@@ -17,22 +21,89 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
 
     def broken(V, F, faces):
         raise RuntimeError("this peer always fails")
-    monkeypatch.setitem(evaluate.PEERS, "broken-peer", broken)
+    monkeypatch.setitem(evaluate.PEERS, "broken-peer", (broken, "numpy"))
     rows = evaluate.evaluate_file(str(src), load_models(device="cpu"), densify_res=64, resolution=64,
                                   steps=3, sheet_dir=str(tmp_path / "sheets"))
     methods = [r["method"] for r in rows]
-    assert methods[0] == "triflow" and "meshoptimizer" in methods and "broken-peer" in methods
+    assert methods[:2] == ["triflow", evaluate.MATCHED]
+    assert {"meshoptimizer", "fast-simplification", "instant meshes", "acvd", "blender decimate",
+            "blender quadriflow", "broken-peer"} <= set(methods)
     bad = next(r for r in rows if r["method"] == "broken-peer")
     assert bad["failed"] == "RuntimeError: this peer always fails"
+    assert bad["seconds"] >= 0.0 and bad["peak_mib"] >= 0.0
     ok = [r for r in rows if "failed" not in r]
-    assert all(r["budget"] == 44 and 0.0 <= r["slivers"] <= 1.0 for r in ok)
-    png = (tmp_path / "sheets" / "cage.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert all(r["budget"] == 44 and 0.0 <= r["slivers"] <= 1.0 and r["peak_mib"] >= 0.0 for r in ok)
+    dec = next(r for r in rows if r["method"] == "blender decimate")
+    assert abs(dec["faces"] - 44) <= 2 and dec["manifold"]
+    img = read_png(str(tmp_path / "sheets" / "cage.png"))
+    n = 2 + len(methods)                                          # artist mesh, dense input, methods
+    cols = evaluate.SHEET_COLUMNS
+    assert img.shape == (-(-n // cols) * (256 + 30), cols * 256, 3)
+    assert (img != 255).any(axis=2).mean() > 0.05                 # pictures, not a blank page
     summ = {s["method"]: s for s in evaluate.summarise(rows)}
     assert summ["broken-peer"]["failed"] == 1 and summ["broken-peer"]["inputs"] == 1
     mo = next(r for r in rows if r["method"] == "meshoptimizer")
     assert np.isclose(summ["meshoptimizer"]["face_error_mean"], mo["face_error"])
-    assert "| broken-peer | 1 | 1 |" in evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
+    md = evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
+    assert "| broken-peer | 1 | 1 |" in md and "## Definitions" in md and "*peak MiB*" in md
+    # the grid: one header, one name strip and one half-size line per input
+    evaluate.write_grid(str(tmp_path / "grid.png"), [("cage", str(tmp_path / "sheets" / "cage.png"))] * 2,
+                        ["artist mesh", "dense input"] + methods)
+    grid = read_png(str(tmp_path / "grid.png"))
+    assert grid.shape == (16 + 2 * (14 + 128), n * 128, 3)
+    assert (grid[30:158] != 255).any(axis=2).mean() > 0.05
+
+
+def test_per_output_numbers_by_hand():
+    # a unit square of two right triangles, budget 4, compared with itself
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    m = evaluate.mesh_metrics(V, F, V, F, budget=4)
+    assert m["faces"] == 2 and m["face_error"] == -0.5
+    assert m["quad_ratio"] == 1.0                    # the two triangles make one square quad
+    assert m["slivers"] == 0.0                       # smallest angle 45°
+    assert m["chamfer"] < 1e-9 and m["manifold"]
+    # valences: vertices 0 and 2 have 3 edges (two sides and the diagonal), 1 and 3 have 2
+    hist = np.array(m["valence_hist"].split(), int)
+    assert hist[2] == 2 and hist[3] == 2 and hist.sum() == 4
+    # the same square shifted 0.1 out of its plane: every point is 0.1 from the other
+    m = evaluate.mesh_metrics(V + [0, 0, 0.1], F, V, F, budget=2)
+    assert m["face_error"] == 0.0
+    assert m["chamfer"] == pytest.approx(0.1, abs=1e-9) and m["hausdorff"] == pytest.approx(0.1, abs=1e-9)
+
+
+def test_summary_means_medians_and_valences():
+    rows = [{"method": "a", "manifold": True, "face_error": e, "chamfer": c, "hausdorff": 0.0,
+             "quad_ratio": 0.5, "slivers": 0.0, "seconds": 1.0, "peak_mib": 2.0,
+             "valence_hist": "0 0 0 0 2 0 2 0 0 0 0 0 1"}
+            for e, c in [(-0.1, 1.0), (0.1, 2.0), (0.5, 6.0)]]
+    rows.append({"method": "a", "failed": "no"})
+    s = evaluate.summarise(rows)[0]
+    assert s["inputs"] == 4 and s["failed"] == 1 and s["manifold"] == 3
+    assert s["chamfer_mean"] == pytest.approx(3.0) and s["chamfer_median"] == pytest.approx(2.0)
+    assert s["face_error_mean"] == pytest.approx(0.5 / 3) and s["face_error_mean_abs"] == pytest.approx(0.7 / 3)
+    # pooled valences 4: 6, 6: 6, ≥8: 3 of 15 vertices
+    assert s["valence"] == pytest.approx([0, 0, 0.4, 0, 0.4, 0, 0.2])
+    assert "| a | 4 | 1 | 3 / 3 | 23.3% | +16.7% / +10.0% | 3.00000 / 2.00000 |" in evaluate.table([s])
+
+
+def test_missing_peer_is_skipped_with_a_note(monkeypatch):
+    monkeypatch.setitem(evaluate.PEERS, "phantom", (lambda V, F, k: (V, F), "no_such_module_here"))
+    peers, notes = evaluate.available_peers()
+    assert "phantom" not in peers and "meshoptimizer" in peers
+    assert "phantom skipped: the module `no_such_module_here` is not installed here" in notes
+
+
+def test_measured_sees_a_real_allocation():
+    with evaluate.measured() as m:
+        a = np.ones(25_000_000)                      # 191 MiB, touched
+        a.sum()
+    del a
+    assert m.how in ("rss", "tracemalloc")
+    assert 150.0 < m.peak_mib < 400.0 and m.seconds > 0.0
+    with evaluate.measured() as m2:
+        pass
+    assert m2.peak_mib < 50.0
 
 
 def test_dense_inputs_and_resume(tmp_path):
@@ -42,11 +113,22 @@ def test_dense_inputs_and_resume(tmp_path):
     (tmp_path / "in").mkdir()
     write_mesh(str(tmp_path / "in" / "blob.ply"), V, F)
     args = [str(tmp_path / "in"), "--faces", "60", "--resolution", "64", "--steps", "2",
-            "--out", str(tmp_path / "out"), "--no-sheets"]
+            "--out", str(tmp_path / "out")]
     assert evaluate.main(args) == 0
     rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
     assert {r["budget"] for r in rows} == {"60"} and {r["input"] for r in rows} == {"blob"}
     n = len(rows)
+    assert (tmp_path / "out" / "sheets" / "blob.png").exists() and (tmp_path / "out" / "summary.png").exists()
     assert evaluate.main(args + ["--resume"]) == 0          # nothing left to do
     assert len(list(csv.DictReader(open(tmp_path / "out" / "results.csv")))) == n
-    assert "every method asked for 60 triangles" in (tmp_path / "out" / "summary.md").read_text()
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "every method asked for 60 triangles" in summary and "| blender quadriflow |" in summary
+
+
+def test_bad_arguments_are_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path / "nothing.ply"), "--out", str(tmp_path / "o")])
+    assert "no such file or folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path), "--faces", "0", "--out", str(tmp_path / "o")])
+    assert "--faces must be at least 4, got 0" in capsys.readouterr().err

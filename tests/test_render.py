@@ -36,3 +36,14 @@ def test_render_and_sheet_have_content(tmp_path):
     assert (s[:30] == 0).any()                                 # the captions are drawn
     write_png(str(tmp_path / "s.png"), s)
     assert np.array_equal(_read_png(str(tmp_path / "s.png")), s)
+
+
+def test_read_png_reads_what_write_png_writes_and_refuses_others(tmp_path):
+    import pytest
+    from triflow.render import read_png
+    img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
+    write_png(str(tmp_path / "a.png"), img)
+    assert np.array_equal(read_png(str(tmp_path / "a.png")), img)
+    (tmp_path / "b.png").write_bytes(b"GIF89a")
+    with pytest.raises(ValueError, match="not a PNG file"):
+        read_png(str(tmp_path / "b.png"))
