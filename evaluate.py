@@ -8,10 +8,11 @@ with a black wireframe through one camera) and ``summary.png`` (the sheets as on
 
 Two parts.
 
-1. **Networks** (validation split only) on the prepared samples of *all* validation
-   meshes (after the training filters) at the model grid: SDF-AE error (mean
-   |ŝdf − sdf| in voxels over the band), NVF-VAE direction cosine (mean cos(d̂, d) over
-   band voxels, decoding the posterior mean), also where |t| ≤ 1.5 voxels.
+1. **Networks** (validation split only): :func:`model.quality.network_quality` on the
+   prepared samples of the validation meshes that pass the training filters (the same
+   ``--limit``/``--seed`` subset): the NVF direction cosines — all band voxels, near a
+   vertex, tangential — of the sampled model, the VAE's reconstruction and the two
+   geometric baselines, and the SDF autoencoder's error.
 2. **End to end**: every method gets the same dense mesh and the same triangle budget:
    TriFlow's ``retopo`` (no cap), "triflow (matched, cap +10 %)" (the same sampled field
    extracted as the Blender operator does), and the peers of :data:`PEERS` —
@@ -247,32 +248,6 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
             "valence_hist": " ".join(map(str, hist))}
 
 
-# --------------------------------------------------------------- networks
-def network_quality(models, samples) -> dict:
-    """SDF-AE error and NVF-VAE cosines (module doc) over prepared ``samples``."""
-    import torch
-    from .model.sparse import SparseVoxels
-    from .model.train import SDF_SCALE, batch
-    err, cos, near = [], [], []
-    dev = models.device
-    with torch.no_grad():
-        for k in range(len(samples)):
-            xs, xn, _ = batch(samples, [k], "NVFVAE", models.resolution)
-            xs = SparseVoxels(xs.coords.to(dev), xs.feats.to(dev), xs.resolution)
-            xn = SparseVoxels(xn.coords.to(dev), xn.feats.to(dev), xn.resolution)
-            y, _ = models.sdf_ae(xs)
-            err.append(float((y.feats - xs.feats).abs().mean()) * SDF_SCALE)
-            mean, _, h, pyr = models.nvf_vae.encode(xn)
-            d, _ = models.nvf_vae.decode(h.with_feats(mean), pyr)
-            c = (d * xn.feats[:, :3]).sum(1)
-            cos.append(float(c.mean()))
-            m = xn.feats[:, 3] ** 2 <= 1.5
-            if bool(m.any()):
-                near.append(float(c[m].mean()))
-    return {"sdf_error_voxels": float(np.mean(err)), "nvf_cosine": float(np.mean(cos)),
-            "nvf_cosine_near": float(np.mean(near)) if near else float("nan"), "samples": len(samples)}
-
-
 # ---------------------------------------------------------------- end to end
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
                   sheet_dir: str | None = None, faces: int | None = None) -> list[dict]:
@@ -491,11 +466,10 @@ def valence_table(summ: list[dict]) -> str:
 def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str, notes=()) -> str:
     lines = ["# TriFlow evaluation", "", header, ""]
     if net:
+        from .model.quality import markdown as skill
         lines += ["## Networks (validation samples at the model grid)", "",
-                  "| samples | SDF-AE error (voxels) | NVF-VAE cosine | cosine where \\|t\\| ≤ 1.5 |",
-                  "|---|---|---|---|",
-                  f"| {net['samples']} | {net['sdf_error_voxels']:.3f} | {net['nvf_cosine']:.3f} | "
-                  f"{net['nvf_cosine_near']:.3f} |", ""]
+                  skill(net, f"{net['samples']} filtered validation samples; direction cosines "
+                             "of the NVF (definitions: `model/quality.py`)"), ""]
     lines += ["## End to end (every method: the same dense input, the same triangle budget)", "",
               table(summ), "Vertex valences (all outputs pooled; a regular quad mesh has valence 4, a "
               "regular triangle mesh 6):", "", valence_table(summ)]
@@ -575,7 +549,6 @@ def main(argv=None) -> int:
     missing = [f for f in a.inputs if not os.path.exists(f)]
     if missing:
         p.error(f"no such file or folder: {missing[0]}")
-    from .model.data import keep, prepare_file
     from .model.generate import load_models
     models = load_models(a.weights, a.device)
     if a.inputs:
@@ -592,11 +565,9 @@ def main(argv=None) -> int:
     done = {r["input"] for r in done_rows}
     net = None
     if not a.no_networks and not a.inputs:
-        from .model.data import load_sample
-        cache = os.path.expanduser(a.cache)
-        samples = [load_sample(prepare_file(f, cache, models.resolution))
-                   for f in validation_files(a.data)]          # every validation mesh: cheap
-        net = network_quality(models, [s for s in samples if keep(s) is None])
+        from .model.quality import network_quality, validation_samples
+        net = network_quality(models, validation_samples(models, a.data, a.cache, a.limit, a.seed),
+                              a.steps, a.seed)
         print(f"networks: {net}", file=sys.stderr)
     rows, skipped = list(done_rows), []
     for k, f in enumerate(files):

@@ -70,19 +70,18 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
 
 
 @torch.no_grad()
-def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
-                generator: torch.Generator) -> NVFGrid:
-    """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions.
+def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, faces: int,
+                   quad_ratio: float, steps: int, generator: torch.Generator) -> np.ndarray:
+    """Sampled NVF offsets ``t (n,3) float64`` (voxel units, target − centre) at band
+    voxels ``coords (n,3) int`` with signed distances ``sdf_values (n,)`` (voxels, at
+    ``models.resolution``), in the order of ``coords``.
 
     ``generator`` is a CPU ``torch.Generator``: the noise is drawn on the CPU, so one
     seed gives the same field on every device (up to floating-point differences)."""
-    R = models.resolution
-    if sdf.frame.resolution != R:
-        raise TriflowError(f"the band is at {sdf.frame.resolution}³ but the model at {R}³")
-    dev = models.device
-    c = torch.from_numpy(np.asarray(sdf.coords, np.int64))
-    coords = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
-    x = SparseVoxels.create(coords, sdf_features(torch.from_numpy(sdf.values.astype(np.float32))), R)
+    R, dev = models.resolution, models.device
+    c = torch.from_numpy(np.asarray(coords, np.int64))
+    cs = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
+    x = SparseVoxels.create(cs, sdf_features(torch.from_numpy(np.asarray(sdf_values, np.float32))), R)
     x = SparseVoxels(x.coords.to(dev), x.feats.to(dev), R)
     lat, pyr = models.sdf_ae.encode(x)
     f = torch.tensor([float(faces)], device=dev)
@@ -95,10 +94,22 @@ def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
     z = flow.sample(velocity, shape, steps, generator, device=dev, items=1)
     d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr)
     t = (d * (s ** 2)[:, None]).double().cpu().numpy()
-    P = x.coords[:, 1:].double().cpu().numpy() + 0.5
-    # back to the band's own voxel order
+    # from the sparse tensor's sorted order back to the order of ``coords``
+    P = x.coords[:, 1:].cpu().numpy()
     order = np.lexsort((P[:, 2], P[:, 1], P[:, 0]))
-    inv = np.lexsort((sdf.coords[:, 2], sdf.coords[:, 1], sdf.coords[:, 0]))
-    targets = np.empty_like(P)
-    targets[inv] = (P + t)[order]
-    return NVFGrid(np.asarray(sdf.coords, np.int32), targets, sdf.frame, None)
+    inv = np.lexsort((coords[:, 2], coords[:, 1], coords[:, 0]))
+    out = np.empty_like(t)
+    out[inv] = t[order]
+    return out
+
+
+def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
+                generator: torch.Generator) -> NVFGrid:
+    """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions
+    (:func:`sample_offsets` at the band's voxels)."""
+    R = models.resolution
+    if sdf.frame.resolution != R:
+        raise TriflowError(f"the band is at {sdf.frame.resolution}³ but the model at {R}³")
+    t = sample_offsets(models, sdf.coords, sdf.values, faces, quad_ratio, steps, generator)
+    P = np.asarray(sdf.coords, np.float64) + 0.5
+    return NVFGrid(np.asarray(sdf.coords, np.int32), P + t, sdf.frame, None)

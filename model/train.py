@@ -11,8 +11,9 @@ of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``work
 frozen autoencoders). Out: ``out/name.safetensors`` + ``name.json`` (the
 bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
 optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
-checkpoint is missing but whose ``out/name.safetensors`` exists continues from those
-weights (the committed ones) with a fresh optimiser.
+checkpoint is missing continues, with a fresh optimiser, from ``init`` (``[directory,
+name]`` of weights, e.g. the committed ones) or else from ``out/name.safetensors`` when
+either exists; its step count goes on from theirs. ``lr`` applies after a resume too.
 
 The flow model learns the velocity of :mod:`.flow`'s path on the NVF VAE's posterior
 mean (normalised per channel by statistics measured on the first training samples and
@@ -172,10 +173,14 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         opt.load_state_dict(state["opt"])
         step, losses = int(state["step"]), list(state["losses"])
         seconds = float(state.get("seconds", 0.0))
-    elif os.path.exists(os.path.join(out, f"{name}.safetensors")):
-        prev, meta = load(out, name, device=device)        # continue from committed weights
-        model.load_state_dict(prev.state_dict())
-        step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
+    else:
+        init = cfg.get("init") or [out, name]       # continue from committed weights, if any
+        if os.path.exists(os.path.join(init[0], f"{init[1]}.safetensors")):
+            prev, meta = load(*init, device=device)
+            model.load_state_dict(prev.state_dict())
+            step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
+    for group in opt.param_groups:              # the config's rate, also after a resume
+        group["lr"] = cfg.get("lr", 1e-3)
     wrapped = _LossModule(model)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)

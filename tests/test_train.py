@@ -53,6 +53,12 @@ def test_loss_falls_and_training_resumes(tmp_path):
     os.remove(tmp_path / "out" / "ae.ckpt.pt")
     r3 = train(_cfg(tmp_path, pack, 37))
     assert r3["step"] == 37 and len(r3["losses"]) == 2
+    # ... or from `init` weights elsewhere, into a fresh folder, at the config's rate
+    r4 = train({**_cfg(tmp_path, pack, 39, lr=1e-4), "out": str(tmp_path / "o4"),
+                "init": [str(tmp_path / "out"), "ae"]})
+    assert r4["step"] == 39 and len(r4["losses"]) == 2
+    _, cfg4 = weights.load(str(tmp_path / "o4"), "ae")
+    assert cfg4["steps"] == 39
 
 
 def _worker(rank, world, cfg, port, outdir):
