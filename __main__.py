@@ -44,7 +44,8 @@ def _cmd_retopo(a) -> int:
           f"extraction at {a.resolution}³, seed {a.seed}, {a.steps} steps", file=sys.stderr)
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
                max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
-               weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress())
+               weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
+               temperature=a.temperature)
     for w in r.warnings:
         print(f"warning: {w}", file=sys.stderr)
     write_mesh(a.output, r.V, r.F, protect=(a.input,))
@@ -113,6 +114,8 @@ def main(argv=None) -> int:
     r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--steps", type=int, default=25, help="flow sampling steps")
+    r.add_argument("--temperature", type=float, default=None,
+                   help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
     r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
     r.add_argument("--lambda-t", type=float, default=0.1, help="pull towards targets")

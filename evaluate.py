@@ -82,15 +82,46 @@ def meshoptimizer(V, F, faces):
 
 def instant_meshes(V, F, faces):
     """Instant Meshes (``pyinstantmeshes``), quad-dominant, asked for ``faces // 2`` quads;
-    deterministic mode; its console output silenced; the result comes back triangulated."""
+    deterministic mode; its console output silenced; the result fan-triangulated.
+
+    Files in between, both read and written here: the binding's array path writes small
+    coordinates in exponent notation, and its OBJ reader rejects both those and the
+    two-vertex faces Instant Meshes itself sometimes writes ("Invalid vertex data"), so
+    the input OBJ is fixed-point and the output OBJ is parsed by :func:`_read_obj_polygons`
+    (faces of fewer than 3 vertices dropped)."""
+    import tempfile
     import pyinstantmeshes as pim
-    with _quiet_stdout():
-        Vs, Fs = pim.remesh(np.ascontiguousarray(V, np.float32), np.ascontiguousarray(F, np.int32),
-                            target_face_count=max(1, faces // 2), deterministic=True)
-    Fs = np.asarray(Fs, np.int64)
-    if Fs.ndim != 2 or Fs.shape[1] != 3:
-        raise ValueError(f"Instant Meshes returned faces of shape {Fs.shape}")
-    return np.asarray(Vs, np.float64), Fs
+    with tempfile.TemporaryDirectory(prefix="triflow-im-") as d:
+        src, dst = os.path.join(d, "in.obj"), os.path.join(d, "out.obj")
+        with open(src, "w") as fh:
+            np.savetxt(fh, np.asarray(V, np.float64), fmt="v %.8f %.8f %.8f")
+            np.savetxt(fh, np.asarray(F, np.int64) + 1, fmt="f %d %d %d")
+        try:
+            with _quiet_stdout():
+                pim.remesh_file(src, dst, target_face_count=max(1, faces // 2), deterministic=True)
+        except RuntimeError:
+            if not os.path.exists(dst):      # it failed before writing: a real failure
+                raise
+        return _read_obj_polygons(dst)
+
+
+def _read_obj_polygons(path: str):
+    """``(V, F)`` of an OBJ's ``v`` and ``f`` lines, polygons fan-triangulated, faces of
+    fewer than 3 vertices dropped; ``ValueError`` when no triangle is left."""
+    V, F = [], []
+    with open(path) as fh:
+        for line in fh:
+            tok = line.split()
+            if not tok:
+                continue
+            if tok[0] == "v":
+                V.append([float(x) for x in tok[1:4]])
+            elif tok[0] == "f":
+                idx = [int(t.split("/")[0]) - 1 for t in tok[1:]]
+                F += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    if not F:
+        raise ValueError(f"{path}: no faces")
+    return np.asarray(V, np.float64), np.asarray(F, np.int64)
 
 
 def acvd(V, F, faces):
@@ -250,7 +281,8 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
 
 # ---------------------------------------------------------------- end to end
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
-                  sheet_dir: str | None = None, faces: int | None = None) -> list[dict]:
+                  sheet_dir: str | None = None, faces: int | None = None,
+                  temperature: float | None = None) -> list[dict]:
     """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
     ``sheet_dir/<name>.png`` (reference, dense input, each method; one camera).
 
@@ -290,14 +322,15 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
         rows.append(row)
 
     def triflow():
-        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse)
+        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse,
+                   temperature=temperature)
         return r.V, r.F, {f"t_{k}": v for k, v in r.timings.items()}
 
     def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped
         if not reuse:
             raise TriflowError("no sampled field to match: the unconstrained run failed")
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
-                   reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True)
+                   reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True, temperature=temperature)
         return r.V, r.F, {}
 
     run("triflow", triflow, TriflowError)
@@ -536,6 +569,8 @@ def main(argv=None) -> int:
     p.add_argument("--densify", type=int, default=256)
     p.add_argument("--resolution", type=int, default=256, help="TriFlow's extraction grid")
     p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--temperature", type=float, default=None,
+                   help="the flow's starting-noise scale (default: the weights' own)")
     p.add_argument("--weights", default=None)
     p.add_argument("--device", default="auto")
     p.add_argument("--cache", default="~/.cache/triflow/samples", help="prepared samples (networks part)")
@@ -567,7 +602,7 @@ def main(argv=None) -> int:
     if not a.no_networks and not a.inputs:
         from .model.quality import network_quality, validation_samples
         net = network_quality(models, validation_samples(models, a.data, a.cache, a.limit, a.seed),
-                              a.steps, a.seed)
+                              a.steps, a.seed, a.temperature)
         print(f"networks: {net}", file=sys.stderr)
     rows, skipped = list(done_rows), []
     for k, f in enumerate(files):
@@ -575,7 +610,8 @@ def main(argv=None) -> int:
             continue
         try:
             rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
-                               None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces)
+                               None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces,
+                               a.temperature)
         except TriflowError as exc:                 # the input itself is unusable
             skipped.append(f"input {os.path.basename(f)} skipped: {exc}")
             print(skipped[-1], file=sys.stderr)
@@ -592,7 +628,8 @@ def main(argv=None) -> int:
             f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `model/split.csv`'}"
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
-    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps} steps; "
+    temp = models.temperature if a.temperature is None else a.temperature
+    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps} steps, temperature {temp}; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
     _, notes = available_peers()
     md = markdown(net, summarise(rows), stage, header, notes + skipped)

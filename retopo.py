@@ -59,9 +59,19 @@ def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
     return int(faces), float(quad_ratio), int(steps)
 
 
+def check_temperature(temperature) -> float | None:
+    """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
+    if temperature is None:
+        return None
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.floating)) \
+            or not 0.0 <= temperature <= 1.0:
+        raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
+    return float(temperature)
+
 def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int = 25,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
-         tau: float = 0.5, lambda_t: float = 0.1, progress=None) -> list[Retopo]:
+         tau: float = 0.5, lambda_t: float = 0.1, progress=None,
+         temperature: float | None = None) -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
     and capped at it (``max_faces``), all reusing the two band SDFs, the SDF latent's
     input and the proxy."""
@@ -70,6 +80,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     from .model.generate import load_models, predict_nvf
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
+    temperature = check_temperature(temperature)
     if not budgets:
         raise TriflowError("give at least one LOD budget")
     V, F = check_mesh(V, F)
@@ -89,7 +100,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed))
-        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen)
+        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
         ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else [])
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
@@ -111,9 +122,11 @@ def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, matc
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,
-           progress=None, reuse: dict | None = None, match_faces: bool = False) -> Retopo:
+           progress=None, reuse: dict | None = None, match_faces: bool = False,
+           temperature: float | None = None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
-    the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field.
+    the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
+    ``temperature`` scales the flow's starting noise (default: the weights' own).
 
     ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
     the proxy of the last call; a call with the same input and conditions only
@@ -129,13 +142,14 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     from .model.generate import load_models, predict_nvf
 
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
+    temperature = check_temperature(temperature)
     V, F = check_mesh(V, F)
     resolution = check_resolution(resolution)
     timings, warnings = {}, []
     stage = stager(timings, progress)
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
-           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device))
+           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature)
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
@@ -145,7 +159,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
     gen = torch.Generator().manual_seed(int(seed))
-    grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen)
+    grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature)
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_mesh, sdf_e)

@@ -6,7 +6,7 @@ dict of arrays in; a dict of arrays out. World-space ``V (n,3) float64``,
 
 * ``retopo``: arrays ``V, F``; params ``faces``, optional ``quad_ratio``,
   ``resolution``, ``max_faces``, ``steps``, ``seed``, ``device``, ``weights``,
-  ``tau``, ``lambda_t``, ``match_faces`` → ``V, F``.
+  ``tau``, ``lambda_t``, ``temperature``, ``match_faces`` → ``V, F``.
 * ``lods``: arrays ``V, F``; params ``budgets`` (list of ints) and the same options →
   ``V0, F0, V1, F1, …`` (and ``warnings``, as for ``retopo``).
 * ``transfer``: arrays ``guide_V, guide_F, V, F``; params optional ``resolution``,
@@ -22,7 +22,8 @@ import numpy as np
 from .errors import TriflowError
 
 KINDS = ("retopo", "lods", "transfer")
-_MODEL_OPTS = ("quad_ratio", "resolution", "steps", "seed", "device", "weights", "tau", "lambda_t")
+_MODEL_OPTS = ("quad_ratio", "resolution", "steps", "seed", "device", "weights", "tau", "lambda_t",
+               "temperature")
 _RETOPO_OPTS = ("match_faces",)
 
 

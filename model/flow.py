@@ -50,13 +50,18 @@ def training_pair(z0: torch.Tensor, generator: torch.Generator, batch_index=None
 
 @torch.no_grad()
 def sample(velocity, shape, steps: int, generator: torch.Generator, device=None,
-           dtype=torch.float32, items: int | None = None):
+           dtype=torch.float32, items: int | None = None, temperature: float = 1.0):
     """Euler integration of ``velocity(z, i) → dz/di`` from noise (i = 1) to data (i = 0).
 
     ``velocity`` is any callable (a model with its conditioning bound); ``shape`` the
     latent shape; ``i`` has one entry per leading row, or ``items`` entries (one per
-    batch item of a sparse latent). Same generator state → same result."""
+    batch item of a sparse latent). ``temperature`` scales the starting noise (1: the
+    trained path; below 1 trades diversity for samples nearer the conditional mean; 0
+    integrates from zero and ignores the generator). Same generator state → same result."""
+    if not 0.0 <= temperature <= 1.0:
+        raise ValueError(f"temperature must be in [0, 1], got {temperature}")
     z = torch.randn(shape, generator=generator, device=generator.device).to(device=device, dtype=dtype)
+    z = z * temperature
     ts = time_grid(steps, device=z.device)
     for a, b in zip(ts[:-1], ts[1:]):
         i = torch.full((shape[0] if items is None else items,), float(a), device=z.device, dtype=dtype)

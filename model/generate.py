@@ -52,6 +52,7 @@ class Models:
     faces_range: tuple[int, int]   # face counts the flow model was trained on (1st–99th pct)
     device: torch.device
     configs: dict
+    temperature: float = 1.0       # the flow weights' measured sampling temperature
 
 
 def load_models(directory: str | None = None, device: str = "auto") -> Models:
@@ -66,19 +67,24 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
         raise TriflowError(f"the models in {directory} do not share a latent grid")
     fr = got["flow"][1].get("faces_range", [1, 10 ** 9])
     return Models(got["sdf_ae"][0], got["nvf_vae"][0], got["flow"][0], int(res["flow"]),
-                  (int(fr[0]), int(fr[1])), dev, {n: c for n, (_, c) in got.items()})
+                  (int(fr[0]), int(fr[1])), dev, {n: c for n, (_, c) in got.items()},
+                  float(got["flow"][1].get("temperature", 1.0)))
 
 
 @torch.no_grad()
 def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, faces: int,
-                   quad_ratio: float, steps: int, generator: torch.Generator) -> np.ndarray:
+                   quad_ratio: float, steps: int, generator: torch.Generator,
+                   temperature: float | None = None) -> np.ndarray:
     """Sampled NVF offsets ``t (n,3) float64`` (voxel units, target − centre) at band
     voxels ``coords (n,3) int`` with signed distances ``sdf_values (n,)`` (voxels, at
     ``models.resolution``), in the order of ``coords``.
 
     ``generator`` is a CPU ``torch.Generator``: the noise is drawn on the CPU, so one
-    seed gives the same field on every device (up to floating-point differences)."""
+    seed gives the same field on every device (up to floating-point differences).
+    ``temperature`` scales the starting noise (:func:`.flow.sample`); default: the
+    one recorded with the flow weights (``models.temperature``)."""
     R, dev = models.resolution, models.device
+    temperature = models.temperature if temperature is None else float(temperature)
     c = torch.from_numpy(np.asarray(coords, np.int64))
     cs = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
     x = SparseVoxels.create(cs, sdf_features(torch.from_numpy(np.asarray(sdf_values, np.float32))), R)
@@ -91,7 +97,7 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
         return models.flow(lat.with_feats(z), lat.feats, i, f, q)
 
     shape = (len(lat.coords), models.flow.latent_mean.shape[0])
-    z = flow.sample(velocity, shape, steps, generator, device=dev, items=1)
+    z = flow.sample(velocity, shape, steps, generator, device=dev, items=1, temperature=temperature)
     d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr)
     t = (d * (s ** 2)[:, None]).double().cpu().numpy()
     # from the sparse tensor's sorted order back to the order of ``coords``
@@ -104,12 +110,12 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
 
 
 def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
-                generator: torch.Generator) -> NVFGrid:
+                generator: torch.Generator, temperature: float | None = None) -> NVFGrid:
     """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions
     (:func:`sample_offsets` at the band's voxels)."""
     R = models.resolution
     if sdf.frame.resolution != R:
         raise TriflowError(f"the band is at {sdf.frame.resolution}³ but the model at {R}³")
-    t = sample_offsets(models, sdf.coords, sdf.values, faces, quad_ratio, steps, generator)
+    t = sample_offsets(models, sdf.coords, sdf.values, faces, quad_ratio, steps, generator, temperature)
     P = np.asarray(sdf.coords, np.float64) + 0.5
     return NVFGrid(np.asarray(sdf.coords, np.int32), P + t, sdf.frame, None)

@@ -11,8 +11,9 @@ band voxels, then the mean over meshes:
   ``n`` the unit vector from the voxel centre to its closest surface point; over voxels
   with ``|t⊥| > 0.05`` voxels; a predictor with no tangential part scores 0 there.
 
-Predictors: **model** (the SDF latent → flow sample, 25 Euler steps, conditioned on the
-mesh's own face count and quad ratio → NVF-VAE decoding; what ``retopo`` uses),
+Predictors: **model** (the SDF latent → flow sample, 25 Euler steps at the weights'
+sampling temperature, conditioned on the mesh's own face count and quad ratio → NVF-VAE
+decoding; what ``retopo`` uses),
 **vae** (the NVF VAE decoding its own posterior mean: an upper bound for the flow), and
 two geometric baselines that need no learning: **closest point** (``q − p``, the vector
 to the closest surface point: no tangential part by construction) and **curvature**
@@ -91,7 +92,7 @@ def curvature_offsets(sample: dict, share: float = 0.10) -> np.ndarray:
 
 
 @torch.no_grad()
-def network_quality(models, samples, steps: int = 25, seed: int = 0) -> dict:
+def network_quality(models, samples, steps: int = 25, seed: int = 0, temperature: float | None = None) -> dict:
     """``{"sdf_error_voxels", "samples", "<predictor>": {"all", "near", "tangential"}}``
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
     from .generate import sample_offsets
@@ -118,7 +119,8 @@ def network_quality(models, samples, steps: int = 25, seed: int = 0) -> dict:
         out = np.empty_like(vae)
         out[np.lexsort((C[:, 2], C[:, 1], C[:, 0]))] = vae[np.lexsort((Cb[:, 2], Cb[:, 1], Cb[:, 0]))]
         g = torch.Generator().manual_seed(seed + k)
-        model = sample_offsets(models, C, smp["sdf"], int(smp["faces"]), float(smp["quad_ratio"]), steps, g)
+        model = sample_offsets(models, C, smp["sdf"], int(smp["faces"]), float(smp["quad_ratio"]), steps, g,
+                               temperature)
         for name, pred in (("model", model), ("vae", out), ("closest point", qp),
                            ("curvature", curvature_offsets(smp))):
             per[name].append(cosines(pred, true, normal))
@@ -163,14 +165,18 @@ def main(argv=None) -> int:
     p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation samples")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--temperature", type=float, default=None, help="the flow's starting-noise scale "
+                   "(default: the weights' own)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default=None, help="also write the table here")
     a = p.parse_args(argv)
     models = load_models(a.weights, a.device)
     samples = validation_samples(models, a.data, a.cache, a.limit, a.seed)
-    res = network_quality(models, samples, a.steps, a.seed)
+    temp = models.temperature if a.temperature is None else a.temperature
+    res = network_quality(models, samples, a.steps, a.seed, temp)
     md = markdown(res, f"NVF skill on {len(samples)} filtered validation samples at {models.resolution}³ "
-                       f"(weights: {a.weights or 'bundled'}, {a.steps} steps, seed {a.seed})")
+                       f"(weights: {a.weights or 'bundled'}, {a.steps} steps, temperature {temp}, "
+                       f"seed {a.seed})")
     print(md)
     if a.out:
         with open(a.out, "w") as fh:

@@ -231,6 +231,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
              data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
              samples=len(samples), filtered=report["dropped"], augment=cfg.get("augment", 0.0),
              batch=cfg.get("batch", 1), world=world,
+             **({"temperature": float(cfg["temperature"])} if "temperature" in cfg else {}),
              faces_range=[int(np.percentile(faces, 1)), int(np.percentile(faces, 99))],
              hardware=f"{world}× {device.type} ({platform.machine()}, {torch.get_num_threads()} threads)")
     return {"losses": losses, "step": step, "model": model}

@@ -12,7 +12,7 @@ from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
 from triflow.model.generate import load_models, pick_device, predict_nvf
-from triflow.retopo import check_conditions, retopo
+from triflow.retopo import check_conditions, check_temperature, retopo
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +49,13 @@ def test_sampler_is_deterministic_per_seed(tiny):
     # the conditions reach the field
     d = predict_nvf(models, sdf, 4000, 0.9, 4, torch.Generator().manual_seed(3))
     assert not np.allclose(a.targets, d.targets)
+    # temperature 0 starts from zero: the seed no longer matters; 0.5 lies in between
+    z3 = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3), temperature=0.0)
+    z4 = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(4), temperature=0.0)
+    assert np.array_equal(z3.targets, z4.targets)
+    h = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3), temperature=0.5)
+    assert not np.allclose(h.targets, a.targets) and not np.allclose(h.targets, z3.targets)
+    assert models.temperature == 1.0                      # these weights record none
 
 
 def test_retopo_end_to_end_is_manifold_and_capped(tiny):
@@ -71,6 +78,9 @@ def test_conditions_and_devices_are_checked(tiny):
         check_conditions(100, 1.5, 10)
     with pytest.raises(TriflowError, match="steps must be"):
         check_conditions(100, 0.5, 0)
+    with pytest.raises(TriflowError, match=r"temperature must lie in \[0, 1\], got 1.5"):
+        check_temperature(1.5)
+    assert check_temperature(None) is None and check_temperature(0) == 0.0
     with pytest.raises(TriflowError, match="device must be"):
         pick_device("tpu")
     if not torch.cuda.is_available():

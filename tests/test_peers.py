@@ -38,3 +38,14 @@ def test_quadriflow_refusal_raises_and_leaves_the_scene(blob):
         peers.quadriflow(V, F, 10)
     peers.decimate(*blob, 300)
     assert (len(bpy.data.objects), len(bpy.data.meshes)) == before
+
+
+def test_obj_polygons_are_fanned_and_two_vertex_faces_dropped(tmp_path):
+    p = tmp_path / "im.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv -1 0.5 0\nvn 0 0 1\n"
+                 "f 1//1 2//1 3//1 4//1 5//1 \nf 1//1 2//1 \n")
+    V, F = evaluate._read_obj_polygons(str(p))
+    assert V.shape == (5, 3) and F.tolist() == [[0, 1, 2], [0, 2, 3], [0, 3, 4]]
+    p.write_text("v 0 0 0\nf 1 1\n")
+    with pytest.raises(ValueError, match="no faces"):
+        evaluate._read_obj_polygons(str(p))
