@@ -38,6 +38,7 @@ train: setup out/meshes.npz
 	$(PY) -m triflow.model.train configs/sdf_ae.json
 	$(PY) -m triflow.model.train configs/nvf_vae.json
 	$(PY) -m triflow.model.train configs/flow.json
+	$(PY) -m triflow.model.train configs/flow_continue.json
 
 evaluate: setup
 	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
