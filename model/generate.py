@@ -100,12 +100,15 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
     z = flow.sample(velocity, shape, steps, generator, device=dev, items=1, temperature=temperature)
     d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr)
     t = (d * (s ** 2)[:, None]).double().cpu().numpy()
-    # from the sparse tensor's sorted order back to the order of ``coords``
-    P = x.coords[:, 1:].cpu().numpy()
-    order = np.lexsort((P[:, 2], P[:, 1], P[:, 0]))
-    inv = np.lexsort((coords[:, 2], coords[:, 1], coords[:, 0]))
-    out = np.empty_like(t)
-    out[inv] = t[order]
+    return reorder(t, x.coords[:, 1:].cpu().numpy(), np.asarray(coords))
+
+
+def reorder(values: np.ndarray, have: np.ndarray, want: np.ndarray) -> np.ndarray:
+    """``values (n,…)`` given at voxels ``have (n,3)``, returned in the order of
+    ``want (n,3)`` (the same voxels, e.g. a sparse tensor's sorted order → a band's)."""
+    out = np.empty_like(values)
+    out[np.lexsort((want[:, 2], want[:, 1], want[:, 0]))] = \
+        values[np.lexsort((have[:, 2], have[:, 1], have[:, 0]))]
     return out
 
 

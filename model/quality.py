@@ -95,7 +95,7 @@ def curvature_offsets(sample: dict, share: float = 0.10) -> np.ndarray:
 def network_quality(models, samples, steps: int = 25, seed: int = 0, temperature: float | None = None) -> dict:
     """``{"sdf_error_voxels", "samples", "<predictor>": {"all", "near", "tangential"}}``
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
-    from .generate import sample_offsets
+    from .generate import reorder, sample_offsets
     from .sparse import SparseVoxels
     from .train import SDF_SCALE, batch
     dev = models.device
@@ -112,12 +112,8 @@ def network_quality(models, samples, steps: int = 25, seed: int = 0, temperature
         err.append(float((y.feats - xs.feats).abs().mean()) * SDF_SCALE)
         mean, _, h, pyr = models.nvf_vae.encode(xn)
         d, sq = models.nvf_vae.decode(h.with_feats(mean), pyr)
-        vae = (d * (sq ** 2)[:, None]).double().cpu().numpy()
-        # the batch's voxels are sorted; bring the decoded offsets back to the sample's order
-        Cb = xn.coords[:, 1:].cpu().numpy()
         C = smp["coords"].astype(np.int64)
-        out = np.empty_like(vae)
-        out[np.lexsort((C[:, 2], C[:, 1], C[:, 0]))] = vae[np.lexsort((Cb[:, 2], Cb[:, 1], Cb[:, 0]))]
+        out = reorder((d * (sq ** 2)[:, None]).double().cpu().numpy(), xn.coords[:, 1:].cpu().numpy(), C)
         g = torch.Generator().manual_seed(seed + k)
         model = sample_offsets(models, C, smp["sdf"], int(smp["faces"]), float(smp["quad_ratio"]), steps, g,
                                temperature)
