@@ -62,23 +62,23 @@ def validation_files(data_dir: str, limit: int | None = None, seed: int = 0) -> 
 
 
 class measured:
-    """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``,
-    the peak resident set size during the block above the resident size at its start
-    (Linux: the kernel's high-water mark, reset at entry through ``/proc/self/clear_refs``,
-    so memory of C/C++ libraries counts). Where that is unavailable, the peak of the
-    allocations Python's ``tracemalloc`` sees (numpy's included, C++ libraries' not);
-    ``.how`` says which."""
+    """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``.
+
+    Where ``/proc/self/status`` exists (Linux), the peak resident set size during the
+    block above the resident size at its start, by :class:`.bench.PeakRSS` (the
+    kernel's high-water mark reset at entry, else resident size sampled every 10 ms),
+    so memory of C/C++ libraries counts; the freed heap is trimmed first. Elsewhere,
+    the peak of the allocations Python's ``tracemalloc`` sees (numpy's included, C++
+    libraries' not). ``.how`` says which: "rss" or "tracemalloc"."""
 
     def __enter__(self):
-        self.how = "rss"
-        try:
+        self.how = "rss" if os.path.exists("/proc/self/status") else "tracemalloc"
+        if self.how == "rss":
+            from .bench import PeakRSS
             _trim_heap()
-            self._base = _status_kib("VmRSS")
-            with open("/proc/self/clear_refs", "w") as fh:
-                fh.write("5")
-        except OSError:
+            self._rss = PeakRSS().__enter__()
+        else:
             import tracemalloc
-            self.how = "tracemalloc"
             tracemalloc.start()
             tracemalloc.reset_peak()
         self._t0 = time.perf_counter()
@@ -87,7 +87,8 @@ class measured:
     def __exit__(self, *exc):
         self.seconds = time.perf_counter() - self._t0
         if self.how == "rss":
-            self.peak_mib = max(0, _status_kib("VmHWM") - self._base) / 1024.0
+            self._rss.__exit__(*exc)
+            self.peak_mib = self._rss.peak / 2**20
         else:
             import tracemalloc
             self.peak_mib = tracemalloc.get_traced_memory()[1] / 2**20
@@ -124,14 +125,6 @@ def warm_up(models, peers: dict) -> None:
             except Exception:       # its real calls record their own failures
                 pass
             _WARM.add(name)
-
-
-def _status_kib(field: str) -> int:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    raise OSError(f"no {field} in /proc/self/status")
 
 
 def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
@@ -299,7 +292,8 @@ METRICS = [
     ("seconds", "seconds", "{:.2f}", "wall time of the method alone on this machine (metrics not included)"),
     ("peak_mib", "peak MiB", "{:.0f}",
      "peak resident memory during the method above the process's resident memory at its "
-     "start (Linux: the kernel's high-water mark, reset per method; elsewhere the peak of "
+     "start (Linux: the kernel's high-water mark, reset per method, or the resident size sampled "
+     "every 10 ms where it cannot be reset; elsewhere the peak of "
      "the allocations Python's tracemalloc sees)"),
 ]
 VALENCE_BINS = ["≤2", "3", "4", "5", "6", "7", "≥8"]

@@ -72,16 +72,25 @@ def closest_points(sample: dict) -> np.ndarray:
 def curvature_offsets(sample: dict, share: float = 0.10) -> np.ndarray:
     """Offsets towards the nearest high-curvature voxel (module doc), ``(n,3)``."""
     from scipy.spatial import cKDTree
+
+    from ..extraction.sdf import linear_keys
     C = sample["coords"].astype(np.int64)
     s = sample["sdf"].astype(np.float64)
-    key = {tuple(c): i for i, c in enumerate(C.tolist())}
-    lap = np.full(len(C), np.nan)
-    for i, c in enumerate(C.tolist()):
-        nb = [key.get((c[0] + dx, c[1] + dy, c[2] + dz))
-              for dx, dy, dz in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))]
-        if None not in nb:
-            lap[i] = abs(s[nb].sum() - 6.0 * s[i])
-    cand = np.flatnonzero(np.isfinite(lap) & (np.abs(s) <= 1.0))
+    R = int(sample["resolution"])
+    keys = linear_keys(C, R)
+    order = np.argsort(keys)
+    sk = keys[order]
+    total, complete = -6.0 * s, np.ones(len(C), bool)
+    for step in np.eye(3, dtype=np.int64).tolist() + (-np.eye(3, dtype=np.int64)).tolist():
+        q = C + step
+        inside = ((q >= 0) & (q < R)).all(1)
+        k = linear_keys(np.clip(q, 0, R - 1), R)
+        pos = np.searchsorted(sk, k).clip(0, len(sk) - 1)
+        found = inside & (sk[pos] == k)
+        complete &= found
+        total += np.where(found, s[order[pos]], 0.0)
+    lap = np.where(complete, np.abs(total), np.nan)
+    cand = np.flatnonzero(complete & (np.abs(s) <= 1.0))
     if len(cand) == 0:
         return np.zeros((len(C), 3))
     k = max(1, int(round(share * len(cand))))
