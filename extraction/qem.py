@@ -120,17 +120,22 @@ def _qeval3(q, x0, x1, x2):  # pragma: no cover - numba
 
 @nb.njit(cache=True)
 def _optimum(q, pa, pb, out):  # pragma: no cover - numba
-    """Minimiser of quadric ``q`` into ``out``; if singular, the best of pa, pb, midpoint."""
+    """Minimiser of quadric ``q`` into ``out``; if singular, or so ill-conditioned that
+    it lies more than twice the edge's length (at least 1 voxel) from the edge's
+    midpoint, the best of pa, pb and the midpoint."""
     a, b, c, d, e, f = q[0], q[1], q[2], q[4], q[5], q[7]
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
     scale = abs(a) + abs(d) + abs(f) + 1e-300
+    m0 = 0.5 * (pa[0] + pb[0]); m1 = 0.5 * (pa[1] + pb[1]); m2 = 0.5 * (pa[2] + pb[2])
     if abs(det) > 1e-9 * scale * scale * scale:
         r0, r1, r2 = -q[3], -q[6], -q[8]
-        out[0] = (r0 * (d * f - e * e) - b * (r1 * f - e * r2) + c * (r1 * e - d * r2)) / det
-        out[1] = (a * (r1 * f - e * r2) - r0 * (b * f - c * e) + c * (b * r2 - r1 * c)) / det
-        out[2] = (a * (d * r2 - r1 * e) - b * (b * r2 - r1 * c) + r0 * (b * e - c * d)) / det
-        return
-    m0 = 0.5 * (pa[0] + pb[0]); m1 = 0.5 * (pa[1] + pb[1]); m2 = 0.5 * (pa[2] + pb[2])
+        x0 = (r0 * (d * f - e * e) - b * (r1 * f - e * r2) + c * (r1 * e - d * r2)) / det
+        x1 = (a * (r1 * f - e * r2) - r0 * (b * f - c * e) + c * (b * r2 - r1 * c)) / det
+        x2 = (a * (d * r2 - r1 * e) - b * (b * r2 - r1 * c) + r0 * (b * e - c * d)) / det
+        el2 = (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2
+        if (x0 - m0) ** 2 + (x1 - m1) ** 2 + (x2 - m2) ** 2 <= 4.0 * max(el2, 1.0):
+            out[0] = x0; out[1] = x1; out[2] = x2
+            return
     best = _qeval3(q, m0, m1, m2)
     out[0] = m0; out[1] = m1; out[2] = m2
     ca = _qeval3(q, pa[0], pa[1], pa[2])
