@@ -15,8 +15,7 @@ import numpy as np
 
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
-from .extraction.pipeline import Extraction, extract, stager
-from .extraction.proxy import proxy_mesh
+from .extraction.pipeline import Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
 
 
@@ -46,6 +45,18 @@ def thin_warning(sdf) -> list[str]:
         return []
     return [f"parts thinner than ~2 voxels at {sdf.resolution}³ ({n:,} voxels) cannot be resolved "
             f"and may merge or vanish; raise the resolution (512 resolves half as thin)"]
+
+
+def parts_warning(ex: Extraction, resolution: int) -> list[str]:
+    """Warnings for the parts the extraction dropped (specks, and parts over a cap)."""
+    out = []
+    if ex.specks:
+        out.append(f"{ex.specks:,} specks smaller than 2 voxels at {resolution}³ were left out "
+                   f"(raise the resolution to keep finer parts)")
+    if ex.dropped_parts:
+        out.append(f"the {ex.dropped_parts:,} smallest parts were left out to meet the face cap "
+                   f"(each closed part needs at least 4 faces)")
+    return out
 
 
 def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
@@ -93,7 +104,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, resolution))
     progress("sdf", 1.0)
     progress("proxy", 0.0)
-    proxy = proxy_mesh(sdf_e)
+    proxy = proxy_parts(sdf_e)
     progress("proxy", 1.0)
     out = []
     for k, b in enumerate(budgets):
@@ -102,7 +113,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         gen = torch.Generator().manual_seed(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
         ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
-        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else [])
+        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + parts_warning(ex, resolution)
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
@@ -117,6 +128,30 @@ def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, matc
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best
+
+
+def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
+    """:func:`_extract`; in budget mode (``match`` with a cap), when even that leaves
+    more faces than the cap (one part's handles need them: a genus-g surface needs
+    ≳ 4g triangles), the extraction is repeated on coarser grids (each 1/√2 of the last,
+    down to 32³, where small handles close) until it fits. → ``(Extraction, warnings)``."""
+    resolution = sdf_e.frame.resolution
+    ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match)
+    r, best = resolution, (ex, resolution)
+    while match and max_faces is not None and len(best[0].F) > max_faces and r > 32:
+        r = max(32, int(round(r / 2 ** 0.5)))
+        sdf_r = voxel_sdf(V, F, frame=Frame.fit(V[np.unique(F)], r))
+        ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, tau, lambda_t,
+                        max_faces, progress, match)
+        if len(ex_r.F) < len(best[0].F):
+            best = (ex_r, r)
+    ex, r = best
+    warn = parts_warning(ex, r)
+    if r != resolution:
+        warn.append(f"at {resolution}³ the shape needs more than {max_faces} faces (its handles and "
+                    f"parts); it was extracted at {r}³, where the smaller ones close"
+                    + ("" if len(ex.F) <= max_faces else f", and still needs {len(ex.F)}"))
+    return ex, warn
 
 
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
@@ -152,8 +187,8 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature)
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
-        return Retopo(ex.V, ex.F, ex, warnings, dict(ex.timings))
+        ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
+        return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
     warnings += range_warning(models, faces)
     used = V[np.unique(F)]
@@ -162,10 +197,10 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature)
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
-    proxy = stage("proxy", proxy_mesh, sdf_e)
-    ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
+    proxy = stage("proxy", proxy_parts, sdf_e)
+    ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))
     timings.update(ex.timings)
-    return Retopo(ex.V, ex.F, ex, warnings, timings)
+    return Retopo(ex.V, ex.F, ex, warnings + warn, timings)

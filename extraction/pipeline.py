@@ -14,7 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
-from .cleanup import clean_mesh
+from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
@@ -54,8 +54,28 @@ class Extraction:
     unreached_regions: int
     proxy_faces: int
     qem: QEMReport
+    specks: int                   # proxy parts dropped as smaller than the grid resolves
+    dropped_parts: int            # output parts dropped to meet max_faces (every part needs ≥ 4)
     thickened: int                # input components thickened as open sheets
     timings: dict = field(default_factory=dict)
+
+
+#: a proxy part whose area is below that of a cube this many voxels a side is a speck
+MIN_PART_VOXELS = 2.0
+
+
+def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
+    """The proxy (:func:`~.proxy.proxy_mesh`) without its specks: parts of area below
+    ``6·min_part²`` voxel² (less than a ``min_part``-voxel cube's surface, finer than the
+    grid resolves: thin strands and sign noise), the largest part always kept.
+    Returns ``(Vp (n,3), Fp (m,3), dropped)``; ``min_part = 0`` keeps every part."""
+    if min_part < 0 or not np.isfinite(min_part):
+        raise TriflowError(f"min_part must be >= 0 voxels, got {min_part}")
+    Vp, Fp = proxy_mesh(sdf)
+    if min_part == 0:
+        return Vp, Fp, 0
+    Vp, Fp, _, dropped = drop_small_parts(Vp, Fp, 6.0 * min_part ** 2)
+    return Vp, Fp, dropped
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
@@ -64,8 +84,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
-    pull towards predicted targets; ``max_faces`` is an optional hard cap; ``proxy``
-    an already computed ``proxy_mesh(sdf)`` (``(Vp, Fp)``, reused across LODs).
+    pull towards predicted targets; ``max_faces`` is a hard cap (when the collapses
+    stop above it, the smallest whole parts are dropped); ``proxy`` an already
+    computed ``proxy_parts(sdf)`` (``(Vp, Fp, specks)``, reused across LODs).
     """
     if tau <= 0 or not np.isfinite(tau):
         raise TriflowError(f"tau must be a positive number of voxels, got {tau}")
@@ -75,7 +96,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
         raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
     timings = {}
     stage = stager(timings, progress)
-    Vp, Fp = proxy if proxy is not None else stage("proxy", proxy_mesh, sdf)
+    Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf)
     if smooth:
         grid = stage("smoothing", smooth_targets, grid)
     X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
@@ -83,9 +104,14 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                              lambda_t=lambda_t, max_faces=max_faces)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+    dropped = 0
+    if max_faces is not None and len(Fc) > max_faces:
+        Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(max_faces))
+        src = src[kept]
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
-                      proxy_faces=len(Fp), qem=rep, thickened=sdf.thickened, timings=timings)
+                      proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
+                      thickened=sdf.thickened, timings=timings)
 
 
 def densify(V, F, resolution: int = 256):

@@ -59,3 +59,17 @@ def _outward(V, F):
     m = trimesh.Trimesh(V, F, process=False)
     trimesh.repair.fix_normals(m, multibody=True)
     return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
+def lattice(n=12, bar=0.03, length=1.0):
+    """A flat grid of ``n`` × ``n`` crossing square bars (overlapping boxes, one solid by
+    winding number): genus (n − 1)², holes ``length / (n − 1) − bar`` wide."""
+    parts = []
+    for k in range(n):
+        c = -length / 2 + length * k / (n - 1)
+        parts.append(trimesh.creation.box((length + bar, bar, bar),
+                                          trimesh.transformations.translation_matrix((0, c, 0))))
+        parts.append(trimesh.creation.box((bar, length + bar, bar),
+                                          trimesh.transformations.translation_matrix((c, 0, 0))))
+    m = trimesh.util.concatenate(parts)
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)

@@ -79,7 +79,7 @@ def test_retopologize_suzanne_places_a_new_object_like_the_original(scene):
     assert new.parent is empty and set(new.users_collection) == set(ob.users_collection)
     assert np.allclose(np.array(new.matrix_world), np.array(ob.matrix_world))
     _valid(new)
-    assert 0.9 * 300 <= _tris(new) <= 1.1 * 300          # the slider, ±10 % (at 64³)
+    assert 0.9 * 300 <= _tris(new) <= 300                # the slider: 90–100 % (at 64³)
     assert _data(ob) == before and len(ob.modifiers) == 1
     # geometry is where the original is, in world space
     wn = np.array([new.matrix_world @ v.co for v in new.data.vertices])
@@ -102,7 +102,7 @@ def test_two_objects_curve_and_modifier_stack(scene):
     assert bpy.ops.triflow.retopologize() == {"FINISHED"}
     for name in ("Cube_retopo", f"{curve.name}_retopo"):
         _valid(bpy.data.objects[name])
-        assert 0.9 * 300 <= _tris(bpy.data.objects[name]) <= 1.1 * 300
+        assert 0.9 * 300 <= _tris(bpy.data.objects[name]) <= 300
 
 
 def test_lods_are_capped_and_collected(scene):

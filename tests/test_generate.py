@@ -113,3 +113,31 @@ def test_thin_input_is_warned_about(tiny):
     r = retopo(np.asarray(plate.vertices, float), np.asarray(plate.faces, np.int64), 100,
                resolution=64, steps=1, models=load_models(tiny, "cpu"))
     assert any("thinner than ~2 voxels at 64³" in w for w in r.warnings)
+
+
+def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
+    import meshes
+    V, F = meshes.lattice()                  # genus 121: ≳ 480 triangles at 128³, holes ~8 voxels
+    models = load_models(tiny, "cpu")
+    free = retopo(V, F, 60, resolution=128, steps=1, models=models)
+    assert len(free.F) > 4 * 60
+    r = retopo(V, F, 60, resolution=128, steps=1, models=models, max_faces=60, match_faces=True)
+    assert len(r.F) <= 60
+    assert any("it was extracted at" in w and "where the smaller ones close" in w for w in r.warnings)
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+
+
+def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):
+    import shutil
+    for f in ("sdf_ae", "flow"):
+        for ext in (".safetensors", ".json"):
+            shutil.copy(f"{tiny}/{f}{ext}", tmp_path / f"{f}{ext}")
+    a = {"widths": [8, 16, 16], "latent_channels": 4, "geometry": True}
+    with torch.random.fork_rng():
+        torch.manual_seed(1)
+        weights.save(nets.NVFVAE(**a), str(tmp_path), "nvf_vae", a, resolution=32, faces_range=[50, 5000])
+    models = load_models(str(tmp_path), "cpu")
+    assert models.nvf_vae.geo is not None
+    V, F, sdf = _band()
+    g = predict_nvf(models, sdf, 200, 0.9, 2, torch.Generator().manual_seed(0))
+    assert g.targets.shape == (len(sdf.coords), 3) and np.isfinite(g.targets).all()

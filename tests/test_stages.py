@@ -11,6 +11,7 @@ import meshes
 from triflow.extraction import (cleanup, field, meshin, metrics, nvf, pipeline, proxy, qem,
                                 sdf, watershed)
 from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
+from triflow.errors import TriflowError
 from triflow.extraction.meshin import Frame
 from triflow.extraction.nvf import mesh_nvf
 from triflow.extraction.proxy import proxy_mesh
@@ -237,3 +238,66 @@ def test_thin_parts_are_counted_at_64():
     b = voxel_sdf(np.asarray(thick.vertices, float), np.asarray(thick.faces, np.int64), 64)
     assert thin_voxels(a) == int(np.count_nonzero(a.values < 0)) > 0
     assert thin_voxels(b) == 0
+
+
+def _torus_and_cubes(size, count, seed=0):
+    """A torus plus ``count`` small beveled cubes of edge ``size`` around it, apart."""
+    V, F = meshes.torus()
+    rng = np.random.default_rng(seed)
+    parts = [(V, F)]
+    for k in range(count):
+        Vc, Fc = meshes.beveled_cube(size, size / 4)
+        a = 2 * np.pi * k / count
+        parts.append((Vc + [1.7 * np.cos(a), 1.7 * np.sin(a), rng.uniform(-0.3, 0.3)], Fc))
+    off = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return np.vstack([v for v, _ in parts]), np.vstack([f + o for (_, f), o in zip(parts, off)])
+
+
+def test_specks_below_two_voxels_leave_the_proxy_at_64():
+    V, F = _torus_and_cubes(0.1, 12)             # ≈ 1.7 voxels at 64³: specks
+    s = voxel_sdf(V, F, 64)
+    Vp, Fp = proxy_mesh(s)
+    Vs, Fs, specks = pipeline.proxy_parts(s)
+    fp, area = cleanup.parts(Vp, Fp)
+    assert specks >= 1 and specks == np.count_nonzero(area < 24.0)
+    assert len(cleanup.parts(Vs, Fs)[1]) == len(area) - specks
+    assert np.isclose(cleanup.parts(Vs, Fs)[1].max(), area.max())     # the torus stays whole
+    assert pipeline.proxy_parts(s, 0)[2] == 0 and len(pipeline.proxy_parts(s, 0)[1]) == len(Fp)
+    with pytest.raises(TriflowError, match="min_part must be >= 0 voxels, got -1"):
+        pipeline.proxy_parts(s, -1)
+    r = pipeline.transfer_topology(V, F, V, F, 64)
+    assert r.extraction.specks == specks
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+
+
+def test_a_cap_below_the_parts_floor_leaves_out_the_smallest_parts():
+    V, F = _torus_and_cubes(0.3, 8)              # ≈ 6 voxels: resolved parts, 4+ faces each
+    free = pipeline.transfer_topology(V, F, V, F, 64)
+    assert free.extraction.dropped_parts == 0 and len(cleanup.parts(free.V, free.F)[1]) == 9
+    r = pipeline.transfer_topology(V, F, V, F, 64, max_faces=40)
+    ex = r.extraction
+    assert ex.qem.reached == "floor" and ex.qem.faces > 40
+    assert len(r.F) <= 40 and ex.dropped_parts >= 1
+    fp, area = cleanup.parts(r.V, r.F)
+    assert len(area) == 9 - ex.dropped_parts
+    assert np.ptp(r.V[:, 0]) > 2.0                                    # the torus is one of them
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    assert len(ex.region_ids) == len(r.V)
+
+
+def test_qem_never_places_a_vertex_far_from_its_edge():
+    # three planes meeting 100 voxels away (two of them 0.06° apart): the exact
+    # minimiser is there; the placement falls back to the edge (an endpoint or its midpoint)
+    eps = 1e-3
+    planes = [((0.0, 0.0, 1.0), 0.0), ((eps, 0.0, 1.0), -100 * eps), ((0.0, 1.0, 0.0), 0.0)]
+    q = np.zeros(10)
+    for n, d in planes:
+        n = np.asarray(n) / np.linalg.norm(n)
+        d = d / np.linalg.norm(planes[1][0]) if n[0] else d
+        Q, b = np.outer(n, n), d * n
+        q += [Q[0, 0], Q[0, 1], Q[0, 2], b[0], Q[1, 1], Q[1, 2], b[1], Q[2, 2], b[2], d * d]
+    out = np.zeros(3)
+    qem._optimum(q, np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), out)
+    assert np.linalg.norm(out - [0.5, 0, 0]) <= 0.5 + 1e-12
+    qem._optimum(q, np.array([99.0, 0, 0]), np.array([100.5, 0, 0]), out)    # near it: the exact one
+    np.testing.assert_allclose(out, [100.0, 0, 0], atol=1e-6)

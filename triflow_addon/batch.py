@@ -93,7 +93,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
         res = run_task("lods", {**common, "budgets": budgets}, {"V": V, "F": F})
         meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"]) for k in range(len(budgets))]
     else:
-        cap = a.max_faces or int(-(-11 * a.faces // 10))      # like the operator: ≤ 10 % over
+        cap = a.max_faces or a.faces                          # like the operator: the budget is a cap
         res = run_task("retopo", {**common, "faces": a.faces, "max_faces": cap, "match_faces": True},
                        {"V": V, "F": F})
         meshes = [(f"{stem}_retopo", res["V"], res["F"])]
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     p.add_argument("--input", nargs="*", default=None, help="mesh files or folders (default: the scene)")
     p.add_argument("--output", required=True)
     p.add_argument("--faces", type=int, default=6000)
-    p.add_argument("--max-faces", type=int, default=None, help="hard cap (default: faces + 10 %%)")
+    p.add_argument("--max-faces", type=int, default=None, help="hard cap (default: faces)")
     p.add_argument("--lods", default=None, help="comma-separated triangle caps")
     p.add_argument("--quad-ratio", type=float, default=0.95)
     p.add_argument("--resolution", type=int, default=256)

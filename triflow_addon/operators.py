@@ -180,7 +180,7 @@ class _TriflowOperator:
 
 class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
     """Retopologize each selected object with the learned model into <name>_retopo
-    (at most 10 % above the target face count)"""
+    (at most the target face count)"""
     bl_idname = "triflow.retopologize"
     bl_label = "Retopologize"
 
@@ -212,8 +212,8 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
                 _finish(context, obj, src, res["V"], res["F"], arrays, self)
                 return [obj]
             p = _common(context)
-            p["max_faces"] = int(math.ceil(1.1 * p["faces"]))     # the slider is a budget
-            p["match_faces"] = True                                 # and a target: ±10 %
+            p["max_faces"] = int(p["faces"])                        # the slider is a budget
+            p["match_faces"] = True                                 # and a target: 90–100 %
             p["lambda_t"] = float(self.setting(context, "lambda_t"))
             reqs.append(_Request("retopo", p, arrays, build, _REUSE.setdefault(src.name, {})))
         return reqs
