@@ -14,7 +14,7 @@ Two parts.
    vertex, tangential — of the sampled model, the VAE's reconstruction and the two
    geometric baselines, and the SDF autoencoder's error.
 2. **End to end**: every method gets the same dense mesh and the same triangle budget:
-   TriFlow's ``retopo`` (no cap), "triflow (matched, cap +10 %)" (the same sampled field
+   TriFlow's ``retopo`` (no cap), "triflow (budget)" (the same sampled field
    extracted as the Blender operator does), and the peers of :data:`PEERS` —
    fast-simplification, meshoptimizer's ``simplify`` (unbounded error), Instant Meshes
    and Blender's QuadriFlow (each asked for budget / 2 quads), ACVD (budget / 2
@@ -144,15 +144,17 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
 # ---------------------------------------------------------------- end to end
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
                   sheet_dir: str | None = None, faces: int | None = None,
-                  temperature: float | None = None) -> list[dict]:
+                  temperature: float | None = None, peers: list[str] | None = None) -> list[dict]:
     """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
     ``sheet_dir/<name>.png`` (reference, dense input, each method; one camera).
 
     Without ``faces`` the input is an artist mesh (reference mode): it is densified at
     ``densify_res``³ and the budget is its own triangle count. With ``faces`` the input
-    *is* the dense mesh, the budget is ``faces`` and outputs are compared with it."""
+    *is* the dense mesh, the budget is ``faces`` and outputs are compared with it.
+    ``peers``: the names of :data:`PEERS` to run (default: every available one)."""
     from .extraction.pipeline import densify
     from .retopo import retopo
+    peers_wanted = peers
     Vref, Fref = check_mesh(*read_mesh(path))
     if faces is None:
         budget = len(Fref)
@@ -163,6 +165,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
         outputs = {"input": (Vref, Fref)}
     name = os.path.splitext(os.path.basename(path))[0]
     peers, _ = available_peers()
+    if peers_wanted is not None:
+        peers = {k: v for k, v in peers.items() if k in peers_wanted}
     warm_up(models, peers)
     rows, reuse = [], {}
 
@@ -188,11 +192,11 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
                    temperature=temperature)
         return r.V, r.F, {f"t_{k}": v for k, v in r.timings.items()}
 
-    def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped
+    def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped at it
         if not reuse:
             raise TriflowError("no sampled field to match: the unconstrained run failed")
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
-                   reuse=reuse, max_faces=-(-11 * budget // 10), match_faces=True, temperature=temperature)
+                   reuse=reuse, max_faces=budget, match_faces=True, temperature=temperature)
         return r.V, r.F, {}
 
     run("triflow", triflow, TriflowError)
@@ -211,7 +215,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
 #: the short labels of the pictures (a caption holds ~30 characters)
 SHORT = {"fast-simplification": "fast-simpl", "blender decimate": "decimate",
          "blender quadriflow": "quadriflow"}
-MATCHED = "triflow (matched, cap +10 %)"
+MATCHED = "triflow (budget)"
 SHORT[MATCHED] = "triflow matched"
 
 
@@ -379,7 +383,8 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
     lines += [f"- *{col}*: {d}." for _, col, _, d in METRICS]
     lines += ["- *valence*: the number of edges at a vertex.",
               f"- *{MATCHED}*: TriFlow's sampled field extracted as the Blender operator does it "
-              "(root thresholds raised until at least 90 % of the budget, at most 10 % above it); "
+              "(root thresholds raised until at least 90 % of the budget, capped at it: the smallest whole "
+              "parts are left out when the collapses alone cannot reach it); "
               "its time includes the first run's."]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
@@ -439,7 +444,13 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default="~/.cache/triflow/samples", help="prepared samples (networks part)")
     p.add_argument("--no-networks", action="store_true")
     p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
+    p.add_argument("--peers", default=None, help="comma-separated peers to run (default: all; "
+                   "'none': TriFlow only)")
     a = p.parse_args(argv)
+    peers = None if a.peers is None else [x.strip() for x in a.peers.split(",") if x.strip() not in ("", "none")]
+    unknown = sorted(set(peers or []) - set(PEERS))
+    if unknown:
+        p.error(f"unknown peer {unknown[0]!r}; choose from {', '.join(PEERS)}")
     if a.faces is not None and a.reference:
         p.error("--faces and --reference exclude each other")
     if a.faces is not None and a.faces < 4:
@@ -474,7 +485,7 @@ def main(argv=None) -> int:
         try:
             rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
                                None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces,
-                               a.temperature)
+                               a.temperature, peers)
         except TriflowError as exc:                 # the input itself is unusable
             skipped.append(f"input {os.path.basename(f)} skipped: {exc}")
             print(skipped[-1], file=sys.stderr)
