@@ -20,7 +20,7 @@ from ..errors import TriflowError
 from ..extraction.field import NVFGrid
 from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
 from .sparse import SparseVoxels
-from .train import sdf_features
+from .train import SDF_SCALE, sdf_features
 from .weights import load
 
 #: The bundled weights (``sdf_ae``, ``nvf_vae``, ``flow``) ship in the package.
@@ -98,7 +98,7 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
 
     shape = (len(lat.coords), models.flow.latent_mean.shape[0])
     z = flow.sample(velocity, shape, steps, generator, device=dev, items=1, temperature=temperature)
-    d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr)
+    d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr, x.feats[:, 0] * SDF_SCALE)
     t = (d * (s ** 2)[:, None]).double().cpu().numpy()
     return reorder(t, x.coords[:, 1:].cpu().numpy(), np.asarray(coords))
 

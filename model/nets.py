@@ -8,7 +8,11 @@ coordinate pyramid of the input), so they never invent voxels.
 * :class:`SDFAutoencoder`: features ``sdf / half_width`` (1 channel) → latent → sdf; L1.
 * :class:`NVFVAE`: features ``(d, s)`` — unit direction and ``s = sqrt(|t|)`` — plus
   the SDF as geometry → Gaussian latent (mean, log-variance) → ``(d̂, ŝ)``; loss
-  ``L1(d) + L1(s) + λ_KL·KL`` with λ_KL = 1e-3.
+  ``L1(d) + L1(s) + λ_KL·KL`` with λ_KL = 1e-3. With ``geometry=True`` the decoder
+  also sees the band's SDF (``sdf (N,)`` in voxels, on the fine rows): a small
+  encoder of it adds skip features at every level (a U-Net), so the free geometry —
+  the closest-point vector, normals, curvature — need not pass through the latent,
+  which is left with where the artist put the vertices.
 """
 
 from __future__ import annotations
@@ -73,17 +77,40 @@ class _Decoder(nn.Module):
         self.up = nn.ModuleList([nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:])])
         self.out = nn.Linear(widths[-1], c_out)
 
-    def forward(self, z: SparseVoxels, pyr):
+    def forward(self, z: SparseVoxels, pyr, skips=None):
         h = z.with_feats(self.inp(z.feats))
         levels = len(pyr) - 1
         for j, block in enumerate(self.blocks):
             lvl = levels - j
+            if skips is not None:
+                h = h.with_feats(h.feats + skips[lvl])
             h = block(h, pyr[lvl][1])
             if j < len(self.up):
                 fine = pyr[lvl - 1][0]
                 h = upsample(h, fine.coords, fine.resolution)
                 h = h.with_feats(self.up[j](h.feats))
         return h.with_feats(self.out(h.feats))
+
+
+class _Skips(nn.Module):
+    """Per-level features ``[(N_l, widths[l])]`` of a 1-channel fine signal, on the
+    rows of each pyramid level (the geometry path of :class:`NVFVAE`)."""
+
+    def __init__(self, widths):
+        super().__init__()
+        self.inp = nn.Linear(1, widths[0])
+        self.blocks = nn.ModuleList([ResBlock(w) for w in widths])
+        self.down = nn.ModuleList([nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:])])
+
+    def forward(self, x: SparseVoxels, pyr):
+        h, out = x.with_feats(self.inp(x.feats)), []
+        for lvl, block in enumerate(self.blocks):
+            h = block(h, pyr[lvl][1])
+            out.append(h.feats)
+            if lvl < len(self.down):
+                coarse, _ = downsample(h)
+                h = coarse.with_feats(self.down[lvl](coarse.feats))
+        return out
 
 
 @register
@@ -109,12 +136,14 @@ class SDFAutoencoder(nn.Module):
 
 @register
 class NVFVAE(nn.Module):
-    def __init__(self, widths=(16, 32, 48), latent_channels: int = 8, kl_weight: float = 1e-3):
+    def __init__(self, widths=(16, 32, 48), latent_channels: int = 8, kl_weight: float = 1e-3,
+                 geometry: bool = False):
         super().__init__()
         self.levels = len(widths) - 1
         self.kl_weight = kl_weight
         self.enc = _Encoder(5, widths, 2 * latent_channels)    # (d, s, sdf) → (mean, logvar)
         self.dec = _Decoder(latent_channels, widths, 4)        # → (d, s)
+        self.geo = _Skips(widths) if geometry else None
 
     @staticmethod
     def features(nvf: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
@@ -129,8 +158,16 @@ class NVFVAE(nn.Module):
         mean, logvar = h.feats.chunk(2, dim=1)
         return mean, logvar.clamp(-20, 10), h, pyr
 
-    def decode(self, z: SparseVoxels, pyr):
-        y = self.dec(z, pyr).feats
+    def decode(self, z: SparseVoxels, pyr, sdf: torch.Tensor | None = None):
+        """``(d̂ (N,3), ŝ (N,))`` on the fine rows ``pyr[0]``; ``sdf (N,)`` (voxels, same
+        rows) is required when the decoder sees the geometry."""
+        skips = None
+        if self.geo is not None:
+            if sdf is None:
+                raise ValueError("this NVF VAE decodes with the band's SDF; pass sdf")
+            fine = pyr[0][0]
+            skips = self.geo(fine.with_feats(sdf.to(z.feats)[:, None] / 1.75), pyr)
+        y = self.dec(z, pyr, skips).feats
         d = y[:, :3] / y[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
         return d, nn.functional.softplus(y[:, 3])
 
@@ -138,7 +175,7 @@ class NVFVAE(nn.Module):
         mean, logvar, h, pyr = self.encode(x)
         eps = torch.randn(mean.shape, generator=generator, device=generator.device).to(mean)
         z = h.with_feats(mean + (0.5 * logvar).exp() * eps)
-        d, s = self.decode(z, pyr)
+        d, s = self.decode(z, pyr, x.feats[:, 4])
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1.0 - logvar).sum(1).mean()
         rec = (d - x.feats[:, :3]).abs().mean() + (s - x.feats[:, 3]).abs().mean()
         return rec + self.kl_weight * kl, rec

@@ -120,7 +120,7 @@ def network_quality(models, samples, steps: int = 25, seed: int = 0, temperature
         y, _ = models.sdf_ae(xs)
         err.append(float((y.feats - xs.feats).abs().mean()) * SDF_SCALE)
         mean, _, h, pyr = models.nvf_vae.encode(xn)
-        d, sq = models.nvf_vae.decode(h.with_feats(mean), pyr)
+        d, sq = models.nvf_vae.decode(h.with_feats(mean), pyr, xn.feats[:, 4])
         C = smp["coords"].astype(np.int64)
         out = reorder((d * (sq ** 2)[:, None]).double().cpu().numpy(), xn.coords[:, 1:].cpu().numpy(), C)
         g = torch.Generator().manual_seed(seed + k)

@@ -177,7 +177,10 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         init = cfg.get("init") or [out, name]       # continue from committed weights, if any
         if os.path.exists(os.path.join(init[0], f"{init[1]}.safetensors")):
             prev, meta = load(*init, device=device)
-            model.load_state_dict(prev.state_dict())
+            state = prev.state_dict()
+            if frozen is not None:      # the latents' statistics are those measured here
+                state = {**state, "latent_mean": model.latent_mean, "latent_std": model.latent_std}
+            model.load_state_dict(state)
             step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
     for group in opt.param_groups:              # the config's rate, also after a resume
         group["lr"] = cfg.get("lr", 1e-3)

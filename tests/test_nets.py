@@ -1,6 +1,7 @@
 """Tiny configs of the sparse autoencoders: shapes, latents at 1/4, losses fall (CPU)."""
 
 import numpy as np
+import pytest
 import torch
 
 import meshes
@@ -41,11 +42,12 @@ def test_sdf_autoencoder_learns_and_reaches_a_quarter_resolution_latent(tmp_path
     torch.testing.assert_close(back(x)[0].feats, ae.eval()(x)[0].feats)
 
 
-def test_nvf_vae_reconstruction_falls():
+@pytest.mark.parametrize("geometry", [False, True])
+def test_nvf_vae_reconstruction_falls(geometry):
     torch.manual_seed(0)
     coords, sdf, nvf, R = _batch()
     x = SparseVoxels.create(coords, NVFVAE.features(nvf, sdf), R)
-    vae = NVFVAE(widths=(8, 16, 16), latent_channels=4)
+    vae = NVFVAE(widths=(8, 16, 16), latent_channels=4, geometry=geometry)
     g = torch.Generator().manual_seed(0)
     opt = torch.optim.Adam(vae.parameters(), lr=3e-3)
     _, rec0 = vae.loss(x, g)
@@ -56,5 +58,23 @@ def test_nvf_vae_reconstruction_falls():
         opt.step()
     assert rec.item() < 0.8 * rec0.item()
     mean, logvar, h, pyr = vae.encode(x)
-    d, s = vae.decode(h.with_feats(mean), pyr)
+    d, s = vae.decode(h.with_feats(mean), pyr, x.feats[:, 4])
     assert torch.allclose(d.norm(dim=1), torch.ones(len(d)), atol=1e-4) and (s >= 0).all()
+
+
+def test_geometry_decoder_reads_the_sdf_and_needs_it():
+    torch.manual_seed(0)
+    coords, sdf, nvf, R = _batch()
+    x = SparseVoxels.create(coords, NVFVAE.features(nvf, sdf), R)
+    plain, geo = NVFVAE(widths=(8, 16, 16), latent_channels=4), NVFVAE(widths=(8, 16, 16), latent_channels=4,
+                                                                         geometry=True)
+    assert sum(p.numel() for p in geo.parameters()) > sum(p.numel() for p in plain.parameters())
+    _, _, h, pyr = geo.encode(x)
+    z = h.with_feats(torch.zeros(len(h.coords), 4))
+    d1, _ = geo.decode(z, pyr, x.feats[:, 4])
+    d2, _ = geo.decode(z, pyr, -x.feats[:, 4])         # inside and outside swapped
+    assert (d1 - d2).abs().max() > 1e-3
+    d3, _ = plain.decode(z, pyr, -x.feats[:, 4])       # the plain decoder ignores it
+    torch.testing.assert_close(d3, plain.decode(z, pyr)[0])
+    with pytest.raises(ValueError, match="decodes with the band's SDF; pass sdf"):
+        geo.decode(z, pyr)
