@@ -154,7 +154,6 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
     ``peers``: the names of :data:`PEERS` to run (default: every available one)."""
     from .extraction.pipeline import densify
     from .retopo import retopo
-    peers_wanted = peers
     Vref, Fref = check_mesh(*read_mesh(path))
     if faces is None:
         budget = len(Fref)
@@ -164,10 +163,10 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
         budget, (Vd, Fd) = int(faces), (Vref, Fref)
         outputs = {"input": (Vref, Fref)}
     name = os.path.splitext(os.path.basename(path))[0]
-    peers, _ = available_peers()
-    if peers_wanted is not None:
-        peers = {k: v for k, v in peers.items() if k in peers_wanted}
-    warm_up(models, peers)
+    chosen, _ = available_peers()
+    if peers is not None:
+        chosen = {k: v for k, v in chosen.items() if k in peers}
+    warm_up(models, chosen)
     rows, reuse = [], {}
 
     def run(method, fn, catch):
@@ -203,7 +202,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
     run(MATCHED, matched, TriflowError)
     rows[-1]["seconds"] += rows[0]["seconds"]          # it needs the first run's field
     rows[-1]["peak_mib"] = max(rows[-1]["peak_mib"], rows[0]["peak_mib"])
-    for peer, fn in peers.items():
+    for peer, fn in chosen.items():
         run(peer, lambda fn=fn: (*fn(Vd, Fd, budget), {}), Exception)
     for r_ in rows:
         r_.update(input=name, budget=budget, dense_faces=len(Fd))
@@ -216,7 +215,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=
 SHORT = {"fast-simplification": "fast-simpl", "blender decimate": "decimate",
          "blender quadriflow": "quadriflow"}
 MATCHED = "triflow (budget)"
-SHORT[MATCHED] = "triflow matched"
+SHORT[MATCHED] = "triflow budget"
 
 
 def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> None:

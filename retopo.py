@@ -112,8 +112,8 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
-        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=b, proxy=proxy)
-        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + parts_warning(ex, resolution)
+        ex, fit = _fit(V, F, sdf_e, grid, proxy, b, tau, lambda_t, b, None, False)
+        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
@@ -131,14 +131,14 @@ def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, matc
 
 
 def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
-    """:func:`_extract`; in budget mode (``match`` with a cap), when even that leaves
-    more faces than the cap (one part's handles need them: a genus-g surface needs
-    ≳ 4g triangles), the extraction is repeated on coarser grids (each 1/√2 of the last,
-    down to 32³, where small handles close) until it fits. → ``(Extraction, warnings)``."""
+    """:func:`_extract`; when even that leaves more faces than the cap ``max_faces``
+    (one part's handles need them: a genus-g surface needs ≳ 4g triangles), the
+    extraction is repeated on coarser grids (each 1/√2 of the last, down to 32³, where
+    small handles close) until it fits. → ``(Extraction, warnings)``."""
     resolution = sdf_e.frame.resolution
     ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match)
     r, best = resolution, (ex, resolution)
-    while match and max_faces is not None and len(best[0].F) > max_faces and r > 32:
+    while max_faces is not None and len(best[0].F) > max_faces and r > 32:
         r = max(32, int(round(r / 2 ** 0.5)))
         sdf_r = voxel_sdf(V, F, frame=Frame.fit(V[np.unique(F)], r))
         ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, tau, lambda_t,
@@ -169,7 +169,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     ``match_faces``: when the field implies fewer than 90 % of ``faces``, re-extract the
     same field with larger root thresholds (2τ, 4τ, … up to 4 voxels: more roots, more
-    vertices) and keep the extraction closest to ``faces``; the cap still holds."""
+    vertices) and keep the extraction closest to ``faces``; the cap still holds.
+
+    The cap is hard: where the collapses stop above it, the smallest whole parts are
+    left out, and a shape whose handles alone need more faces is extracted on coarser
+    grids (:func:`_fit`); each of these adds a warning."""
     import hashlib
 
     import torch

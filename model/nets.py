@@ -23,6 +23,8 @@ from torch import nn
 from .sparse import SparseConv3d, SparseVoxels, downsample, neighbour_map, upsample
 from .weights import register
 
+SDF_SCALE = 1.75   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
+
 
 class ResBlock(nn.Module):
     """x + conv(SiLU(norm(conv(SiLU(norm(x)))))) on the active voxels."""
@@ -166,7 +168,7 @@ class NVFVAE(nn.Module):
             if sdf is None:
                 raise ValueError("this NVF VAE decodes with the band's SDF; pass sdf")
             fine = pyr[0][0]
-            skips = self.geo(fine.with_feats(sdf.to(z.feats)[:, None] / 1.75), pyr)
+            skips = self.geo(fine.with_feats(sdf.to(z.feats)[:, None] / SDF_SCALE), pyr)
         y = self.dec(z, pyr, skips).feats
         d = y[:, :3] / y[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
         return d, nn.functional.softplus(y[:, 3])

@@ -45,7 +45,7 @@ from .plot import loss_curve
 from .sparse import SparseVoxels
 from .weights import REGISTRY, load, save
 
-SDF_SCALE = 1.75   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
+SDF_SCALE = nets.SDF_SCALE   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
 
 
 def sdf_features(sdf: torch.Tensor) -> torch.Tensor:

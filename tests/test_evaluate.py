@@ -132,3 +132,19 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([str(tmp_path), "--faces", "0", "--out", str(tmp_path / "o")])
     assert "--faces must be at least 4, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path), "--peers", "meshoptimizer,nope", "--out", str(tmp_path / "o")])
+    assert "unknown peer 'nope'; choose from fast-simplification" in capsys.readouterr().err
+
+
+def test_peers_can_be_chosen(tmp_path):
+    V, F = beveled_cube()
+    src = tmp_path / "cage.ply"
+    write_mesh(str(src), V, F)
+    models = load_models(device="cpu")
+    only = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2,
+                                  peers=["meshoptimizer"])
+    assert [r["method"] for r in only] == ["triflow", evaluate.MATCHED, "meshoptimizer"]
+    none = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[])
+    assert [r["method"] for r in none] == ["triflow", evaluate.MATCHED]
+    assert none[1]["faces"] <= 44                                  # the budget is a cap

@@ -12,7 +12,7 @@ from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
 from triflow.model.generate import load_models, pick_device, predict_nvf
-from triflow.retopo import check_conditions, check_temperature, retopo
+from triflow.retopo import check_conditions, check_temperature, lods, retopo
 
 
 @pytest.fixture(scope="module")
@@ -125,6 +125,8 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
     assert len(r.F) <= 60
     assert any("it was extracted at" in w and "where the smaller ones close" in w for w in r.warnings)
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    lod = lods(V, F, [60], resolution=128, steps=1, models=models)[0]     # a LOD's budget is a cap too
+    assert len(lod.F) <= 60 and any("it was extracted at" in w for w in lod.warnings)
 
 
 def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):
