@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
-from .extraction.pipeline import Extraction, extract, proxy_parts, stager
+from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
 
 
@@ -51,7 +51,7 @@ def parts_warning(ex: Extraction, resolution: int) -> list[str]:
     """Warnings for the parts the extraction dropped (specks, and parts over a cap)."""
     out = []
     if ex.specks:
-        out.append(f"{ex.specks:,} specks smaller than 2 voxels at {resolution}³ were left out "
+        out.append(f"{ex.specks:,} specks smaller than {MIN_PART_VOXELS:g} voxels at {resolution}³ were left out "
                    f"(raise the resolution to keep finer parts)")
     if ex.dropped_parts:
         out.append(f"the {ex.dropped_parts:,} smallest parts were left out to meet the face cap "
@@ -137,19 +137,18 @@ def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, ma
     small handles close) until it fits. → ``(Extraction, warnings)``."""
     resolution = sdf_e.frame.resolution
     ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match)
-    r, best = resolution, (ex, resolution)
-    while max_faces is not None and len(best[0].F) > max_faces and r > 32:
+    at, r, used = resolution, resolution, V[np.unique(F)]
+    while max_faces is not None and len(ex.F) > max_faces and r > 32:
         r = max(32, int(round(r / 2 ** 0.5)))
-        sdf_r = voxel_sdf(V, F, frame=Frame.fit(V[np.unique(F)], r))
+        sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
         ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, tau, lambda_t,
                         max_faces, progress, match)
-        if len(ex_r.F) < len(best[0].F):
-            best = (ex_r, r)
-    ex, r = best
-    warn = parts_warning(ex, r)
-    if r != resolution:
+        if len(ex_r.F) < len(ex.F):
+            ex, at = ex_r, r
+    warn = parts_warning(ex, at)
+    if at != resolution:
         warn.append(f"at {resolution}³ the shape needs more than {max_faces} faces (its handles and "
-                    f"parts); it was extracted at {r}³, where the smaller ones close"
+                    f"parts); it was extracted at {at}³, where the smaller ones close"
                     + ("" if len(ex.F) <= max_faces else f", and still needs {len(ex.F)}"))
     return ex, warn
 

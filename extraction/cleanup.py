@@ -52,10 +52,7 @@ def orient_outward(V, F):
     consistently wound within a component (the extraction preserves the proxy's)."""
     if len(F) == 0:
         return F
-    n = len(V)
-    g = coo_matrix((np.ones(3 * len(F)), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    fl = lab[F[:, 0]]
+    fl = _face_parts(len(V), F)
     c = V[np.unique(F)].mean(axis=0)
     a, b, cc = V[F[:, 0]] - c, V[F[:, 1]] - c, V[F[:, 2]] - c
     vol = np.einsum("ij,ij->i", a, np.cross(b, cc)) / 6.0
@@ -66,16 +63,22 @@ def orient_outward(V, F):
     return F
 
 
+def _face_parts(n: int, F) -> np.ndarray:
+    """The connected component of each face of ``F (m,3)`` over ``n`` vertices, ``(m,) int64``
+    numbered 0…k−1."""
+    g = coo_matrix((np.ones(3 * len(F)), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    _, fp = np.unique(lab[F[:, 0]], return_inverse=True)
+    return fp.reshape(-1)
+
+
 def parts(V, F):
     """``(face_part (m,) int64, area (k,) float64)``: the connected component of each
     face (numbered 0…k−1) and each component's surface area."""
     V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
-    n = len(V)
-    g = coo_matrix((np.ones(3 * len(F)), (F.reshape(-1), np.roll(F, 1, axis=1).reshape(-1))), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    _, fp = np.unique(lab[F[:, 0]], return_inverse=True)
+    fp = _face_parts(len(V), F)
     a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    return fp.reshape(-1), np.bincount(fp.reshape(-1), weights=a)
+    return fp, np.bincount(fp, weights=a)
 
 
 def _subset(V, F, keep_face):
