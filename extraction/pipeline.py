@@ -16,6 +16,7 @@ import numpy as np
 from ..errors import TriflowError
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
+from .fit import fit_surface
 from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
@@ -79,13 +80,14 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
-            max_faces: int | None = None, smooth: bool = True, progress=None,
+            max_faces: int | None = None, smooth: bool = True, fit: bool = True, progress=None,
             proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
     pull towards predicted targets; ``max_faces`` is a hard cap (when the collapses
-    stop above it, the smallest whole parts are dropped); ``proxy`` an already
+    stop above it, the smallest whole parts are dropped); ``fit`` moves the vertices
+    onto the proxy keeping near-flat quads flat (:func:`~.fit.fit_surface`); ``proxy`` an already
     computed ``proxy_parts(sdf)`` (``(Vp, Fp, specks)``, reused across LODs).
     """
     if tau <= 0 or not np.isfinite(tau):
@@ -108,6 +110,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
     if max_faces is not None and len(Fc) > max_faces:
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(max_faces))
         src = src[kept]
+    if fit:
+        Vc = stage("fit", fit_surface, Vc, Fc, Vp, Fp).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,

@@ -66,7 +66,7 @@ def test_retopo_by_file_path_reports_progress(tmp_path):
             break
         time.sleep(0.02)
     assert seen[-1].state == "done", seen[-1]
-    assert seen[-1].fraction == 1.0 and seen[-1].stage == "cleanup"
+    assert seen[-1].fraction == 1.0 and seen[-1].stage == "fit"
     fr = [s.fraction for s in seen]
     assert fr == sorted(fr)
     assert any(0 < s.fraction < 1 for s in seen if s.state == "running")

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import meshes
-from triflow.extraction import (cleanup, field, meshin, metrics, nvf, pipeline, proxy, qem,
+from triflow.extraction import (cleanup, field, fit, meshin, metrics, nvf, pipeline, proxy, qem,
                                 sdf, watershed)
 from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
 from triflow.errors import TriflowError
@@ -21,7 +21,7 @@ from triflow.extraction.watershed import watershed as run_watershed
 
 
 @pytest.mark.parametrize("mod", [meshin, nvf, sdf, proxy, field, watershed, qem, cleanup,
-                                 pipeline, metrics])
+                                 fit, pipeline, metrics])
 def test_docstring_examples(mod):
     res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
     assert res.failed == 0
@@ -301,3 +301,58 @@ def test_qem_never_places_a_vertex_far_from_its_edge():
     assert np.linalg.norm(out - [0.5, 0, 0]) <= 0.5 + 1e-12
     qem._optimum(q, np.array([99.0, 0, 0]), np.array([100.5, 0, 0]), out)    # near it: the exact one
     np.testing.assert_allclose(out, [100.0, 0, 0], atol=1e-6)
+
+
+def test_fit_moves_an_inscribed_polyhedron_onto_the_sphere():
+    # at "64³": a sphere of radius 20 voxels; the coarse mesh's faces cut inside it
+    rng = np.random.default_rng(0)
+    s = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    c = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    Vs, Fs = np.asarray(s.vertices), np.asarray(s.faces, np.int64)
+    V0, F0 = np.asarray(c.vertices) + rng.normal(0, 0.05, (len(c.vertices), 3)), np.asarray(c.faces, np.int64)
+    before = metrics.chamfer_hausdorff(V0, F0, Vs, Fs)[0]
+    r = fit.fit_surface(V0, F0, Vs, Fs)
+    after = metrics.chamfer_hausdorff(r.V, F0, Vs, Fs)[0]
+    assert after < 0.5 * before                      # measured: 0.42×
+    # the flat pairs (within 20° here) cost distance on a sphere; without them it fits closer
+    loose = fit.fit_surface(V0, F0, Vs, Fs, w_flat=0.0)
+    assert metrics.chamfer_hausdorff(loose.V, F0, Vs, Fs)[0] < 0.3 * before    # measured: 0.21×
+    assert r.rounds == 10
+    n0, n1 = fit._normals(V0, F0), fit._normals(r.V, F0)
+    assert np.einsum("ij,ij->i", n0, n1).min() > 0.9    # nothing folds or turns much
+
+
+def test_fit_flattens_near_planar_quads_on_a_plane():
+    # a 6 × 6 quad grid (72 triangles) 60 voxels wide with ±0.8-voxel bumps, fitted to the
+    # plane z = 0: its pairs within 20° become flat, so quad_ratio reaches its maximum
+    g = np.linspace(0.0, 60.0, 7)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    rng = np.random.default_rng(1)
+    V = np.stack([X.ravel(), Y.ravel(), rng.uniform(-0.8, 0.8, X.size)], axis=1)
+    idx = np.arange(49).reshape(7, 7)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    fine = np.linspace(-5.0, 65.0, 71)
+    FX, FY = np.meshgrid(fine, fine, indexing="ij")
+    Vs = np.stack([FX.ravel(), FY.ravel(), np.zeros(FX.size)], axis=1)
+    j = np.arange(71 * 71).reshape(71, 71)
+    a, b, c, d = j[:-1, :-1].ravel(), j[1:, :-1].ravel(), j[1:, 1:].ravel(), j[:-1, 1:].ravel()
+    Fs = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    q0 = metrics.quad_ratio(V, F)
+    r = fit.fit_surface(V, F, Vs, Fs)
+    assert q0 < 0.8         # measured: 0.71
+    assert len(r.pairs) >= 30
+    assert metrics.quad_ratio(r.V, F) == pytest.approx(1.0)
+    assert np.abs(r.V[:, 2]).max() < 0.25 < 0.7 < np.abs(V[:, 2]).max()
+
+
+def test_fit_checks_its_arguments():
+    V, F = meshes.tetrahedron()
+    with pytest.raises(TriflowError, match="rounds must be an integer >= 0, got -1"):
+        fit.fit_surface(V, F, V, F, rounds=-1)
+    with pytest.raises(TriflowError, match=r"max_dihedral must lie in \(0, 90\) degrees, got 90"):
+        fit.fit_surface(V, F, V, F, max_dihedral=90)
+    with pytest.raises(TriflowError, match="samples_per_face must be >= 1 and the weights >= 0"):
+        fit.fit_surface(V, F, V, F, w_flat=-1)
+    r = fit.fit_surface(V, F, V, F, rounds=0)
+    assert r.rounds == 0 and np.array_equal(r.V, V)

@@ -34,7 +34,7 @@ WORKER = os.path.join(PACKAGE_DIR, "worker.py")
 
 STATES = ("running", "done", "failed", "crashed", "cancelled")
 FINAL = ("done", "failed", "crashed", "cancelled")
-_EXTRACT = ["proxy", "smoothing", "transfer", "watershed", "qem", "cleanup"]
+_EXTRACT = ["proxy", "smoothing", "transfer", "watershed", "qem", "cleanup", "fit"]
 _STAGES = {
     "retopo": ["load", "sdf (model)", "model", "sdf"] + _EXTRACT,
     "transfer": ["sdf", "nvf"] + _EXTRACT,
