@@ -118,7 +118,8 @@ def main(argv=None) -> int:
                    help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
     r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
-    r.add_argument("--lambda-t", type=float, default=0.1, help="pull towards targets")
+    r.add_argument("--lambda-t", type=float, default=0.0,
+                   help="pull towards the sampled targets (default 0: the surface fit places vertices)")
     r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")

@@ -15,8 +15,16 @@ import numpy as np
 
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh, check_resolution
+from .extraction.fit import fit_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
+
+
+#: default pull of the QEM towards the *sampled* targets. 0: the bundled model's targets
+#: are too rough to place vertices by (the 40 meshes of `make evaluate`, budget mode, with
+#: the surface fit: Chamfer 0.0133 at 0 against 0.0141 at 0.1); they still shape the regions.
+#: (An exact field, as in :func:`~.extraction.pipeline.transfer_topology`, keeps 0.1.)
+LAMBDA_T = 0.0
 
 
 @dataclass
@@ -81,7 +89,7 @@ def check_temperature(temperature) -> float | None:
 
 def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int = 25,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
-         tau: float = 0.5, lambda_t: float = 0.1, progress=None,
+         tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
          temperature: float | None = None) -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
     and capped at it (``max_faces``), all reusing the two band SDFs, the SDF latent's
@@ -120,11 +128,13 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
 
 
 def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
-    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy)
+    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
+                 proxy=proxy, fit=False)
     best, t = ex, tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
-        ex = extract(sdf_e, grid, tau=t, lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy)
+        ex = extract(sdf_e, grid, tau=t, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
+                     proxy=proxy, fit=False)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best
@@ -134,7 +144,8 @@ def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, ma
     """:func:`_extract`; when even that leaves more faces than the cap ``max_faces``
     (one part's handles need them: a genus-g surface needs ≳ 4g triangles), the
     extraction is repeated on coarser grids (each 1/√2 of the last, down to 32³, where
-    small handles close) until it fits. → ``(Extraction, warnings)``."""
+    small handles close) until it fits. The chosen mesh is then fitted to the proxy at
+    full resolution (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``."""
     resolution = sdf_e.frame.resolution
     ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match)
     at, r, used = resolution, resolution, V[np.unique(F)]
@@ -146,6 +157,9 @@ def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, ma
         if len(ex_r.F) < len(ex.F):
             ex, at = ex_r, r
     warn = parts_warning(ex, at)
+    stage = stager(ex.timings, progress)
+    fitted = stage("fit", fit_surface, sdf_e.frame.to_voxel(ex.V), ex.F, proxy[0], proxy[1])
+    ex.V = sdf_e.frame.to_world(fitted.V)
     if at != resolution:
         warn.append(f"at {resolution}³ the shape needs more than {max_faces} faces (its handles and "
                     f"parts); it was extracted at {at}³, where the smaller ones close"
@@ -155,7 +169,7 @@ def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, ma
 
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
-           models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = 0.1,
+           models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
            temperature: float | None = None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what

@@ -186,7 +186,8 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
 
     # the redo panel offers only what re-uses the cached field (a re-extraction in a
     # second); a new face count, seed or resolution goes through the panel again
-    lambda_t: FloatProperty(name="λt (topology weight)", default=0.1, min=0.0, max=10.0)
+    lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
+                             description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True)
 

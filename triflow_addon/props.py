@@ -41,7 +41,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=0, min=0)
     tau: FloatProperty(name="τ (root threshold)", default=0.5, min=0.05, max=4.0,
                        description="Root threshold in voxels")
-    lambda_t: FloatProperty(name="λt (topology weight)", default=0.1, min=0.0, max=10.0)
+    lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
+                             description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
     steps: IntProperty(name="Sampling Steps", default=25, min=1, max=200)
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
