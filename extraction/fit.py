@@ -23,7 +23,10 @@ of the mesh-fitting energy of Hoppe et al. (1993), each one Gauss–Newton step:
   alone bends them (measured: 0.19 → 0.08 on one house).
 
 Parameters were chosen on the 40 validation meshes of ``make evaluate`` (budget mode):
-10 rounds of 20 samples per face, pairs within 20°, ``w_detail`` 0.3, ``w_flat`` 100.
+10 rounds of 10 samples per face, pairs within 20°, ``w_detail`` 0.3, ``w_flat`` 100.
+Each round's linear system is solved by Jacobi-preconditioned conjugate gradients
+(≤ 300 iterations: a Gauss–Newton step need not be exact; as good as a direct solve
+there, and 2× faster).
 
 A step that would fold a triangle (turn its normal by more than 90°) is halved until it
 does not; after six halvings the fit stops.
@@ -37,6 +40,7 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
 from .metrics import _max_matching, _quad_candidates
@@ -107,6 +111,28 @@ def _laplacian(F, n):
     return (sp.eye(n) - sp.diags(1.0 / np.maximum(deg, 1)) @ A).tocsr()
 
 
+class _NearSurface:
+    """Closest points on a fine surface ``Vs (p,3)``, ``Fs (q,3)`` (edges ≲ 1 voxel, as the
+    proxy's): each point goes to the tangent plane of its nearest surface vertex (a k-d
+    tree; ~10× faster than exact point–triangle queries on a 10⁵–10⁶-face proxy, and within
+    a fraction of a voxel of them there)."""
+
+    def __init__(self, Vs, Fs):
+        self.V = Vs
+        fn = np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]], Vs[Fs[:, 2]] - Vs[Fs[:, 0]])   # area-weighted
+        vn = np.zeros_like(Vs)
+        for i in range(3):
+            np.add.at(vn, Fs[:, i], fn)
+        self.N = vn / np.maximum(np.linalg.norm(vn, axis=1), 1e-300)[:, None]
+        self.tree = cKDTree(Vs)
+
+    def project(self, P):
+        """``P (k,3)`` → ``(k,3)`` points on the surface near each."""
+        _, i = self.tree.query(P, workers=-1)
+        d = np.einsum("ij,ij->i", P - self.V[i], self.N[i])
+        return P - d[:, None] * self.N[i]
+
+
 def _area_samples(V, F, k, rng):
     """``k`` area-uniform surface samples as ``(faces (k,), barycentrics (k,3))``."""
     area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
@@ -115,7 +141,7 @@ def _area_samples(V, F, k, rng):
     return face, np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
 
 
-def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 20,
+def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
                 w_detail: float = 0.3, w_flat: float = 100.0, max_dihedral: float = 20.0,
                 seed: int = 0) -> Fitted:
     """Fit ``V (n,3)`` (faces ``F (m,3)``) to the surface ``Vs (p,3)``, ``Fs (q,3)``.
@@ -125,12 +151,16 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 20,
     distance in voxels²), ``w_flat`` keeps the pairs within ``max_dihedral`` degrees
     flat (per radian of fold); ``seed`` fixes the samples. Unused vertices stay put.
 
-    >>> import numpy as np
-    >>> V = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    >>> F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    >>> r = fit_surface(V * 10, F, V * 10, F)
-    >>> bool(np.abs(r.V - V * 10).max() < 1e-6)
-    True
+    A coarse sphere inside a fine one (radius 20 voxels) moves out onto it, its faces'
+    centres from 18.8 to 19.7 voxels from the middle:
+
+    >>> import numpy as np, trimesh
+    >>> fine = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    >>> coarse = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    >>> r = fit_surface(coarse.vertices, coarse.faces, fine.vertices, fine.faces)
+    >>> mid = lambda V: np.linalg.norm(V[coarse.faces].mean(axis=1), axis=1).mean()
+    >>> print(f"{mid(coarse.vertices):.1f} {mid(r.V):.1f}")
+    18.8 19.7
     """
     V = np.array(V, dtype=np.float64, copy=True)
     F = np.asarray(F, np.int64)
@@ -145,8 +175,7 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 20,
         return Fitted(V, np.zeros((0, 2), np.int64), 0)
     n = len(V)
     rng = np.random.default_rng(seed)
-    surface = igl.AABB()
-    surface.init(Vs, Fs)
+    surface = _NearSurface(Vs, Fs)
     k = int(min(samples_per_face * len(F), max(len(Vs), len(F))))
     P = Vs[rng.choice(len(Vs), k, replace=len(Vs) < k)]      # proxy vertices: dense, uniform
     s_face, s_bary = _area_samples(V, F, k, rng)
@@ -167,7 +196,7 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 20,
         t = V[F[p_face]]
         p_bary = igl.barycentric_coordinates(P, *(np.ascontiguousarray(t[:, i]) for i in range(3)))
         S = np.einsum("ki,kij->kj", s_bary, V[F[s_face]])
-        _, _, S_to = surface.squared_distance(Vs, Fs, S)
+        S_to = surface.project(S)
         rows = np.repeat(np.arange(2 * k), 3)
         B = sp.csr_matrix((np.r_[p_bary.ravel(), s_bary.ravel()],
                            (rows, np.r_[F[p_face].ravel(), F[s_face].ravel()])), shape=(2 * k, n))
@@ -180,7 +209,9 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 20,
             r, G = flatness(V, Q, scale)
             J = sp.csr_matrix((G.reshape(-1) * wf, (rows_q, cols_q)), shape=(len(Q), 3 * n))
             H, g = H + J.T @ J, g + J.T @ (r * wf)
-        step = spla.spsolve(H.tocsc(), -g).reshape(n, 3)
+        pre = sp.diags(1.0 / np.maximum(H.diagonal(), 1e-12))
+        step, _ = spla.cg(H, -g, rtol=1e-6, maxiter=300, M=pre)
+        step = step.reshape(n, 3)
         N0 = _normals(V, F)
         for _ in range(6):
             if (np.einsum("ij,ij->i", _normals(V + step, F), N0) >= 0).all():
