@@ -42,12 +42,6 @@ if not __package__:
     # not be importable as top-level names
     sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _here]
     sys.path.insert(0, os.path.dirname(_here))
-    # numba's on-disk cache is keyed by source path but records the module's import name,
-    # and a process that cannot import that name fails to load it: a package imported
-    # under its directory's name keeps a cache of its own (numba is not imported yet)
-    os.environ["NUMBA_CACHE_DIR"] = os.path.join(
-        os.environ.get("NUMBA_CACHE_DIR") or os.path.join(tempfile.gettempdir(), "triflow-numba"),
-        "as-" + os.path.basename(_here))
     _pkg = importlib.import_module(os.path.basename(_here))
     run_task = importlib.import_module(_pkg.__name__ + ".tasks").run_task
     TriflowError = importlib.import_module(_pkg.__name__ + ".errors").TriflowError
