@@ -120,8 +120,8 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
-        ex, fit = _fit(V, F, sdf_e, grid, proxy, b, tau, lambda_t, b, None, False)
-        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit
+        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau, lambda_t, b, None, False)
+        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out

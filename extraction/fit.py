@@ -43,7 +43,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
-from .metrics import _max_matching, _quad_candidates
+from .metrics import _face_normals, _max_matching, _quad_candidates
 
 
 @dataclass
@@ -94,11 +94,6 @@ def quad_scale(V, Q) -> np.ndarray:
                   + np.linalg.norm(np.cross(d - b, a - b), axis=1))
     s = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - d, axis=1) * np.sqrt(area)
     return np.maximum(s, 1e-12)
-
-
-def _normals(V, F):
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1), 1e-300)[:, None]
 
 
 def _laplacian(F, n):
@@ -212,9 +207,9 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
         pre = sp.diags(1.0 / np.maximum(H.diagonal(), 1e-12))
         step, _ = spla.cg(H, -g, rtol=1e-6, maxiter=300, M=pre)
         step = step.reshape(n, 3)
-        N0 = _normals(V, F)
+        N0 = _face_normals(V, F)[0]
         for _ in range(6):
-            if (np.einsum("ij,ij->i", _normals(V + step, F), N0) >= 0).all():
+            if (np.einsum("ij,ij->i", _face_normals(V + step, F)[0], N0) >= 0).all():
                 break
             step *= 0.5
         else:

@@ -318,7 +318,7 @@ def test_fit_moves_an_inscribed_polyhedron_onto_the_sphere():
     loose = fit.fit_surface(V0, F0, Vs, Fs, w_flat=0.0)
     assert metrics.chamfer_hausdorff(loose.V, F0, Vs, Fs)[0] < 0.3 * before    # measured: 0.21×
     assert r.rounds == 10
-    n0, n1 = fit._normals(V0, F0), fit._normals(r.V, F0)
+    n0, n1 = metrics._face_normals(V0, F0)[0], metrics._face_normals(r.V, F0)[0]
     assert np.einsum("ij,ij->i", n0, n1).min() > 0.9    # nothing folds or turns much
 
 
