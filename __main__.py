@@ -41,7 +41,8 @@ def _cmd_retopo(a) -> int:
 
     V, F = read_mesh(a.input)
     print(f"retopo: {a.input} ({len(F):,} tris) → {a.faces:,} faces, quad ratio {a.quad_ratio}, "
-          f"extraction at {a.resolution}³, seed {a.seed}, {a.steps} steps", file=sys.stderr)
+          f"extraction at {a.resolution}³, seed {a.seed}, {a.steps or 'the weights’ own'} sampling steps",
+          file=sys.stderr)
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
                max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
                weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
@@ -113,7 +114,7 @@ def main(argv=None) -> int:
     r.add_argument("--resolution", type=int, default=256, help="extraction grid")
     r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--steps", type=int, default=25, help="flow sampling steps")
+    r.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     r.add_argument("--temperature", type=float, default=None,
                    help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")

@@ -142,7 +142,7 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
 
 
 # ---------------------------------------------------------------- end to end
-def evaluate_file(path, models, densify_res=256, resolution=256, steps=25, seed=0,
+def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, seed=0,
                   sheet_dir: str | None = None, faces: int | None = None,
                   temperature: float | None = None, peers: list[str] | None = None) -> list[dict]:
     """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
@@ -435,7 +435,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--densify", type=int, default=256)
     p.add_argument("--resolution", type=int, default=256, help="TriFlow's extraction grid")
-    p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--temperature", type=float, default=None,
                    help="the flow's starting-noise scale (default: the weights' own)")
     p.add_argument("--weights", default=None)
@@ -502,7 +502,7 @@ def main(argv=None) -> int:
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature
-    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps} steps, temperature {temp}; "
+    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps or models.steps} steps, temperature {temp}; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
     _, notes = available_peers()
     md = markdown(net, summarise(rows), stage, header, notes + skipped)

@@ -67,15 +67,17 @@ def parts_warning(ex: Extraction, resolution: int) -> list[str]:
     return out
 
 
-def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int]:
-    """The model's conditions as ``(int, float, int)`` or a :class:`TriflowError`."""
+def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int | None]:
+    """The model's conditions as ``(int, float, int or None)`` or a :class:`TriflowError`;
+    ``steps`` ``None`` means the weights' own sampling steps."""
     if isinstance(faces, bool) or not isinstance(faces, (int, np.integer)) or faces < 4:
         raise TriflowError(f"faces must be an integer >= 4, got {faces!r}")
     if not (isinstance(quad_ratio, (int, float, np.floating)) and 0.0 <= quad_ratio <= 1.0):
         raise TriflowError(f"quad ratio must lie in [0, 1], got {quad_ratio!r}")
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= 1000:
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer))
+                              or not 1 <= steps <= 1000):
         raise TriflowError(f"steps must be an integer in [1, 1000], got {steps!r}")
-    return int(faces), float(quad_ratio), int(steps)
+    return int(faces), float(quad_ratio), None if steps is None else int(steps)
 
 
 def check_temperature(temperature) -> float | None:
@@ -87,7 +89,7 @@ def check_temperature(temperature) -> float | None:
         raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
     return float(temperature)
 
-def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int = 25,
+def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int | None = None,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
          tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
          temperature: float | None = None) -> list[Retopo]:
@@ -168,13 +170,14 @@ def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, ma
 
 
 def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
-           max_faces: int | None = None, steps: int = 25, seed: int = 0, device: str = "auto",
+           max_faces: int | None = None, steps: int | None = None, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
            temperature: float | None = None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
-    ``temperature`` scales the flow's starting noise (default: the weights' own).
+    ``steps`` is the flow's Euler steps and ``temperature`` scales its starting noise
+    (default, ``None``: the weights' own, recorded with them).
 
     ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
     the proxy of the last call; a call with the same input and conditions only

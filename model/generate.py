@@ -53,6 +53,7 @@ class Models:
     device: torch.device
     configs: dict
     temperature: float = 1.0       # the flow weights' measured sampling temperature
+    steps: int = 25                # ... and sampling steps (what they were trained for)
 
 
 def load_models(directory: str | None = None, device: str = "auto") -> Models:
@@ -68,12 +69,12 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
     fr = got["flow"][1].get("faces_range", [1, 10 ** 9])
     return Models(got["sdf_ae"][0], got["nvf_vae"][0], got["flow"][0], int(res["flow"]),
                   (int(fr[0]), int(fr[1])), dev, {n: c for n, (_, c) in got.items()},
-                  float(got["flow"][1].get("temperature", 1.0)))
+                  float(got["flow"][1].get("temperature", 1.0)), int(got["flow"][1].get("sampling_steps", 25)))
 
 
 @torch.no_grad()
 def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, faces: int,
-                   quad_ratio: float, steps: int, generator: torch.Generator,
+                   quad_ratio: float, steps: int | None, generator: torch.Generator,
                    temperature: float | None = None) -> np.ndarray:
     """Sampled NVF offsets ``t (n,3) float64`` (voxel units, target − centre) at band
     voxels ``coords (n,3) int`` with signed distances ``sdf_values (n,)`` (voxels, at
@@ -81,10 +82,12 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
 
     ``generator`` is a CPU ``torch.Generator``: the noise is drawn on the CPU, so one
     seed gives the same field on every device (up to floating-point differences).
-    ``temperature`` scales the starting noise (:func:`.flow.sample`); default: the
-    one recorded with the flow weights (``models.temperature``)."""
+    ``steps`` (Euler steps) and ``temperature`` (the starting noise's scale,
+    :func:`.flow.sample`) default, as ``None``, to the ones recorded with the flow
+    weights (``models.steps``, ``models.temperature``)."""
     R, dev = models.resolution, models.device
     temperature = models.temperature if temperature is None else float(temperature)
+    steps = models.steps if steps is None else int(steps)
     c = torch.from_numpy(np.asarray(coords, np.int64))
     cs = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
     x = SparseVoxels.create(cs, sdf_features(torch.from_numpy(np.asarray(sdf_values, np.float32))), R)
@@ -112,7 +115,7 @@ def reorder(values: np.ndarray, have: np.ndarray, want: np.ndarray) -> np.ndarra
     return out
 
 
-def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int,
+def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int | None,
                 generator: torch.Generator, temperature: float | None = None) -> NVFGrid:
     """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions
     (:func:`sample_offsets` at the band's voxels)."""

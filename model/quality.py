@@ -11,8 +11,8 @@ band voxels, then the mean over meshes:
   ``n`` the unit vector from the voxel centre to its closest surface point; over voxels
   with ``|t⊥| > 0.05`` voxels; a predictor with no tangential part scores 0 there.
 
-Predictors: **model** (the SDF latent → flow sample, 25 Euler steps at the weights'
-sampling temperature, conditioned on the mesh's own face count and quad ratio → NVF-VAE
+Predictors: **model** (the SDF latent → flow sample, Euler steps and sampling
+temperature the weights' own unless given, conditioned on the mesh's own face count and quad ratio → NVF-VAE
 decoding; what ``retopo`` uses),
 **vae** (the NVF VAE decoding its own posterior mean: an upper bound for the flow), and
 two geometric baselines that need no learning: **closest point** (``q − p``, the vector
@@ -101,7 +101,8 @@ def curvature_offsets(sample: dict, share: float = 0.10) -> np.ndarray:
 
 
 @torch.no_grad()
-def network_quality(models, samples, steps: int = 25, seed: int = 0, temperature: float | None = None) -> dict:
+def network_quality(models, samples, steps: int | None = None, seed: int = 0,
+                    temperature: float | None = None) -> dict:
     """``{"sdf_error_voxels", "samples", "<predictor>": {"all", "near", "tangential"}}``
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
     from .generate import reorder, sample_offsets
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default="~/.cache/triflow/samples")
     p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation samples")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--temperature", type=float, default=None, help="the flow's starting-noise scale "
                    "(default: the weights' own)")
     p.add_argument("--device", default="auto")
@@ -180,7 +181,7 @@ def main(argv=None) -> int:
     temp = models.temperature if a.temperature is None else a.temperature
     res = network_quality(models, samples, a.steps, a.seed, temp)
     md = markdown(res, f"NVF skill on {len(samples)} filtered validation samples at {models.resolution}³ "
-                       f"(weights: {a.weights or 'bundled'}, {a.steps} steps, temperature {temp}, "
+                       f"(weights: {a.weights or 'bundled'}, {a.steps or models.steps} steps, temperature {temp}, "
                        f"seed {a.seed})")
     print(md)
     if a.out:

@@ -84,6 +84,20 @@ def neighbour_map(x: SparseVoxels) -> torch.Tensor:
     return torch.stack(out)
 
 
+def gradient(values: torch.Tensor, nmap: torch.Tensor) -> torch.Tensor:
+    """``(N,3)`` finite-difference gradient of ``values (N,)`` on the voxels of ``nmap``
+    (:func:`neighbour_map`): central differences where both axis neighbours exist,
+    one-sided where one does, 0 where neither."""
+    pad = torch.cat([values, values.new_zeros(1)])
+    out = []
+    for plus, minus in ((22, 4), (16, 10), (14, 12)):      # ±x, ±y, ±z in the x-major order
+        hp, hm = nmap[plus] >= 0, nmap[minus] >= 0
+        vp, vm = pad[nmap[plus]], pad[nmap[minus]]
+        g = torch.where(hp & hm, 0.5 * (vp - vm), torch.where(hp, vp - values, torch.where(hm, values - vm, 0.0)))
+        out.append(g)
+    return torch.stack(out, 1)
+
+
 class SparseConv3d(nn.Module):
     """3×3×3 convolution evaluated at the active voxels only ("submanifold").
 

@@ -8,17 +8,26 @@ samples are kept, outside the repository), ``split`` (default "train"), ``steps`
 of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``workers``
 (preparation processes), ``limit`` (first samples only, for tests); for
 ``LatentFlow`` also ``sdf_model`` and ``nvf_model`` (``[directory, name]`` of trained,
-frozen autoencoders). Out: ``out/name.safetensors`` + ``name.json`` (the
+frozen autoencoders), ``decoded`` (weight of the decoded loss below, default 0) and
+``near_weight`` (default 2); ``temperature`` and ``sampling_steps``, when given, are
+recorded with the flow weights as the sampler's defaults. Out: ``out/name.safetensors`` + ``name.json`` (the
 bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
 optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
 checkpoint is missing continues, with a fresh optimiser, from ``init`` (``[directory,
 name]`` of weights, e.g. the committed ones) or else from ``out/name.safetensors`` when
-either exists; its step count goes on from theirs. ``lr`` applies after a resume too.
+either exists; its step count goes on from theirs, and its JSON's ``trained_from`` names
+them (with their own ``trained_from``). ``lr`` applies after a resume too.
 
 The flow model learns the velocity of :mod:`.flow`'s path on the NVF VAE's posterior
 mean (normalised per channel by statistics measured on the first training samples and
 stored in its args), conditioned on the SDF autoencoder's latent, the artist mesh's
-triangle count and quad ratio. The un-augmented latents of all samples are encoded once
+triangle count and quad ratio. With ``decoded > 0`` it also learns through the frozen
+NVF decoder (:func:`decoded_loss`): the clean latent the sampler's first Euler step
+estimates, ``ẑ0 = z − v̂(z, 1)`` from its starting point ``z = temperature·ε`` (the
+config's ``temperature``, recorded with the weights; 0 → ``z = 0``), is decoded onto
+the fine band and compared with the exact field — direction (voxels within 1.5 of a
+vertex weighted ``1 + near_weight``), the part along the surface (what says where
+vertices sit, and what a latent L1 spreads over every channel alike) and ``s``. The un-augmented latents of all samples are encoded once
 at the start; a sample drawn for augmentation is distorted and encoded on the fly.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
@@ -42,7 +51,7 @@ from torch import nn
 from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
 from .data import augment, materialise
 from .plot import loss_curve
-from .sparse import SparseVoxels
+from .sparse import SparseVoxels, gradient
 from .weights import REGISTRY, load, save
 
 SDF_SCALE = nets.SDF_SCALE   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
@@ -82,6 +91,12 @@ class _LossModule(nn.Module):
         super().__init__()
         self.model = model
 
+    def __init__(self, model, vae=None, decoded: float = 0.0, near_weight: float = 2.0,
+                 temperature: float = 1.0):
+        super().__init__()
+        self.model = model
+        self.vae, self.decoded, self.near_weight, self.temperature = vae, decoded, near_weight, temperature
+
     def forward(self, x_sdf, x_nvf, labels, generator, frozen=None):
         m = self.model
         if isinstance(m, nets.SDFAutoencoder):
@@ -90,9 +105,43 @@ class _LossModule(nn.Module):
             return m.loss(x_nvf, generator)[0]
         z, c = frozen                                      # latents from encode_latents
         z0 = m.normalise(z.feats)
-        zi, i, v = flow.training_pair(z0, generator, z.coords[:, 0])
+        b = z.coords[:, 0]
+        zi, i, v = flow.training_pair(z0, generator, b)
         pred = m(z.with_feats(zi), c, i, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
-        return (pred - v).abs().mean()
+        loss = (pred - v).abs().mean()
+        if self.decoded > 0:              # the sampler's first step, from its starting noise
+            eps = torch.randn(z0.shape, generator=generator, device=generator.device).to(z0)
+            start = self.temperature * eps
+            one = torch.ones_like(i)
+            x0 = start - m(z.with_feats(start), c, one, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
+            loss = loss + self.decoded * decoded_loss(self.vae, z.with_feats(m.denormalise(x0)), x_nvf,
+                                                      self.near_weight)
+        return loss
+
+
+def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float = 2.0) -> torch.Tensor:
+    """Loss of latent ``z`` (on the coarsest level of ``x_nvf``'s pyramid) decoded by the
+    frozen ``vae`` against the exact field ``x_nvf`` (features :meth:`.NVFVAE.features`):
+    ``mean_w(1 − cos(d̂, d)) + mean(1 − cos(d̂⊥, d⊥)) + mean|ŝ − s|``, weights ``w = 1 +
+    near_weight`` where ``|t| ≤ 1.5`` voxels, ``⊥`` the part along the surface (normal:
+    the SDF's finite-difference gradient) over voxels whose ``|t⊥| > 0.05`` voxels."""
+    pyr = nets.pyramid(x_nvf, vae.levels)
+    if not torch.equal(pyr[-1][0].coords, z.coords):
+        raise ValueError("the latent rows do not match the fine band's pyramid")
+    sdf = x_nvf.feats[:, 4]
+    d_hat, s_hat = vae.decode(z, pyr, sdf)
+    d, s = x_nvf.feats[:, :3], x_nvf.feats[:, 3]
+    n = gradient(sdf, pyr[0][1])
+    n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-6)
+    w = 1.0 + near_weight * (s ** 2 <= 1.5).to(d)
+    cos = (d_hat * d).sum(1)
+    dt = d - (d * n).sum(1, keepdim=True) * n
+    ht = d_hat - (d_hat * n).sum(1, keepdim=True) * n
+    tl = dt.norm(dim=1)
+    along = (tl * s ** 2 > 0.05).to(d)
+    ct = (ht * dt).sum(1) / (ht.norm(dim=1).clamp_min(1e-4) * tl.clamp_min(1e-6))
+    return ((w * (1 - cos)).sum() / w.sum() + ((1 - ct) * along).sum() / along.sum().clamp_min(1.0)
+            + (s_hat - s).abs().mean())
 
 
 @torch.no_grad()
@@ -166,13 +215,14 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))
     out, name = cfg["out"], cfg["name"]
     ckpt = os.path.join(out, f"{name}.ckpt.pt")
-    step, losses, seconds = 0, [], 0.0
+    step, losses, seconds, origin = 0, [], 0.0, None
     if os.path.exists(ckpt):
         state = torch.load(ckpt, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         step, losses = int(state["step"]), list(state["losses"])
         seconds = float(state.get("seconds", 0.0))
+        origin = state.get("trained_from")
     else:
         init = cfg.get("init") or [out, name]       # continue from committed weights, if any
         if os.path.exists(os.path.join(init[0], f"{init[1]}.safetensors")):
@@ -182,9 +232,13 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
                 state = {**state, "latent_mean": model.latent_mean, "latent_std": model.latent_std}
             model.load_state_dict(state)
             step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
+            origin = f"{init[0]}/{init[1]} at {step} steps" + (f" ({meta['trained_from']})"
+                                                              if meta.get("trained_from") else "")
     for group in opt.param_groups:              # the config's rate, also after a resume
         group["lr"] = cfg.get("lr", 1e-3)
-    wrapped = _LossModule(model)
+    decoded = float(cfg.get("decoded", 0.0)) if frozen is not None else 0.0
+    wrapped = _LossModule(model, frozen[1] if decoded else None, decoded, float(cfg.get("near_weight", 2.0)),
+                          float(cfg.get("temperature", 1.0)))
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)
     model.train()
@@ -202,15 +256,20 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
             x_sdf = x_nvf = None
             labels = {"faces": torch.tensor([float(samples[i]["faces"]) for i in idx]),
                       "quad": torch.tensor([float(samples[i]["quad_ratio"]) for i in idx])}
-            use = []
+            use, drawn = [], []
             for i in idx:
                 if rng.random() < cfg.get("augment", 0.0):
-                    xs, xn, _ = batch(samples, [i], name_cls, resolution, rng, 1.0)
+                    smp = augment(samples[i], rng)
+                    xs, xn, _ = batch([smp], [0], name_cls, resolution)
                     z, c = encode_latents(*frozen, _to(xs, device), _to(xn, device))
                     use.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
+                    drawn.append(smp)
                 else:
                     use.append(cache[i])
+                    drawn.append(samples[i])
             lat = _latent_batch(use, list(range(len(use))), device)
+            if decoded:           # the fine band of the same (augmented) samples
+                x_nvf = _to(batch(drawn, list(range(len(drawn))), name_cls, resolution)[1], device)
         if device.type != "cpu":
             g = torch.Generator(device).manual_seed(seed)
         loss = wrapped(x_sdf, x_nvf, labels, g, lat)
@@ -222,7 +281,8 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         if rank == 0 and (step % cfg.get("ckpt_every", 100) == 0 or step == cfg["steps"]):
             os.makedirs(out, exist_ok=True)
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                        "losses": losses, "seconds": seconds + time.perf_counter() - t0}, ckpt + ".tmp")
+                        "losses": losses, "seconds": seconds + time.perf_counter() - t0,
+                        **({"trained_from": origin} if origin else {})}, ckpt + ".tmp")
             os.replace(ckpt + ".tmp", ckpt)
     seconds += time.perf_counter() - t0
     if rank == 0:
@@ -234,7 +294,10 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
              data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
              samples=len(samples), filtered=report["dropped"], augment=cfg.get("augment", 0.0),
              batch=cfg.get("batch", 1), world=world,
+             **({"trained_from": origin} if origin else {}),
+             **({"decoded": decoded, "near_weight": float(cfg.get("near_weight", 2.0))} if decoded else {}),
              **({"temperature": float(cfg["temperature"])} if "temperature" in cfg else {}),
+             **({"sampling_steps": int(cfg["sampling_steps"])} if "sampling_steps" in cfg else {}),
              faces_range=[int(np.percentile(faces, 1)), int(np.percentile(faces, 99))],
              hardware=f"{world}× {device.type} ({platform.machine()}, {torch.get_num_threads()} threads)")
     return {"losses": losses, "step": step, "model": model}

@@ -55,7 +55,14 @@ def test_sampler_is_deterministic_per_seed(tiny):
     assert np.array_equal(z3.targets, z4.targets)
     h = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3), temperature=0.5)
     assert not np.allclose(h.targets, a.targets) and not np.allclose(h.targets, z3.targets)
-    assert models.temperature == 1.0                      # these weights record none
+    assert models.temperature == 1.0 and models.steps == 25   # these weights record neither
+    # steps=None: the weights' own sampling steps
+    models.steps = 4
+    n = predict_nvf(models, sdf, 44, 0.9, None, torch.Generator().manual_seed(3))
+    assert np.array_equal(n.targets, a.targets)
+    models.steps = 2
+    assert not np.allclose(predict_nvf(models, sdf, 44, 0.9, None, torch.Generator().manual_seed(3)).targets,
+                           a.targets)
 
 
 def test_retopo_end_to_end_is_manifold_and_capped(tiny):
@@ -78,6 +85,7 @@ def test_conditions_and_devices_are_checked(tiny):
         check_conditions(100, 1.5, 10)
     with pytest.raises(TriflowError, match="steps must be"):
         check_conditions(100, 0.5, 0)
+    assert check_conditions(100, 0.5, None) == (100, 0.5, None)
     with pytest.raises(TriflowError, match=r"temperature must lie in \[0, 1\], got 1.5"):
         check_temperature(1.5)
     assert check_temperature(None) is None and check_temperature(0) == 0.0

@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as Fn
 
 from triflow.model.sparse import (SparseConv3d, SparseVoxels, WindowAttention, downsample,
-                                  neighbour_map, upsample)
+                                  gradient, neighbour_map, upsample)
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else []) + \
     (["mps"] if torch.backends.mps.is_available() else [])
@@ -50,6 +50,27 @@ def test_neighbour_map_and_errors():
         SparseVoxels.create(torch.tensor([[0, 1, 1, 1], [0, 1, 1, 1]]), torch.zeros(2, 1), 4)
     with pytest.raises(ValueError, match="lie in"):
         SparseVoxels.create(torch.tensor([[0, 4, 0, 0]]), torch.zeros(1, 1), 4)
+
+
+def test_gradient_of_a_sphere_band_points_outwards():
+    # a 2-voxel band around a sphere of radius 9 voxels on a 32³ grid: the SDF's
+    # finite-difference gradient is the unit radial direction (central differences
+    # inside the band, one-sided at its rims), and a lone voxel gets 0
+    R, r = 32, 9.0
+    g = torch.stack(torch.meshgrid(*[torch.arange(R)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    p = g.double() + 0.5 - R / 2
+    sdf = p.norm(dim=1) - r
+    band = sdf.abs() <= 2.0
+    coords = torch.cat([torch.zeros(int(band.sum()), 1, dtype=torch.long), g[band]], 1)
+    x = SparseVoxels.create(coords, sdf[band][:, None], R)
+    n = gradient(x.feats[:, 0], neighbour_map(x))
+    radial = x.coords[:, 1:].double() + 0.5 - R / 2
+    radial = radial / radial.norm(dim=1, keepdim=True)
+    cos = (n / n.norm(dim=1, keepdim=True) * radial).sum(1)
+    assert cos.min() > 0.95 and cos.mean() > 0.995
+    assert torch.allclose(n.norm(dim=1), torch.ones(len(n), dtype=n.dtype), atol=0.1)
+    one = SparseVoxels.create(torch.tensor([[0, 3, 3, 3]]), torch.ones(1, 1), 8)
+    assert gradient(one.feats[:, 0], neighbour_map(one)).tolist() == [[0.0, 0.0, 0.0]]
 
 
 def test_down_then_up_keeps_only_known_fine_voxels():

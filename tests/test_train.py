@@ -5,12 +5,14 @@ import socket
 import struct
 from pathlib import Path
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
 from test_data import tiny_data
 from triflow.model import data, weights
-from triflow.model.train import train
+from triflow.model.nets import pyramid
+from triflow.model.train import batch, decoded_loss, encode_latents, train
 
 FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply"]
 
@@ -49,6 +51,15 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert sum(fl["losses"][-8:]) < 0.9 * sum(fl["losses"][:8])
     model, cfg = weights.load(str(tmp_path / "out"), "flow")
     assert len(cfg["args"]["latent_std"]) == 4 and cfg["faces_range"][0] >= 4
+    # ... and through the frozen decoder (decoded loss), continuing from those weights
+    fd = train({**_cfg(tmp_path, pack, 46, name="flow", model="LatentFlow", lr=2e-3, args=cfg["args"],
+                       sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"],
+                       decoded=1.0, near_weight=2.0, augment=0.5),
+                "out": str(tmp_path / "dec"), "init": [str(tmp_path / "out"), "flow"]})
+    assert fd["step"] == 46 and len(fd["losses"]) == 6 and all(v == v for v in fd["losses"])
+    _, cfgd = weights.load(str(tmp_path / "dec"), "flow")
+    assert cfgd["decoded"] == 1.0 and cfgd["near_weight"] == 2.0
+    assert cfgd["trained_from"] == f"{tmp_path / 'out'}/flow at 40 steps"
     # a run without a checkpoint continues from the committed weights
     os.remove(tmp_path / "out" / "ae.ckpt.pt")
     r3 = train(_cfg(tmp_path, pack, 37))
@@ -58,7 +69,33 @@ def test_loss_falls_and_training_resumes(tmp_path):
                 "init": [str(tmp_path / "out"), "ae"]})
     assert r4["step"] == 39 and len(r4["losses"]) == 2
     _, cfg4 = weights.load(str(tmp_path / "o4"), "ae")
-    assert cfg4["steps"] == 39
+    assert cfg4["steps"] == 39 and cfg4["trained_from"] == f"{tmp_path / 'out'}/ae at 37 steps ({tmp_path / 'out'}/ae at 35 steps)"
+
+
+def test_decoded_loss_falls_as_the_latent_fits_and_checks_its_rows(tmp_path):
+    pack = _pack(tmp_path)
+    train(_cfg(tmp_path, pack, 1))
+    train(_cfg(tmp_path, pack, 30, name="vae", model="NVFVAE"))
+    ae, _ = weights.load(str(tmp_path / "out"), "ae")
+    vae, _ = weights.load(str(tmp_path / "out"), "vae")
+    vae.requires_grad_(False)
+    samples, _ = data.materialise(pack, 32, str(tmp_path / "cache"), None)
+    xs, xn, _ = batch(samples, [0, 1], "NVFVAE", 32)
+    z, _ = encode_latents(ae, vae, xs, xn)
+    w = torch.zeros_like(z.feats, requires_grad=True)      # fit a latent from zeros
+    opt = torch.optim.Adam([w], lr=0.05)
+    first = None
+    for _ in range(25):
+        loss = decoded_loss(vae, z.with_feats(w), xn, 2.0)
+        first = float(loss.detach()) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(decoded_loss(vae, z.with_feats(w.detach()), xn)) < 0.9 * first
+    assert float(decoded_loss(vae, z.with_feats(torch.zeros_like(w)), xn)) == pytest.approx(first)
+    with pytest.raises(ValueError, match="pyramid"):
+        decoded_loss(vae, type(z)(z.coords[:-1], w[:-1], z.resolution), xn)
+    assert len(pyramid(xn, vae.levels)[-1][0].coords) == len(z.coords)
 
 
 def _worker(rank, world, cfg, port, outdir):

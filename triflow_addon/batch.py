@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     p.add_argument("--lods", default=None, help="comma-separated triangle caps")
     p.add_argument("--quad-ratio", type=float, default=0.95)
     p.add_argument("--resolution", type=int, default=256)
-    p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--weights", default=None)

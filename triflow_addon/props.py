@@ -43,7 +43,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
                        description="Root threshold in voxels")
     lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
-    steps: IntProperty(name="Sampling Steps", default=25, min=1, max=200)
+    steps: IntProperty(name="Sampling Steps", default=0, min=0, max=200,
+                       description="Euler steps of the flow (0: the weights' own)")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
                              description="Smooth shading with sharp edges above the angle")
@@ -59,7 +60,7 @@ class TriflowSettings(bpy.types.PropertyGroup):
 def params(s: TriflowSettings) -> dict:
     return {"faces": int(s.faces), "quad_ratio": float(s.quad_ratio), "resolution": int(s.resolution),
             "device": s.device.lower(), "seed": int(s.seed), "tau": float(s.tau),
-            "lambda_t": float(s.lambda_t), "steps": int(s.steps)}
+            "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None}
 
 
 def budgets(text: str) -> list[int]:
