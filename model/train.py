@@ -194,6 +194,10 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
     name_cls = cfg["model"]
     args = dict(cfg.get("args", {}))
     frozen = None
+    out, name = cfg["out"], cfg["name"]
+    ckpt = os.path.join(out, f"{name}.ckpt.pt")
+    state = torch.load(ckpt, map_location=device, weights_only=True) if os.path.exists(ckpt) else None
+    finished = state is not None and int(state["step"]) >= cfg["steps"]   # only the weights to write
     if name_cls == "LatentFlow":
         sdf_ae, _ = load(*cfg["sdf_model"], device=device)
         vae, _ = load(*cfg["nvf_model"], device=device)
@@ -204,7 +208,10 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         frozen = (sdf_ae, vae)
         # the un-augmented latents of every sample, once; augmented ones are encoded on the fly
         cache = []
-        for k in range(len(samples)):
+        if finished and "latent_mean" not in args:
+            args["latent_mean"] = state["model"]["latent_mean"].tolist()
+            args["latent_std"] = state["model"]["latent_std"].tolist()
+        for k in range(0 if finished else len(samples)):
             xs, xn, _ = batch(samples, [k], name_cls, resolution)
             z, c = encode_latents(sdf_ae, vae, _to(xs, device), _to(xn, device))
             cache.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
@@ -213,11 +220,8 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
     torch.manual_seed(cfg.get("seed", 0))      # identical initial weights on every rank
     model = REGISTRY[name_cls](**args).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))
-    out, name = cfg["out"], cfg["name"]
-    ckpt = os.path.join(out, f"{name}.ckpt.pt")
     step, losses, seconds, origin = 0, [], 0.0, None
-    if os.path.exists(ckpt):
-        state = torch.load(ckpt, map_location=device, weights_only=True)
+    if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         step, losses = int(state["step"]), list(state["losses"])

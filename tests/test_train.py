@@ -51,6 +51,14 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert sum(fl["losses"][-8:]) < 0.9 * sum(fl["losses"][:8])
     model, cfg = weights.load(str(tmp_path / "out"), "flow")
     assert len(cfg["args"]["latent_std"]) == 4 and cfg["faces_range"][0] >= 4
+    # a finished checkpoint only writes its weights again (no latents to encode), unchanged
+    again = train(_cfg(tmp_path, pack, 40, name="flow", model="LatentFlow", lr=2e-3,
+                       args={k: cfg["args"][k] for k in ("latent_channels", "sdf_channels", "width", "depth",
+                                                         "heads", "window")},
+                       sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"]))
+    assert again["step"] == 40 and again["losses"] == fl["losses"]
+    model2, cfg2 = weights.load(str(tmp_path / "out"), "flow")
+    assert cfg2["sha256"] == cfg["sha256"] and cfg2["args"] == cfg["args"]
     # ... and through the frozen decoder (decoded loss), continuing from those weights
     fd = train({**_cfg(tmp_path, pack, 46, name="flow", model="LatentFlow", lr=2e-3, args=cfg["args"],
                        sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"],
