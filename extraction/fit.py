@@ -188,6 +188,9 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
         mesh = igl.AABB()
         mesh.init(V, F)
         _, p_face, _ = mesh.squared_distance(V, F, P)
+        if not ((p_face >= 0) & (p_face < len(F))).all():    # no closest face found: stop here
+            done -= 1
+            break
         t = V[F[p_face]]
         p_bary = igl.barycentric_coordinates(P, *(np.ascontiguousarray(t[:, i]) for i in range(3)))
         S = np.einsum("ki,kij->kj", s_bary, V[F[s_face]])
@@ -207,6 +210,9 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
         pre = sp.diags(1.0 / np.maximum(H.diagonal(), 1e-12))
         step, _ = spla.cg(H, -g, rtol=1e-6, maxiter=300, M=pre)
         step = step.reshape(n, 3)
+        if not np.isfinite(step).all():                     # a broken solve moves nothing
+            done -= 1
+            break
         N0 = _face_normals(V, F)[0]
         for _ in range(6):
             if (np.einsum("ij,ij->i", _face_normals(V + step, F)[0], N0) >= 0).all():

@@ -356,3 +356,33 @@ def test_fit_checks_its_arguments():
         fit.fit_surface(V, F, V, F, w_flat=-1)
     r = fit.fit_surface(V, F, V, F, rounds=0)
     assert r.rounds == 0 and np.array_equal(r.V, V)
+
+
+def test_fit_stops_where_a_solve_or_a_closest_face_query_breaks(monkeypatch):
+    # a solve that returns NaN, or an AABB query that finds no face (garbage indices, as a
+    # mesh with non-finite coordinates gives), ends the fit with the last good positions
+    s = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    c = trimesh.creation.icosphere(subdivisions=1, radius=19.0)
+    Vs, Fs = np.asarray(s.vertices), np.asarray(s.faces, np.int64)
+    V0, F0 = np.asarray(c.vertices), np.asarray(c.faces, np.int64)
+    cg = fit.spla.cg
+    calls = []
+
+    def broken_second(H, b, **kw):
+        calls.append(1)
+        x, info = cg(H, b, **kw)
+        return (x * np.nan if len(calls) == 2 else x), info
+
+    monkeypatch.setattr(fit.spla, "cg", broken_second)
+    r = fit.fit_surface(V0, F0, Vs, Fs, rounds=5)
+    assert r.rounds == 1 and np.isfinite(r.V).all() and not np.allclose(r.V, V0)
+    monkeypatch.setattr(fit.spla, "cg", cg)
+
+    class NoFace(igl.AABB):
+        def squared_distance(self, V, F, P):
+            d, i, q = super().squared_distance(V, F, P)
+            return d, np.full_like(i, -1529046108), q
+
+    monkeypatch.setattr(fit.igl, "AABB", NoFace)
+    r = fit.fit_surface(V0, F0, Vs, Fs, rounds=5)
+    assert r.rounds == 0 and np.array_equal(r.V, V0)
