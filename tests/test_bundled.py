@@ -30,6 +30,9 @@ def test_bundled_weights_load_and_are_documented():
         assert cfg["steps"] > 0 and cfg["sha256"] == weights.sha256_file(os.path.join(BUNDLED, f"{n}.safetensors"))
     assert total <= 50e6
     assert 4 <= m.faces_range[0] < m.faces_range[1]
+    # the sampler's defaults are the ones recorded with the flow weights
+    flow = m.configs["flow"]
+    assert m.steps == flow.get("sampling_steps", 25) and m.temperature == flow.get("temperature", 1.0)
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-and-rehash"])
