@@ -91,15 +91,16 @@ def test_decoded_loss_falls_as_the_latent_fits_and_checks_its_rows(tmp_path):
     xs, xn, _ = batch(samples, [0, 1], "NVFVAE", 32)
     z, _ = encode_latents(ae, vae, xs, xn)
     w = torch.zeros_like(z.feats, requires_grad=True)      # fit a latent from zeros
-    opt = torch.optim.Adam([w], lr=0.05)
+    opt = torch.optim.Adam([w], lr=0.1)
     first = None
-    for _ in range(25):
+    for _ in range(80):
         loss = decoded_loss(vae, z.with_feats(w), xn, 2.0)
         first = float(loss.detach()) if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(decoded_loss(vae, z.with_feats(w.detach()), xn)) < 0.9 * first
+    last = float(decoded_loss(vae, z.with_feats(w.detach()), xn))
+    assert last < 0.85 * first          # measured: 1.90 → 1.46 (0.77×)
     assert float(decoded_loss(vae, z.with_feats(torch.zeros_like(w)), xn)) == pytest.approx(first)
     with pytest.raises(ValueError, match="pyramid"):
         decoded_loss(vae, type(z)(z.coords[:-1], w[:-1], z.resolution), xn)
