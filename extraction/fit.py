@@ -114,7 +114,8 @@ class _NearSurface:
 
     def __init__(self, Vs, Fs):
         self.V = Vs
-        fn = np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]], Vs[Fs[:, 2]] - Vs[Fs[:, 0]])   # area-weighted
+        N, area = _face_normals(Vs, Fs)
+        fn = N * area[:, None]                                  # area-weighted
         vn = np.zeros_like(Vs)
         for i in range(3):
             np.add.at(vn, Fs[:, i], fn)
@@ -130,7 +131,7 @@ class _NearSurface:
 
 def _area_samples(V, F, k, rng):
     """``k`` area-uniform surface samples as ``(faces (k,), barycentrics (k,3))``."""
-    area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area = _face_normals(V, F)[1]
     face = rng.choice(len(F), k, p=area / area.sum())
     r1, r2 = np.sqrt(rng.random(k)), rng.random(k)
     return face, np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
