@@ -106,14 +106,15 @@ class _LossModule(nn.Module):
         z, c = frozen                                      # latents from encode_latents
         z0 = m.normalise(z.feats)
         b = z.coords[:, 0]
+        faces, quad = labels["faces"].to(z0.device), labels["quad"].to(z0.device)
         zi, i, v = flow.training_pair(z0, generator, b)
-        pred = m(z.with_feats(zi), c, i, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
+        pred = m(z.with_feats(zi), c, i, faces, quad)
         loss = (pred - v).abs().mean()
         if self.decoded > 0:              # the sampler's first step, from its starting noise
             eps = torch.randn(z0.shape, generator=generator, device=generator.device).to(z0)
             start = self.temperature * eps
             one = torch.ones_like(i)
-            x0 = start - m(z.with_feats(start), c, one, labels["faces"].to(zi.device), labels["quad"].to(zi.device))
+            x0 = start - m(z.with_feats(start), c, one, faces, quad)
             loss = loss + self.decoded * decoded_loss(self.vae, z.with_feats(m.denormalise(x0)), x_nvf,
                                                       self.near_weight)
         return loss
