@@ -9,7 +9,7 @@ of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``work
 (preparation processes), ``limit`` (first samples only, for tests); for
 ``LatentFlow`` also ``sdf_model`` and ``nvf_model`` (``[directory, name]`` of trained,
 frozen autoencoders), ``decoded`` (weight of the decoded loss below, default 0) and
-``near_weight`` (default 2); ``temperature`` and ``sampling_steps``, when given, are
+``near_weight`` (default 2), ``root_weight`` (default 0); ``temperature`` and ``sampling_steps``, when given, are
 recorded with the flow weights as the sampler's defaults. Out: ``out/name.safetensors`` + ``name.json`` (the
 bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
 optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
@@ -27,7 +27,8 @@ estimates, ``ẑ0 = z − v̂(z, 1)`` from its starting point ``z = temperature�
 config's ``temperature``, recorded with the weights; 0 → ``z = 0``), is decoded onto
 the fine band and compared with the exact field — direction (voxels within 1.5 of a
 vertex weighted ``1 + near_weight``), the part along the surface (what says where
-vertices sit, and what a latent L1 spreads over every channel alike) and ``s``. The un-augmented latents of all samples are encoded once
+vertices sit, and what a latent L1 spreads over every channel alike) and ``s``, and with
+``root_weight`` the offset itself near vertices (where the watershed's roots are). The un-augmented latents of all samples are encoded once
 at the start; a sample drawn for augmentation is distorted and encoded on the fly.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
@@ -87,15 +88,12 @@ def batch(samples, indices, model_name: str, resolution: int, rng: np.random.Gen
 class _LossModule(nn.Module):
     """DDP needs the loss inside ``forward``; this wraps each model's loss."""
 
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-
     def __init__(self, model, vae=None, decoded: float = 0.0, near_weight: float = 2.0,
-                 temperature: float = 1.0):
+                 temperature: float = 1.0, root_weight: float = 0.0):
         super().__init__()
         self.model = model
         self.vae, self.decoded, self.near_weight, self.temperature = vae, decoded, near_weight, temperature
+        self.root_weight = root_weight
 
     def forward(self, x_sdf, x_nvf, labels, generator, frozen=None):
         m = self.model
@@ -116,16 +114,19 @@ class _LossModule(nn.Module):
             one = torch.ones_like(i)
             x0 = start - m(z.with_feats(start), c, one, faces, quad)
             loss = loss + self.decoded * decoded_loss(self.vae, z.with_feats(m.denormalise(x0)), x_nvf,
-                                                      self.near_weight)
+                                                      self.near_weight, self.root_weight)
         return loss
 
 
-def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float = 2.0) -> torch.Tensor:
+def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float = 2.0,
+                 root_weight: float = 0.0) -> torch.Tensor:
     """Loss of latent ``z`` (on the coarsest level of ``x_nvf``'s pyramid) decoded by the
     frozen ``vae`` against the exact field ``x_nvf`` (features :meth:`.NVFVAE.features`):
     ``mean_w(1 − cos(d̂, d)) + mean(1 − cos(d̂⊥, d⊥)) + mean|ŝ − s|``, weights ``w = 1 +
     near_weight`` where ``|t| ≤ 1.5`` voxels, ``⊥`` the part along the surface (normal:
-    the SDF's finite-difference gradient) over voxels whose ``|t⊥| > 0.05`` voxels."""
+    the SDF's finite-difference gradient) over voxels whose ``|t⊥| > 0.05`` voxels; plus
+    ``root_weight · mean‖t̂ − t‖`` (``t = s² d``, voxels) over the voxels within 1.5 of a
+    vertex: the targets there, where the watershed finds its roots."""
     pyr = nets.pyramid(x_nvf, vae.levels)
     if not torch.equal(pyr[-1][0].coords, z.coords):
         raise ValueError("the latent rows do not match the fine band's pyramid")
@@ -141,8 +142,13 @@ def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float =
     tl = dt.norm(dim=1)
     along = (tl * s ** 2 > 0.05).to(d)
     ct = (ht * dt).sum(1) / (ht.norm(dim=1).clamp_min(1e-4) * tl.clamp_min(1e-6))
-    return ((w * (1 - cos)).sum() / w.sum() + ((1 - ct) * along).sum() / along.sum().clamp_min(1.0)
+    loss = ((w * (1 - cos)).sum() / w.sum() + ((1 - ct) * along).sum() / along.sum().clamp_min(1.0)
             + (s_hat - s).abs().mean())
+    if root_weight > 0:
+        near = (s ** 2 <= 1.5).to(d)
+        miss = (d_hat * (s_hat ** 2)[:, None] - d * (s ** 2)[:, None]).norm(dim=1)
+        loss = loss + root_weight * (miss * near).sum() / near.sum().clamp_min(1.0)
+    return loss
 
 
 @torch.no_grad()
@@ -242,8 +248,9 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
     for group in opt.param_groups:              # the config's rate, also after a resume
         group["lr"] = cfg.get("lr", 1e-3)
     decoded = float(cfg.get("decoded", 0.0)) if frozen is not None else 0.0
+    root_weight = float(cfg.get("root_weight", 0.0))
     wrapped = _LossModule(model, frozen[1] if decoded else None, decoded, float(cfg.get("near_weight", 2.0)),
-                          float(cfg.get("temperature", 1.0)))
+                          float(cfg.get("temperature", 1.0)), root_weight)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)
     model.train()
@@ -301,6 +308,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
              batch=cfg.get("batch", 1), world=world,
              **({"trained_from": origin} if origin else {}),
              **({"decoded": decoded, "near_weight": float(cfg.get("near_weight", 2.0))} if decoded else {}),
+             **({"root_weight": root_weight} if decoded and root_weight else {}),
              **({"temperature": float(cfg["temperature"])} if "temperature" in cfg else {}),
              **({"sampling_steps": int(cfg["sampling_steps"])} if "sampling_steps" in cfg else {}),
              faces_range=[int(np.percentile(faces, 1)), int(np.percentile(faces, 99))],

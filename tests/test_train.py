@@ -62,11 +62,11 @@ def test_loss_falls_and_training_resumes(tmp_path):
     # ... and through the frozen decoder (decoded loss), continuing from those weights
     fd = train({**_cfg(tmp_path, pack, 46, name="flow", model="LatentFlow", lr=2e-3, args=cfg["args"],
                        sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"],
-                       decoded=1.0, near_weight=2.0, augment=0.5),
+                       decoded=1.0, near_weight=2.0, root_weight=0.5, augment=0.5),
                 "out": str(tmp_path / "dec"), "init": [str(tmp_path / "out"), "flow"]})
     assert fd["step"] == 46 and len(fd["losses"]) == 6 and all(v == v for v in fd["losses"])
     _, cfgd = weights.load(str(tmp_path / "dec"), "flow")
-    assert cfgd["decoded"] == 1.0 and cfgd["near_weight"] == 2.0
+    assert cfgd["decoded"] == 1.0 and cfgd["near_weight"] == 2.0 and cfgd["root_weight"] == 0.5
     assert cfgd["trained_from"] == f"{tmp_path / 'out'}/flow at 40 steps"
     # a run without a checkpoint continues from the committed weights
     os.remove(tmp_path / "out" / "ae.ckpt.pt")
@@ -90,18 +90,38 @@ def test_decoded_loss_falls_as_the_latent_fits_and_checks_its_rows(tmp_path):
     samples, _ = data.materialise(pack, 32, str(tmp_path / "cache"), None)
     xs, xn, _ = batch(samples, [0, 1], "NVFVAE", 32)
     z, _ = encode_latents(ae, vae, xs, xn)
-    w = torch.zeros_like(z.feats, requires_grad=True)      # fit a latent from zeros
-    opt = torch.optim.Adam([w], lr=0.1)
-    first = None
-    for _ in range(80):
-        loss = decoded_loss(vae, z.with_feats(w), xn, 2.0)
-        first = float(loss.detach()) if first is None else first
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    last = float(decoded_loss(vae, z.with_feats(w.detach()), xn))
+
+    def fit(root_weight):                                   # a latent fitted from zeros
+        w = torch.zeros_like(z.feats, requires_grad=True)
+        opt = torch.optim.Adam([w], lr=0.1)
+        first = None
+        for _ in range(80):
+            loss = decoded_loss(vae, z.with_feats(w), xn, 2.0, root_weight)
+            first = float(loss.detach()) if first is None else first
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return w.detach(), first
+
+    def near_target_error(w):                               # ‖t̂ − t‖ within 1.5 of a vertex
+        pyr = pyramid(xn, vae.levels)
+        d_hat, s_hat = vae.decode(z.with_feats(w), pyr, xn.feats[:, 4])
+        d, s = xn.feats[:, :3], xn.feats[:, 3]
+        near = s ** 2 <= 1.5
+        t_hat, t = d_hat * (s_hat ** 2)[:, None], d * (s ** 2)[:, None]
+        return float((t_hat - t)[near].norm(dim=1).mean())
+
+    w, first = fit(0.0)
+    last = float(decoded_loss(vae, z.with_feats(w), xn))
     assert last < 0.85 * first          # measured: 1.90 → 1.46 (0.77×)
     assert float(decoded_loss(vae, z.with_feats(torch.zeros_like(w)), xn)) == pytest.approx(first)
+    # the root term adds root_weight × the target error near vertices, and fitting with it
+    # lowers that error further
+    zero = torch.zeros_like(w)
+    assert float(decoded_loss(vae, z.with_feats(zero), xn, 2.0, 3.0)) == pytest.approx(
+        first + 3.0 * near_target_error(zero), rel=1e-5)
+    w_root, _ = fit(10.0)
+    assert near_target_error(w_root) < 0.95 * near_target_error(w)   # measured: 1.24 vs 1.39 (0.89×)
     with pytest.raises(ValueError, match="pyramid"):
         decoded_loss(vae, type(z)(z.coords[:-1], w[:-1], z.resolution), xn)
     assert len(pyramid(xn, vae.levels)[-1][0].coords) == len(z.coords)
