@@ -21,7 +21,10 @@ Two parts.
    clusters) and Blender's Decimate (collapse). A peer whose module is missing is
    skipped with a note in the summary; a peer that raises or refuses is a *failed* row.
    The metrics and their definitions are :data:`METRICS` (also written into summary.md);
-   wall time and peak memory come from :class:`measured`.
+   wall time and peak memory come from :class:`measured`. ``--ceiling`` adds two rows
+   that take the artist mesh's exact NVF at the model grid in place of the network's
+   (:func:`exact_field`): the most a perfect network at that grid could reach through
+   the same extraction.
 
 Inputs: without any, the committed split's validation meshes. In reference mode (the
 default, ``--reference``) each input is an artist mesh: it is densified (marching cubes
@@ -144,16 +147,22 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
 # ---------------------------------------------------------------- end to end
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, seed=0,
                   sheet_dir: str | None = None, faces: int | None = None,
-                  temperature: float | None = None, peers: list[str] | None = None) -> list[dict]:
+                  temperature: float | None = None, peers: list[str] | None = None,
+                  ceiling: bool = False) -> list[dict]:
     """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
     ``sheet_dir/<name>.png`` (reference, dense input, each method; one camera).
 
     Without ``faces`` the input is an artist mesh (reference mode): it is densified at
     ``densify_res``³ and the budget is its own triangle count. With ``faces`` the input
     *is* the dense mesh, the budget is ``faces`` and outputs are compared with it.
-    ``peers``: the names of :data:`PEERS` to run (default: every available one)."""
+    ``peers``: the names of :data:`PEERS` to run (default: every available one).
+    ``ceiling`` (reference mode only) adds the :data:`EXACT` rows: the artist mesh's own
+    NVF at the model grid in place of the network's, through the same extraction — what a
+    perfect network at that grid would reach."""
     from .extraction.pipeline import densify
     from .retopo import retopo
+    if ceiling and faces is not None:
+        raise TriflowError("the ceiling needs the artist mesh: reference mode only")
     Vref, Fref = check_mesh(*read_mesh(path))
     if faces is None:
         budget = len(Fref)
@@ -202,6 +211,14 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     run(MATCHED, matched, TriflowError)
     rows[-1]["seconds"] += rows[0]["seconds"]          # it needs the first run's field
     rows[-1]["peak_mib"] = max(rows[-1]["peak_mib"], rows[0]["peak_mib"])
+    if ceiling:                      # the artist mesh's own field, unconstrained and matched
+        exact, reuse_x = exact_field(Vref, Fref), {}
+
+        def ceiling_run(cap):
+            r = retopo(Vd, Fd, budget, resolution=resolution, models=models, reuse=reuse_x, nvf=exact, **cap)
+            return r.V, r.F, {}
+        for method, cap in zip(EXACT, ({}, {"max_faces": budget, "match_faces": True})):
+            run(method, lambda cap=cap: ceiling_run(cap), TriflowError)
     for peer, fn in chosen.items():
         run(peer, lambda fn=fn: (*fn(Vd, Fd, budget), {}), Exception)
     for r_ in rows:
@@ -211,11 +228,26 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     return rows
 
 
+def exact_field(V, F):
+    """``nvf(sdf) → NVFGrid`` for :func:`.retopo.retopo`: the exact NVF of the mesh
+    ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres."""
+    from .extraction.field import NVFGrid
+    from .extraction.nvf import mesh_nvf
+
+    def nvf(sdf):
+        X, _ = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
+        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, None)
+    return nvf
+
+
 #: the short labels of the pictures (a caption holds ~30 characters)
 SHORT = {"fast-simplification": "fast-simpl", "blender decimate": "decimate",
          "blender quadriflow": "quadriflow"}
 MATCHED = "triflow (budget)"
 SHORT[MATCHED] = "triflow budget"
+#: the ceiling's rows (``--ceiling``): unconstrained and as the operator extracts
+EXACT = ("exact field", "exact field (budget)")
+SHORT[EXACT[1]] = "exact budget"
 
 
 def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> None:
@@ -385,6 +417,10 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
               "(root thresholds raised until at least 90 % of the budget, capped at it: the smallest whole "
               "parts are left out when the collapses alone cannot reach it); "
               "its time includes the first run's."]
+    if any(s["method"] in EXACT for s in summ):
+        lines += [f"- *{EXACT[0]}*, *{EXACT[1]}*: the ceiling of the model grid — the artist mesh's own "
+                  "NVF at the model's band voxels in place of the network's sampled field, through the "
+                  "same extraction, unconstrained and as the operator does it."]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
@@ -445,6 +481,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
     p.add_argument("--peers", default=None, help="comma-separated peers to run (default: all; "
                    "'none': TriFlow only)")
+    p.add_argument("--ceiling", action="store_true",
+                   help="also extract the artist mesh's exact NVF at the model grid (what a perfect "
+                        "network would reach; reference mode only)")
     a = p.parse_args(argv)
     peers = None if a.peers is None else [x.strip() for x in a.peers.split(",") if x.strip() not in ("", "none")]
     unknown = sorted(set(peers or []) - set(PEERS))
@@ -452,6 +491,8 @@ def main(argv=None) -> int:
         p.error(f"unknown peer {unknown[0]!r}; choose from {', '.join(PEERS)}")
     if a.faces is not None and a.reference:
         p.error("--faces and --reference exclude each other")
+    if a.faces is not None and a.ceiling:
+        p.error("--ceiling needs the artist meshes: not with --faces")
     if a.faces is not None and a.faces < 4:
         p.error(f"--faces must be at least 4, got {a.faces}")
     missing = [f for f in a.inputs if not os.path.exists(f)]
@@ -484,7 +525,7 @@ def main(argv=None) -> int:
         try:
             rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
                                None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces,
-                               a.temperature, peers)
+                               a.temperature, peers, a.ceiling)
         except TriflowError as exc:                 # the input itself is unusable
             skipped.append(f"input {os.path.basename(f)} skipped: {exc}")
             print(skipped[-1], file=sys.stderr)

@@ -173,7 +173,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int | None = None, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
-           temperature: float | None = None) -> Retopo:
+           temperature: float | None = None, nvf=None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
     ``steps`` is the flow's Euler steps and ``temperature`` scales its starting noise
@@ -189,7 +189,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     The cap is hard: where the collapses stop above it, the smallest whole parts are
     left out, and a shape whose handles alone need more faces is extracted on coarser
-    grids (:func:`_fit`); each of these adds a warning."""
+    grids (:func:`_fit`); each of these adds a warning.
+
+    ``nvf``: a callable ``nvf(sdf) → NVFGrid`` on the band at the model grid, used in
+    place of the model's sampled field (the evaluation's ceiling: the exact NVF of the
+    artist mesh); ``models`` then only gives that grid's resolution."""
     import hashlib
 
     import torch
@@ -204,7 +208,8 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     stage = stager(timings, progress)
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
-           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature)
+           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature,
+           None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
@@ -214,7 +219,8 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
     gen = torch.Generator().manual_seed(int(seed))
-    grid = stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature)
+    grid = (stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature)
+            if nvf is None else stage("model", nvf, sdf_m))
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)

@@ -148,3 +148,25 @@ def test_peers_can_be_chosen(tmp_path):
     none = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[])
     assert [r["method"] for r in none] == ["triflow", evaluate.MATCHED]
     assert none[1]["faces"] <= 44                                  # the budget is a cap
+
+
+def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
+    V, F = beveled_cube()
+    src = tmp_path / "cage.ply"
+    write_mesh(str(src), V, F)
+    models = load_models(device="cpu")
+    rows = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[],
+                                  ceiling=True)
+    assert [r["method"] for r in rows] == ["triflow", evaluate.MATCHED, *evaluate.EXACT]
+    exact, matched = rows[2], rows[3]
+    assert exact["manifold"] and matched["manifold"] and matched["faces"] <= 44
+    # at 64³ (model grid and extraction) the cage's own field gives back the cage:
+    # measured Chamfer 0.0003 (the network's budget row: 0.005)
+    assert exact["faces"] == 44 and exact["chamfer"] < 0.002
+    md = evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
+    assert "| exact field (budget) | 1 | 0 |" in md and "the ceiling of the model grid" in md
+    with pytest.raises(evaluate.TriflowError, match="reference mode only"):
+        evaluate.evaluate_file(str(src), models, resolution=64, faces=40, peers=[], ceiling=True)
+    with pytest.raises(SystemExit):
+        evaluate.main([str(src), "--faces", "40", "--ceiling", "--out", str(tmp_path / "o")])
+    assert "--ceiling needs the artist meshes" in capsys.readouterr().err
