@@ -135,7 +135,8 @@ def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float =
     d, s = x_nvf.feats[:, :3], x_nvf.feats[:, 3]
     n = gradient(sdf, pyr[0][1])
     n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-6)
-    w = 1.0 + near_weight * (s ** 2 <= 1.5).to(d)
+    near = (s ** 2 <= 1.5).to(d)                        # within 1.5 voxels of a vertex
+    w = 1.0 + near_weight * near
     cos = (d_hat * d).sum(1)
     dt = d - (d * n).sum(1, keepdim=True) * n
     ht = d_hat - (d_hat * n).sum(1, keepdim=True) * n
@@ -145,7 +146,6 @@ def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float =
     loss = ((w * (1 - cos)).sum() / w.sum() + ((1 - ct) * along).sum() / along.sum().clamp_min(1.0)
             + (s_hat - s).abs().mean())
     if root_weight > 0:
-        near = (s ** 2 <= 1.5).to(d)
         miss = (d_hat * (s_hat ** 2)[:, None] - d * (s ** 2)[:, None]).norm(dim=1)
         loss = loss + root_weight * (miss * near).sum() / near.sum().clamp_min(1.0)
     return loss
