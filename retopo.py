@@ -139,6 +139,12 @@ def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, matc
                      proxy=proxy, fit=False)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
+    if match and len(best.F) < 0.9 * faces:
+        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces,
+                     min_faces=min(faces, max_faces or faces), progress=progress, proxy=proxy,
+                     fit=False)
+        if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
+            best = ex
     return best
 
 
@@ -185,7 +191,10 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     ``match_faces``: when the field implies fewer than 90 % of ``faces``, re-extract the
     same field with larger root thresholds (2τ, 4τ, … up to 4 voxels: more roots, more
-    vertices) and keep the extraction closest to ``faces``; the cap still holds.
+    vertices) and keep the extraction closest to ``faces``; when even that falls short
+    (a smooth shape whose field points at few vertices), once more with the region
+    collapses stopped at ``faces`` (``min_faces``: the extra vertices go where merging
+    them would move the surface most); the cap still holds.
 
     The cap is hard: where the collapses stop above it, the smallest whole parts are
     left out, and a shape whose handles alone need more faces is extracted on coarser

@@ -80,13 +80,15 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
-            max_faces: int | None = None, smooth: bool = True, fit: bool = True, progress=None,
-            proxy=None) -> Extraction:
+            max_faces: int | None = None, min_faces: int | None = None, smooth: bool = True,
+            fit: bool = True, progress=None, proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
     pull towards predicted targets; ``max_faces`` is a hard cap (when the collapses
-    stop above it, the smallest whole parts are dropped); ``fit`` moves the vertices
+    stop above it, the smallest whole parts are dropped); ``min_faces`` stops the
+    region collapses there, keeping the costliest extra vertices inside regions
+    (:func:`~.qem.constrained_qem`: a budget the field alone falls short of); ``fit`` moves the vertices
     onto the proxy keeping near-flat quads flat (:func:`~.fit.fit_surface`); ``proxy`` an already
     computed ``proxy_parts(sdf)`` (``(Vp, Fp, specks)``, reused across LODs).
     """
@@ -96,6 +98,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
         raise TriflowError(f"lambda_t must be >= 0, got {lambda_t}")
     if max_faces is not None and (int(max_faces) != max_faces or max_faces < 4):
         raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
+    if min_faces is not None and (int(min_faces) != min_faces or min_faces < 0
+                                  or (max_faces is not None and min_faces > max_faces)):
+        raise TriflowError(f"min_faces must be an integer in [0, max_faces], got {min_faces}")
     timings = {}
     stage = stager(timings, progress)
     Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf)
@@ -104,7 +109,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
     X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
     reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
-                             lambda_t=lambda_t, max_faces=max_faces)
+                             lambda_t=lambda_t, max_faces=max_faces, min_faces=min_faces)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
     dropped = 0
     if max_faces is not None and len(Fc) > max_faces:

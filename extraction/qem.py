@@ -26,10 +26,13 @@ connected around the removed vertex and changes no region adjacency. Collapses
 run, cheapest first, in passes until a pass finds no valid one; then finishing
 passes drop the facing test (keeping the area test) so that regions the
 intermediate shapes blocked still become one vertex. The field, not a budget,
-decides the face count.
-An optional ``max_faces`` then continues with least-cost collapses across regions
-(cost by the summed quadrics, so large flat areas go first) down to the cap or
-until no valid collapse is left (the topological floor); the report says which.
+decides the face count, except for two options. ``min_faces`` stops the region phase
+as soon as the mesh has that few faces: the collapses not yet run are the costliest,
+so the vertices left over (several in a region) sit where merging them would move the
+surface most — error-driven vertices for a budget the field alone does not fill.
+``max_faces`` continues after the region phase with least-cost collapses across
+regions (cost by the summed quadrics, so large flat areas go first) down to the cap
+or until no valid collapse is left (the topological floor); the report says which.
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ class QEMReport:
     faces_after_regions: int   # faces when the constrained phase ended
     faces: int                 # final faces
     cap: int | None            # max_faces asked for
-    reached: str               # "field" (the regions alone met any cap), "cap", or "floor"
+    reached: str               # "field" (the regions alone met any cap), "cap", "floor", or
+                               # "min_faces" (the region phase stopped there)
     collapses: int
     relaxed_collapses: int     # cross-region collapses of short edges
     rejected: dict             # popped collapses refused, by reason
@@ -53,8 +57,8 @@ class QEMReport:
 
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
-                    max_faces: int | None = None, max_passes: int = 200,
-                    flip_cos: float = 0.0):
+                    max_faces: int | None = None, min_faces: int | None = None,
+                    max_passes: int = 200, flip_cos: float = 0.0):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified."""
     V = np.array(V, np.float64, copy=True)
@@ -64,9 +68,12 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     root = (np.ones(len(V), bool) if is_root is None
             else np.array(is_root, dtype=np.bool_, copy=True))
     cap = -1 if max_faces is None else int(max_faces)
+    least = 0 if min_faces is None else int(min_faces)
+    if max_faces is not None and least > cap:
+        raise ValueError(f"min_faces ({least}) exceeds max_faces ({cap})")
     stats = np.zeros(10, np.int64)
     falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
-                          int(max_passes), float(flip_cos), stats)
+                          least, int(max_passes), float(flip_cos), stats)
     Fo = F[falive]
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
@@ -74,7 +81,9 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     faces_regions, faces_final, collapses, relaxed = (int(x) for x in stats[:4])
     rejected = {"link": int(stats[4]), "tetrahedron": int(stats[5]), "fold": int(stats[6]),
                 "stale": int(stats[7])}
-    if max_faces is None:
+    if least and faces_regions <= least:
+        reached = "min_faces"
+    elif max_faces is None:
         reached = "field"
     else:
         reached = ("field" if faces_regions <= max_faces
@@ -192,7 +201,7 @@ def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats):  # pragma: no cover - numba
+def _run(V, F, label, target, root, lam, relax, cap, least, max_passes, flip_cos, stats):  # pragma: no cover - numba
     n = V.shape[0]
     m = F.shape[0]
     Q, A, N = _plane_quadrics(V, F)
@@ -253,6 +262,8 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
             if cap < 0 or nfaces <= cap:
                 break
         for it in range(max_passes):
+            if phase == 0 and nfaces <= least:
+                break
             stats[8 + phase] += 1
             done_in_pass = 0
             hsize = 0
@@ -272,7 +283,7 @@ def _run(V, F, label, target, root, lam, relax, cap, max_passes, flip_cos, stats
                         hc, huv, hs = _grow3(hc, huv, hs)
                     hsize = _hpush(hc, huv, hs, hsize, c, u, v, version[u], version[v])
             while hsize > 0:
-                if phase == 1 and nfaces <= cap:
+                if (phase == 1 and nfaces <= cap) or (phase == 0 and nfaces <= least):
                     break
                 c, u, v, su, sv, hsize = _hpop(hc, huv, hs, hsize)
                 if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:

@@ -137,6 +137,28 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
     assert len(lod.F) <= 60 and any("it was extracted at" in w for w in lod.warnings)
 
 
+def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
+    # a cylinder whose field points at only the 8 corners of a box cage (a few faces at
+    # any root threshold): budget mode still gives 90–100 % of 200 faces, the extra
+    # vertices where the region collapses would cost most (at 96³; measured: 4 faces,
+    # Chamfer 0.105, against 200 faces, 0.0002)
+    import meshes
+    import trimesh
+    from triflow.evaluate import exact_field
+    V, F = meshes.capped_cylinder()
+    cage = trimesh.convex.convex_hull([[x, y, z] for x in (-.5, .5) for y in (-.5, .5)
+                                       for z in (-.6, .6)])
+    nvf = exact_field(np.asarray(cage.vertices, float), np.asarray(cage.faces, np.int64))
+    models = load_models(tiny, "cpu")
+    free = retopo(V, F, 200, resolution=96, models=models, nvf=nvf)
+    assert len(free.F) <= 16
+    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200, match_faces=True)
+    assert 180 <= len(r.F) <= 200 and r.extraction.qem.reached == "min_faces"
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    assert metrics.winding_consistency(r.F) == 1.0
+    assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.2 * metrics.chamfer_hausdorff(free.V, free.F, V, F)[0]
+
+
 def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):
     import shutil
     for f in ("sdf_ae", "flow"):

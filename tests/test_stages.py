@@ -188,6 +188,35 @@ def test_qem_cap_does_not_stall_and_reports_what_it_reached():
     assert len(Ff) > 0
 
 
+def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
+    # a cylinder's exact field from its 8-vertex box cage: ~12 faces by the regions alone;
+    # asked for at least 120 the region phase stops there, keeping several vertices per
+    # region where merging them costs most (at 96³)
+    V, F = meshes.capped_cylinder()
+    s = voxel_sdf(V, F, 96)
+    Vp, Fp = proxy_mesh(s)
+    cage = trimesh.convex.convex_hull([[x, y, z] for x in (-.5, .5) for y in (-.5, .5)
+                                       for z in (-.6, .6)])
+    tgt = s.frame.to_voxel(cage.vertices)
+    _, lab = mesh_nvf(tgt, cage.faces.astype(np.int64), Vp)
+    root = np.zeros(len(Vp), bool)
+    V0, F0, _, rep0 = constrained_qem(Vp, Fp, lab, tgt, root)
+    Vq, Fq, lq, rep = constrained_qem(Vp, Fp, lab, tgt, root, min_faces=120)
+    assert rep0.reached == "field" and len(F0) <= 16
+    assert rep.reached == "min_faces" and 118 <= len(Fq) <= 120 and rep.faces == len(Fq)
+    assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
+    assert metrics.winding_consistency(Fq) == 1.0
+    assert set(lq) == set(lab)                              # no region merged away
+    Vv = s.frame.to_voxel(V)
+    c0 = metrics.chamfer_hausdorff(V0, F0, Vv, F)[0]
+    c120 = metrics.chamfer_hausdorff(Vq, Fq, Vv, F)[0]
+    assert c120 < 0.05 * c0                                 # measured: 0.0006 vs 0.037
+    with pytest.raises(TriflowError, match=r"min_faces must be an integer in \[0, max_faces\], got 50"):
+        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), max_faces=40, min_faces=50)
+    with pytest.raises(ValueError, match=r"min_faces \(50\) exceeds max_faces \(40\)"):
+        constrained_qem(Vp, Fp, lab, tgt, root, max_faces=40, min_faces=50)
+
+
 def test_qem_never_merges_regions_without_a_cap():
     V, F = meshes.l_bracket()
     r = pipeline.transfer_topology(V, F, V, F, 96)
