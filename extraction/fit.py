@@ -43,7 +43,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
-from .metrics import _face_normals, _max_matching, _quad_candidates
+from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples
 
 
 @dataclass
@@ -129,14 +129,6 @@ class _NearSurface:
         return P - d[:, None] * self.N[i]
 
 
-def _area_samples(V, F, k, rng):
-    """``k`` area-uniform surface samples as ``(faces (k,), barycentrics (k,3))``."""
-    area = _face_normals(V, F)[1]
-    face = rng.choice(len(F), k, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.random(k)), rng.random(k)
-    return face, np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
-
-
 def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
                 w_detail: float = 0.3, w_flat: float = 100.0, max_dihedral: float = 20.0,
                 seed: int = 0) -> Fitted:
@@ -174,7 +166,7 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
     surface = _NearSurface(Vs, Fs)
     k = int(min(samples_per_face * len(F), max(len(Vs), len(F))))
     P = Vs[rng.choice(len(Vs), k, replace=len(Vs) < k)]      # proxy vertices: dense, uniform
-    s_face, s_bary = _area_samples(V, F, k, rng)
+    s_face, s_bary = area_samples(V, F, k, rng)
     L = _laplacian(F, n)
     detail = L @ V
     pairs = match_quads(V, F, max_dihedral)

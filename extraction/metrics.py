@@ -168,8 +168,9 @@ class _Edges:
 # surface-to-surface metrics
 # ---------------------------------------------------------------------------
 
-def _sample_surface(V, F, n, rng):
-    """``n`` area-uniform points on the triangles; returns (points, face ids)."""
+def area_samples(V, F, n, rng):
+    """``n`` area-uniform samples of the triangles as ``(face ids (n,) int64,
+    barycentrics (n,3) float64)``; ``rng`` a ``numpy.random.Generator``."""
     _, area = _face_normals(V, F)
     total = area.sum()
     if not total > 0:
@@ -180,9 +181,14 @@ def _sample_surface(V, F, n, rng):
     r1 = rng.random(n)
     r2 = rng.random(n)
     s = np.sqrt(r1)
-    u, v, w = 1.0 - s, s * (1.0 - r2), s * r2
+    return fid, np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
+
+
+def _sample_surface(V, F, n, rng):
+    """``n`` area-uniform points on the triangles; returns (points, face ids)."""
+    fid, b = area_samples(V, F, n, rng)
     T = V[F[fid]]
-    P = u[:, None] * T[:, 0] + v[:, None] * T[:, 1] + w[:, None] * T[:, 2]
+    P = b[:, 0, None] * T[:, 0] + b[:, 1, None] * T[:, 1] + b[:, 2, None] * T[:, 2]
     return np.ascontiguousarray(P), fid
 
 
