@@ -13,6 +13,7 @@ import sys
 import time
 
 from .errors import TriflowError
+from .retopo import TOLERANCE, tolerance_arg
 
 
 class _Progress:
@@ -46,7 +47,7 @@ def _cmd_retopo(a) -> int:
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
                max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
                weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
-               temperature=a.temperature)
+               temperature=a.temperature, tolerance=a.tolerance)
     for w in r.warnings:
         print(f"warning: {w}", file=sys.stderr)
     write_mesh(a.output, r.V, r.F, protect=(a.input,))
@@ -121,6 +122,10 @@ def main(argv=None) -> int:
     r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
     r.add_argument("--lambda-t", type=float, default=0.0,
                    help="pull towards the sampled targets (default 0: the surface fit places vertices)")
+    r.add_argument("--tolerance", type=tolerance_arg, default=TOLERANCE,
+                   help="with --max-faces: how far (model-grid voxels, RMS) a region's one vertex may "
+                        f"stand from its surface before it keeps more (default {TOLERANCE}; 'none': "
+                        "one vertex a region)")
     r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")

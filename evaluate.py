@@ -49,6 +49,7 @@ from .extraction import metrics
 from .extraction.meshfile import read_mesh
 from .extraction.meshin import check_mesh
 from .peers import PEERS, available_peers  # noqa: F401  (PEERS: the module doc's peers)
+from .retopo import TOLERANCE, tolerance_arg
 
 DEFAULT_DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "data", "train")
 
@@ -148,7 +149,8 @@ def mesh_metrics(V, F, Vref, Fref, budget) -> dict:
 def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, seed=0,
                   sheet_dir: str | None = None, faces: int | None = None,
                   temperature: float | None = None, peers: list[str] | None = None,
-                  ceiling: bool = False) -> list[dict]:
+                  ceiling: bool = False, control: bool = True,
+                  tolerance: float | None = TOLERANCE) -> list[dict]:
     """Rows (one per method) for one input; with ``sheet_dir``, also its contact sheet
     ``sheet_dir/<name>.png`` (reference, dense input, each method; one camera).
 
@@ -158,8 +160,9 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     ``peers``: the names of :data:`PEERS` to run (default: every available one).
     ``ceiling`` (reference mode only) adds the :data:`EXACT` rows: the artist mesh's own
     NVF at the model grid in place of the network's, through the same extraction — what a
-    perfect network at that grid would reach."""
-    from .extraction.pipeline import densify
+    perfect network at that grid would reach. ``control`` adds the :data:`NO_FIELD` row:
+    the budget met by the same proxy, QEM and surface fit without any field."""
+    from .extraction.pipeline import densify, extract
     from .retopo import retopo
     if ceiling and faces is not None:
         raise TriflowError("the ceiling needs the artist mesh: reference mode only")
@@ -204,18 +207,29 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         if not reuse:
             raise TriflowError("no sampled field to match: the unconstrained run failed")
         r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
-                   reuse=reuse, max_faces=budget, match_faces=True, temperature=temperature)
+                   reuse=reuse, max_faces=budget, match_faces=True, temperature=temperature,
+                   tolerance=tolerance)
         return r.V, r.F, {}
+
+    def no_field():  # the control: the same proxy and extraction with every vertex a region
+        if not reuse:
+            raise TriflowError("no proxy: the unconstrained run failed")
+        sdf_e, proxy = reuse["sdf_e"], reuse["proxy"]
+        ex = extract(sdf_e, None, max_faces=budget, proxy=proxy)
+        return ex.V, ex.F, {}
 
     run("triflow", triflow, TriflowError)
     run(MATCHED, matched, TriflowError)
     rows[-1]["seconds"] += rows[0]["seconds"]          # it needs the first run's field
     rows[-1]["peak_mib"] = max(rows[-1]["peak_mib"], rows[0]["peak_mib"])
+    if control:
+        run(NO_FIELD, no_field, TriflowError)
     if ceiling:                      # the artist mesh's own field, unconstrained and matched
         exact, reuse_x = exact_field(Vref, Fref), {}
 
         def ceiling_run(cap):
-            r = retopo(Vd, Fd, budget, resolution=resolution, models=models, reuse=reuse_x, nvf=exact, **cap)
+            r = retopo(Vd, Fd, budget, resolution=resolution, models=models, reuse=reuse_x, nvf=exact,
+                       tolerance=tolerance, **cap)
             return r.V, r.F, {}
         for method, cap in zip(EXACT, ({}, {"max_faces": budget, "match_faces": True})):
             run(method, lambda cap=cap: ceiling_run(cap), TriflowError)
@@ -245,6 +259,9 @@ SHORT = {"fast-simplification": "fast-simpl", "blender decimate": "decimate",
          "blender quadriflow": "quadriflow"}
 MATCHED = "triflow (budget)"
 SHORT[MATCHED] = "triflow budget"
+#: the control row: TriFlow's extraction without a field (a plain QEM to the budget on the
+#: same proxy, then the surface fit) — what the field adds, end to end
+NO_FIELD = "qem, no field"
 #: the ceiling's rows (``--ceiling``): unconstrained and as the operator extracts
 EXACT = ("exact field", "exact field (budget)")
 SHORT[EXACT[1]] = "exact budget"
@@ -417,6 +434,11 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
               "(root thresholds raised until at least 90 % of the budget, capped at it: the smallest whole "
               "parts are left out when the collapses alone cannot reach it); "
               "its time includes the first run's."]
+    if any(s["method"] == NO_FIELD for s in summ):
+        lines += [f"- *{NO_FIELD}*: the control — TriFlow's own extraction (the same 256³ proxy, QEM and "
+                  "surface fit) with every proxy vertex its own region: a plain quadric decimation to the "
+                  "budget, no network and no field. What the field adds is the difference to it; its "
+                  "time excludes the proxy's."]
     if any(s["method"] in EXACT for s in summ):
         lines += [f"- *{EXACT[0]}*, *{EXACT[1]}*: the ceiling of the model grid — the artist mesh's own "
                   "NVF at the model's band voxels in place of the network's sampled field, through the "
@@ -481,6 +503,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
     p.add_argument("--peers", default=None, help="comma-separated peers to run (default: all; "
                    "'none': TriFlow only)")
+    p.add_argument("--tolerance", type=tolerance_arg, default=TOLERANCE,
+                   help=f"budget rows: retopo's tolerance in model-grid voxels (default {TOLERANCE}; 'none')")
+    p.add_argument("--no-control", action="store_true",
+                   help=f"skip the '{NO_FIELD}' row (the extraction without a field)")
     p.add_argument("--ceiling", action="store_true",
                    help="also extract the artist mesh's exact NVF at the model grid (what a perfect "
                         "network would reach; reference mode only)")
@@ -525,7 +551,7 @@ def main(argv=None) -> int:
         try:
             rs = evaluate_file(f, models, a.densify, a.resolution, a.steps, a.seed,
                                None if a.no_sheets else os.path.join(a.out, "sheets"), a.faces,
-                               a.temperature, peers, a.ceiling)
+                               a.temperature, peers, a.ceiling, not a.no_control, a.tolerance)
         except TriflowError as exc:                 # the input itself is unusable
             skipped.append(f"input {os.path.basename(f)} skipped: {exc}")
             print(skipped[-1], file=sys.stderr)
@@ -543,7 +569,8 @@ def main(argv=None) -> int:
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature
-    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps or models.steps} steps, temperature {temp}; "
+    header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps or models.steps} steps, temperature {temp}, "
+              f"budget tolerance {a.tolerance} model voxels; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
     _, notes = available_peers()
     md = markdown(net, summarise(rows), stage, header, notes + skipped)

@@ -26,6 +26,13 @@ from .extraction.sdf import thin_voxels, voxel_sdf
 #: (An exact field, as in :func:`~.extraction.pipeline.transfer_topology`, keeps 0.1.)
 LAMBDA_T = 0.0
 
+#: under a face cap, how far (RMS, in voxels of the *model* grid) one region's vertex may
+#: stand from the surface it replaces before the region keeps several vertices (the
+#: QEM's ``max_error``; the cap's collapses then choose among them by geometric cost).
+#: The field cannot tell vertices apart closer than ~2 model voxels, so its regions are
+#: trusted only to about half of one. ``None``: one vertex per region, as the paper.
+TOLERANCE = 0.5
+
 
 @dataclass
 class Retopo:
@@ -92,16 +99,17 @@ def check_temperature(temperature) -> float | None:
 def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int | None = None,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
          tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
-         temperature: float | None = None) -> list[Retopo]:
+         temperature: float | None = None, tolerance: float | None = TOLERANCE) -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
-    and capped at it (``max_faces``), all reusing the two band SDFs, the SDF latent's
-    input and the proxy."""
+    and capped at it (``max_faces``; ``tolerance`` as in :func:`retopo`), all reusing
+    the two band SDFs, the SDF latent's input and the proxy."""
     import torch
 
     from .model.generate import load_models, predict_nvf
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
     temperature = check_temperature(temperature)
+    tolerance = check_tolerance(tolerance)
     if not budgets:
         raise TriflowError("give at least one LOD budget")
     V, F = check_mesh(V, F)
@@ -122,46 +130,67 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
-        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau, lambda_t, b, None, False)
+        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=tau, lambda_t=lambda_t, max_faces=b,
+                            progress=None, match=False, tolerance=tolerance)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
 
 
-def _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
-    ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
-                 proxy=proxy, fit=False)
+def check_tolerance(tolerance) -> float | None:
+    """``None`` or a number > 0 (model-grid voxels), else a :class:`TriflowError`."""
+    if tolerance is None:
+        return None
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.floating)) \
+            or not 0.0 < tolerance < np.inf:
+        raise TriflowError(f"tolerance must be a number of model-grid voxels > 0, got {tolerance!r}")
+    return float(tolerance)
+
+
+def tolerance_arg(text: str) -> float | None:
+    """A command line's ``--tolerance``: a number, or ``none``."""
+    return None if text.strip().lower() == "none" else float(text)
+
+
+def max_error(sdf_e, grid, max_faces, tolerance) -> float:
+    """The QEM's ``max_error`` (voxel² of ``sdf_e``'s grid) for a ``tolerance`` in voxels
+    of the field's (model) grid: infinite without a cap or a tolerance."""
+    if max_faces is None or tolerance is None:
+        return np.inf
+    return (tolerance * sdf_e.frame.resolution / grid.frame.resolution) ** 2
+
+
+def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, match, tolerance):
+    kw = dict(lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy, fit=False,
+              max_error=max_error(sdf_e, grid, max_faces, tolerance))
+    ex = extract(sdf_e, grid, tau=tau, **kw)
     best, t = ex, tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
-        ex = extract(sdf_e, grid, tau=t, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
-                     proxy=proxy, fit=False)
+        ex = extract(sdf_e, grid, tau=t, **kw)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     if match and len(best.F) < 0.9 * faces:
-        ex = extract(sdf_e, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces,
-                     min_faces=min(faces, max_faces or faces), progress=progress, proxy=proxy,
-                     fit=False)
+        ex = extract(sdf_e, grid, tau=tau, min_faces=min(faces, max_faces or faces), **kw)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best
 
 
-def _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match):
+def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
     """:func:`_extract`; when even that leaves more faces than the cap ``max_faces``
     (one part's handles need them: a genus-g surface needs ≳ 4g triangles), the
     extraction is repeated on coarser grids (each 1/√2 of the last, down to 32³, where
     small handles close) until it fits. The chosen mesh is then fitted to the proxy at
     full resolution (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``."""
-    resolution = sdf_e.frame.resolution
-    ex = _extract(sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match)
+    resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
+    ex = _extract(sdf_e, grid, proxy, faces, **kw)
     at, r, used = resolution, resolution, V[np.unique(F)]
     while max_faces is not None and len(ex.F) > max_faces and r > 32:
         r = max(32, int(round(r / 2 ** 0.5)))
         sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
-        ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, tau, lambda_t,
-                        max_faces, progress, match)
+        ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, **kw)
         if len(ex_r.F) < len(ex.F):
             ex, at = ex_r, r
     warn = parts_warning(ex, at)
@@ -179,7 +208,8 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            max_faces: int | None = None, steps: int | None = None, seed: int = 0, device: str = "auto",
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
-           temperature: float | None = None, nvf=None) -> Retopo:
+           temperature: float | None = None, nvf=None,
+           tolerance: float | None = TOLERANCE) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
     ``steps`` is the flow's Euler steps and ``temperature`` scales its starting noise
@@ -196,6 +226,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     collapses stopped at ``faces`` (``min_faces``: the extra vertices go where merging
     them would move the surface most); the cap still holds.
 
+    ``tolerance`` (voxels of the model grid; only under a cap): a region whose one vertex
+    would stand farther (RMS) than this from the surface it replaces keeps several, and
+    the cap's collapses choose among them by geometric cost (:data:`TOLERANCE`; ``None``:
+    one vertex a region, as the paper).
+
     The cap is hard: where the collapses stop above it, the smallest whole parts are
     left out, and a shape whose handles alone need more faces is extracted on coarser
     grids (:func:`_fit`); each of these adds a warning.
@@ -211,6 +246,9 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
     temperature = check_temperature(temperature)
+    tolerance = check_tolerance(tolerance)
+    opts = dict(tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
+                match=match_faces, tolerance=tolerance)
     V, F = check_mesh(V, F)
     resolution = check_resolution(resolution)
     timings, warnings = {}, []
@@ -221,7 +259,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
+        ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
     warnings += range_warning(models, faces)
@@ -233,7 +271,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)
-    ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, tau, lambda_t, max_faces, progress, match_faces)
+    ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))

@@ -22,7 +22,7 @@ from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
 from .sdf import SparseSDF, voxel_sdf
-from .watershed import watershed
+from .watershed import Regions, watershed
 
 
 def _silent(stage: str, fraction: float) -> None:
@@ -79,8 +79,9 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
     return Vp, Fp, dropped
 
 
-def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float = 0.1,
-            max_faces: int | None = None, min_faces: int | None = None, smooth: bool = True,
+def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t: float = 0.1,
+            max_faces: int | None = None, min_faces: int | None = None, max_error: float = np.inf,
+            smooth: bool = True,
             fit: bool = True, progress=None, proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
@@ -88,9 +89,15 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
     pull towards predicted targets; ``max_faces`` is a hard cap (when the collapses
     stop above it, the smallest whole parts are dropped); ``min_faces`` stops the
     region collapses there, keeping the costliest extra vertices inside regions
-    (:func:`~.qem.constrained_qem`: a budget the field alone falls short of); ``fit`` moves the vertices
+    (:func:`~.qem.constrained_qem`: a budget the field alone falls short of);
+    ``max_error`` (voxel²) refuses region collapses whose mean squared distance to the
+    merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
+    several); ``fit`` moves the vertices
     onto the proxy keeping near-flat quads flat (:func:`~.fit.fit_surface`); ``proxy`` an already
     computed ``proxy_parts(sdf)`` (``(Vp, Fp, specks)``, reused across LODs).
+
+    ``grid=None`` is the control without a field: every proxy vertex its own region,
+    so the QEM is a plain decimation to ``max_faces`` (which it then needs).
     """
     if tau <= 0 or not np.isfinite(tau):
         raise TriflowError(f"tau must be a positive number of voxels, got {tau}")
@@ -98,18 +105,26 @@ def extract(sdf: SparseSDF, grid: NVFGrid, *, tau: float = 0.5, lambda_t: float 
         raise TriflowError(f"lambda_t must be >= 0, got {lambda_t}")
     if max_faces is not None and (int(max_faces) != max_faces or max_faces < 4):
         raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
-    if min_faces is not None and (int(min_faces) != min_faces or min_faces < 0
-                                  or (max_faces is not None and min_faces > max_faces)):
-        raise TriflowError(f"min_faces must be an integer in [0, max_faces], got {min_faces}")
+    if min_faces is not None and (int(min_faces) != min_faces or min_faces < 0):
+        raise TriflowError(f"min_faces must be an integer >= 0, got {min_faces}")
+    if not max_error > 0:
+        raise TriflowError(f"max_error must be a number > 0 (voxels²), got {max_error}")
     timings = {}
     stage = stager(timings, progress)
     Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf)
-    if smooth:
-        grid = stage("smoothing", smooth_targets, grid)
-    X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
-    reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
+    if grid is None:
+        if max_faces is None:
+            raise TriflowError("without a field the extraction needs max_faces")
+        reg = Regions(label=np.arange(len(Vp)), target=Vp, root=np.arange(len(Vp)),
+                      ids=np.full(len(Vp), -1, np.int64), unreached=0, is_root=np.zeros(len(Vp), bool))
+    else:
+        if smooth:
+            grid = stage("smoothing", smooth_targets, grid)
+        X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
+        reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
-                             lambda_t=lambda_t, max_faces=max_faces, min_faces=min_faces)
+                             lambda_t=lambda_t, max_faces=max_faces, min_faces=min_faces,
+                             max_error=max_error)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
     dropped = 0
     if max_faces is not None and len(Fc) > max_faces:

@@ -30,6 +30,9 @@ decides the face count, except for two options. ``min_faces`` stops the region p
 as soon as the mesh has that few faces: the collapses not yet run are the costliest,
 so the vertices left over (several in a region) sit where merging them would move the
 surface most — error-driven vertices for a budget the field alone does not fill.
+``max_error`` (voxel²) refuses region-phase collapses that cost more (their merged
+faces' mean squared distance to the new vertex): a region whose one vertex cannot stand
+for its surface within it keeps several, which the cap phase then chooses among.
 ``max_faces`` continues after the region phase with least-cost collapses across
 regions (cost by the summed quadrics, so large flat areas go first) down to the cap
 or until no valid collapse is left (the topological floor); the report says which.
@@ -58,7 +61,7 @@ class QEMReport:
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
-                    max_passes: int = 200, flip_cos: float = 0.0):
+                    max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified."""
     V = np.array(V, np.float64, copy=True)
@@ -69,11 +72,9 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
             else np.array(is_root, dtype=np.bool_, copy=True))
     cap = -1 if max_faces is None else int(max_faces)
     least = 0 if min_faces is None else int(min_faces)
-    if max_faces is not None and least > cap:
-        raise ValueError(f"min_faces ({least}) exceeds max_faces ({cap})")
     stats = np.zeros(10, np.int64)
     falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
-                          least, int(max_passes), float(flip_cos), stats)
+                          least, float(max_error), int(max_passes), float(flip_cos), stats)
     Fo = F[falive]
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
@@ -201,7 +202,7 @@ def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _run(V, F, label, target, root, lam, relax, cap, least, max_passes, flip_cos, stats):  # pragma: no cover - numba
+def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, flip_cos, stats):  # pragma: no cover - numba
     n = V.shape[0]
     m = F.shape[0]
     Q, A, N = _plane_quadrics(V, F)
@@ -277,7 +278,7 @@ def _run(V, F, label, target, root, lam, relax, cap, least, max_passes, flip_cos
                     if u > v:
                         continue
                     c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                    if not ok:
+                    if not ok or (phase == 0 and c > maxerr):
                         continue
                     if hsize == hc.shape[0]:
                         hc, huv, hs = _grow3(hc, huv, hs)
@@ -290,7 +291,7 @@ def _run(V, F, label, target, root, lam, relax, cap, least, max_passes, flip_cos
                     stats[7] += 1
                     continue
                 cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                if not ok:
+                if not ok or (phase == 0 and cost > maxerr):
                     continue
                 xnew[0] = xbuf[0]; xnew[1] = xbuf[1]; xnew[2] = xbuf[2]
                 # faces of u and v
@@ -523,7 +524,7 @@ def _run(V, F, label, target, root, lam, relax, cap, least, max_passes, flip_cos
                             continue
                         pushed[w] = collapses
                         c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                        if ok2:
+                        if ok2 and not (phase == 0 and c2 > maxerr):
                             if hsize == hc.shape[0]:
                                 hc, huv, hs = _grow3(hc, huv, hs)
                             hsize = _hpush(hc, huv, hs, hsize, c2, u, w, version[u], version[w])

@@ -25,7 +25,7 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
     rows = evaluate.evaluate_file(str(src), load_models(device="cpu"), densify_res=64, resolution=64,
                                   steps=3, sheet_dir=str(tmp_path / "sheets"))
     methods = [r["method"] for r in rows]
-    assert methods[:2] == ["triflow", evaluate.MATCHED]
+    assert methods[:3] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD]
     assert {"meshoptimizer", "fast-simplification", "instant meshes", "acvd", "blender decimate",
             "blender quadriflow", "broken-peer"} <= set(methods)
     bad = next(r for r in rows if r["method"] == "broken-peer")
@@ -144,10 +144,16 @@ def test_peers_can_be_chosen(tmp_path):
     models = load_models(device="cpu")
     only = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2,
                                   peers=["meshoptimizer"])
-    assert [r["method"] for r in only] == ["triflow", evaluate.MATCHED, "meshoptimizer"]
-    none = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[])
+    assert [r["method"] for r in only] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD, "meshoptimizer"]
+    none = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[],
+                                  control=False)
     assert [r["method"] for r in none] == ["triflow", evaluate.MATCHED]
     assert none[1]["faces"] <= 44                                  # the budget is a cap
+    # the control: the same proxy decimated without a field meets the budget, manifold
+    ctl = next(r for r in only if r["method"] == evaluate.NO_FIELD)
+    assert 40 <= ctl["faces"] <= 44 and ctl["manifold"] and ctl["chamfer"] < 0.01
+    md = evaluate.markdown(None, evaluate.summarise(only), {}, "tiny")
+    assert f"| {evaluate.NO_FIELD} | 1 | 0 |" in md and "the control" in md
 
 
 def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
@@ -157,8 +163,8 @@ def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
     models = load_models(device="cpu")
     rows = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[],
                                   ceiling=True)
-    assert [r["method"] for r in rows] == ["triflow", evaluate.MATCHED, *evaluate.EXACT]
-    exact, matched = rows[2], rows[3]
+    assert [r["method"] for r in rows] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD, *evaluate.EXACT]
+    exact, matched = rows[3], rows[4]
     assert exact["manifold"] and matched["manifold"] and matched["faces"] <= 44
     # at 64³ (model grid and extraction) the cage's own field gives back the cage:
     # measured Chamfer 0.0003 (the network's budget row: 0.005)

@@ -12,7 +12,8 @@ from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
 from triflow.model.generate import load_models, pick_device, predict_nvf
-from triflow.retopo import check_conditions, check_temperature, lods, retopo
+from triflow.retopo import (check_conditions, check_temperature, check_tolerance, lods, retopo,
+                            tolerance_arg)
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +90,11 @@ def test_conditions_and_devices_are_checked(tiny):
     with pytest.raises(TriflowError, match=r"temperature must lie in \[0, 1\], got 1.5"):
         check_temperature(1.5)
     assert check_temperature(None) is None and check_temperature(0) == 0.0
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "0.5"):
+        with pytest.raises(TriflowError, match="tolerance must be a number of model-grid voxels > 0"):
+            check_tolerance(bad)
+    assert check_tolerance(None) is None and check_tolerance(1) == 1.0
+    assert tolerance_arg("None") is None and tolerance_arg("0.25") == 0.25
     with pytest.raises(TriflowError, match="device must be"):
         pick_device("tpu")
     if not torch.cuda.is_available():
@@ -137,26 +143,46 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
     assert len(lod.F) <= 60 and any("it was extracted at" in w for w in lod.warnings)
 
 
-def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
-    # a cylinder whose field points at only the 8 corners of a box cage (a few faces at
-    # any root threshold): budget mode still gives 90–100 % of 200 faces, the extra
-    # vertices where the region collapses would cost most (at 96³; measured: 4 faces,
-    # Chamfer 0.105, against 200 faces, 0.0002)
+def _cylinder_and_box_field():
     import meshes
     import trimesh
     from triflow.evaluate import exact_field
     V, F = meshes.capped_cylinder()
     cage = trimesh.convex.convex_hull([[x, y, z] for x in (-.5, .5) for y in (-.5, .5)
                                        for z in (-.6, .6)])
-    nvf = exact_field(np.asarray(cage.vertices, float), np.asarray(cage.faces, np.int64))
+    return V, F, exact_field(np.asarray(cage.vertices, float), np.asarray(cage.faces, np.int64))
+
+
+def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
+    # a cylinder whose field points at only the 8 corners of a box cage (a few faces at
+    # any root threshold): budget mode still gives 90–100 % of 200 faces, the extra
+    # vertices where the region collapses would cost most (at 96³, without the
+    # tolerance; measured: 4 faces, Chamfer 0.105, against 200 faces, 0.0002)
+    V, F, nvf = _cylinder_and_box_field()
     models = load_models(tiny, "cpu")
     free = retopo(V, F, 200, resolution=96, models=models, nvf=nvf)
     assert len(free.F) <= 16
-    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200, match_faces=True)
+    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200, match_faces=True,
+               tolerance=None)
     assert 180 <= len(r.F) <= 200 and r.extraction.qem.reached == "min_faces"
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
     assert metrics.winding_consistency(r.F) == 1.0
     assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.2 * metrics.chamfer_hausdorff(free.V, free.F, V, F)[0]
+
+
+def test_under_a_cap_regions_keep_vertices_beyond_the_tolerance(tiny):
+    # the same field under a cap of 200 (no matching): each region keeps vertices until
+    # it stands within the default tolerance (0.5 model voxels) of its surface; without it
+    # (None) one vertex a region, as without a cap (at 96³, model grid 32³: 2.25 voxel²;
+    # measured: 48 faces, Chamfer 0.0057, against ≤ 16 faces, 0.105)
+    V, F, nvf = _cylinder_and_box_field()
+    models = load_models(tiny, "cpu")
+    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200)
+    assert 16 < len(r.F) <= 200
+    assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.01
+    assert len(retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200,
+                      tolerance=None).F) <= 16
 
 
 def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):

@@ -211,10 +211,35 @@ def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
     c0 = metrics.chamfer_hausdorff(V0, F0, Vv, F)[0]
     c120 = metrics.chamfer_hausdorff(Vq, Fq, Vv, F)[0]
     assert c120 < 0.05 * c0                                 # measured: 0.0006 vs 0.037
-    with pytest.raises(TriflowError, match=r"min_faces must be an integer in \[0, max_faces\], got 50"):
-        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), max_faces=40, min_faces=50)
-    with pytest.raises(ValueError, match=r"min_faces \(50\) exceeds max_faces \(40\)"):
-        constrained_qem(Vp, Fp, lab, tgt, root, max_faces=40, min_faces=50)
+    with pytest.raises(TriflowError, match=r"min_faces must be an integer >= 0, got -1"):
+        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), min_faces=-1)
+    with pytest.raises(TriflowError, match=r"max_error must be a number > 0 \(voxels²\), got nan"):
+        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), max_error=float("nan"))
+    with pytest.raises(TriflowError, match="without a field the extraction needs max_faces"):
+        pipeline.extract(s, None)
+
+
+def test_qem_max_error_keeps_vertices_where_one_cannot_stand_for_its_region():
+    # the same cylinder and box-cage field: every region's one vertex stands 4.4 voxels
+    # (RMS) from the proxy; with max_error the regions keep vertices until each merge
+    # stays within it (at 96³; measured RMS 0.62 and 0.10 voxels)
+    V, F = meshes.capped_cylinder()
+    s = voxel_sdf(V, F, 96)
+    Vp, Fp = proxy_mesh(s)
+    cage = trimesh.convex.convex_hull([[x, y, z] for x in (-.5, .5) for y in (-.5, .5)
+                                       for z in (-.6, .6)])
+    tgt = s.frame.to_voxel(cage.vertices)
+    _, lab = mesh_nvf(tgt, cage.faces.astype(np.int64), Vp)
+    root = np.zeros(len(Vp), bool)
+    faces = []
+    for e in (np.inf, 4.0, 0.25):
+        Vq, Fq, lq, _ = constrained_qem(Vp, Fp, lab, tgt, root, max_error=e)
+        rms = np.sqrt(igl.point_mesh_squared_distance(Vp, Vq, Fq)[0].mean())
+        assert rms < (0.5 * np.sqrt(e) if np.isfinite(e) else np.inf) and rms > 0.05
+        assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
+        assert metrics.winding_consistency(Fq) == 1.0 and set(lq) == set(lab)
+        faces.append(len(Fq))
+    assert faces[0] <= 16 < faces[1] < faces[2]
 
 
 def test_qem_never_merges_regions_without_a_cap():
