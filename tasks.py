@@ -6,7 +6,8 @@ dict of arrays in; a dict of arrays out. World-space ``V (n,3) float64``,
 
 * ``retopo``: arrays ``V, F``; params ``faces``, optional ``quad_ratio``,
   ``resolution``, ``max_faces``, ``steps``, ``seed``, ``device``, ``weights``,
-  ``tau``, ``lambda_t``, ``temperature``, ``match_faces`` → ``V, F``.
+  ``tau``, ``lambda_t``, ``temperature``, ``match_faces``, ``tolerance`` (``None``:
+  one vertex a region; absent: the default) → ``V, F``.
 * ``lods``: arrays ``V, F``; params ``budgets`` (list of ints) and the same options →
   ``V0, F0, V1, F1, …`` (and ``warnings``, as for ``retopo``).
 * ``transfer``: arrays ``guide_V, guide_F, V, F``; params optional ``resolution``,
@@ -34,6 +35,8 @@ def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict |
     if kind not in KINDS:
         raise TriflowError(f"unknown job kind {kind!r}; expected one of {', '.join(KINDS)}")
     opts = {k: params[k] for k in _MODEL_OPTS if params.get(k) is not None}
+    if kind != "transfer" and "tolerance" in params:        # None is a value here: off
+        opts["tolerance"] = params["tolerance"]
     if kind == "retopo":
         from .retopo import retopo
         extra = {k: params[k] for k in _RETOPO_OPTS if params.get(k) is not None}

@@ -225,3 +225,14 @@ def test_redo_with_a_new_lambda_reuses_the_field(scene, monkeypatch):
     again = bpy.data.objects["Suzanne_retopo"]
     _valid(again)
     assert any(len(p.vertices) == 4 for p in again.data.polygons) or len(again.data.polygons) != n1
+    # the geometry tolerance off (0: one vertex a region) re-extracts the same field too
+    from triflow.triflow_addon import props
+    assert props.params(bpy.context.scene.triflow)["tolerance"] == 0.5
+    bpy.context.scene.triflow.tolerance = 0.0
+    assert props.params(bpy.context.scene.triflow)["tolerance"] is None
+    bpy.data.objects.remove(again)
+    _select(bpy.data.objects["Suzanne"])
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    strict = bpy.data.objects["Suzanne_retopo"]
+    _valid(strict)
+    assert _tris(strict) <= bpy.context.scene.triflow.faces

@@ -28,6 +28,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         if s.show_advanced:
             box.prop(s, "tau")
             box.prop(s, "lambda_t")
+            box.prop(s, "tolerance")
             box.prop(s, "steps")
         out = col.box()
         out.label(text="Output")

@@ -43,6 +43,10 @@ class TriflowSettings(bpy.types.PropertyGroup):
                        description="Root threshold in voxels")
     lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
+    tolerance: FloatProperty(name="Geometry Tolerance", default=0.5, min=0.0, max=8.0,
+                             description="Under a face budget, how far (RMS, in voxels of the model's "
+                                         "grid) a region's one vertex may stand from its surface before "
+                                         "the region keeps more vertices (0: one vertex a region)")
     steps: IntProperty(name="Sampling Steps", default=0, min=0, max=200,
                        description="Euler steps of the flow (0: the weights' own)")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
@@ -60,7 +64,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
 def params(s: TriflowSettings) -> dict:
     return {"faces": int(s.faces), "quad_ratio": float(s.quad_ratio), "resolution": int(s.resolution),
             "device": s.device.lower(), "seed": int(s.seed), "tau": float(s.tau),
-            "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None}
+            "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None,
+            "tolerance": float(s.tolerance) or None}
 
 
 def budgets(text: str) -> list[int]:
