@@ -431,11 +431,12 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
     lines += [f"- *{col}*: {d}." for _, col, _, d in METRICS]
     lines += ["- *valence*: the number of edges at a vertex.",
               f"- *{MATCHED}*: TriFlow's sampled field extracted as the Blender operator does it "
-              "(root thresholds raised until at least 90 % of the budget, capped at it: the smallest whole "
-              "parts are left out when the collapses alone cannot reach it); "
-              "its time includes the first run's."]
+              "(root thresholds raised until at least 90 % of the budget, and if that falls short the "
+              "region collapses stopped at the budget; regions keep vertices beyond the geometry "
+              "tolerance; capped at it: the smallest whole parts are left out when the collapses alone "
+              "cannot reach it); its time includes the first run's."]
     if any(s["method"] == NO_FIELD for s in summ):
-        lines += [f"- *{NO_FIELD}*: the control — TriFlow's own extraction (the same 256³ proxy, QEM and "
+        lines += [f"- *{NO_FIELD}*: the control — TriFlow's own extraction (the same proxy, QEM and "
                   "surface fit) with every proxy vertex its own region: a plain quadric decimation to the "
                   "budget, no network and no field. What the field adds is the difference to it; its "
                   "time excludes the proxy's."]

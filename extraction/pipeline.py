@@ -81,8 +81,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t: float = 0.1,
             max_faces: int | None = None, min_faces: int | None = None, max_error: float = np.inf,
-            smooth: bool = True,
-            fit: bool = True, progress=None, proxy=None) -> Extraction:
+            smooth: bool = True, fit: bool = True, progress=None, proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
@@ -92,9 +91,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t:
     (:func:`~.qem.constrained_qem`: a budget the field alone falls short of);
     ``max_error`` (voxel²) refuses region collapses whose mean squared distance to the
     merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
-    several); ``fit`` moves the vertices
-    onto the proxy keeping near-flat quads flat (:func:`~.fit.fit_surface`); ``proxy`` an already
-    computed ``proxy_parts(sdf)`` (``(Vp, Fp, specks)``, reused across LODs).
+    several); ``fit`` moves the vertices onto the proxy keeping near-flat quads flat
+    (:func:`~.fit.fit_surface`); ``proxy`` an already computed ``proxy_parts(sdf)``
+    (``(Vp, Fp, specks)``, reused across LODs).
 
     ``grid=None`` is the control without a field: every proxy vertex its own region,
     so the QEM is a plain decimation to ``max_faces`` (which it then needs).
