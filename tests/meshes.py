@@ -23,6 +23,13 @@ def capped_cylinder(radius=0.5, height=1.2, sections=16):
     return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
 
 
+def box_cage(half=(0.5, 0.5, 0.6)):
+    """The 12-triangle box ``±half`` (around :func:`capped_cylinder`): a field that knows
+    only its 8 corners."""
+    m = trimesh.creation.box(extents=2 * np.asarray(half, float))
+    return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+
+
 def torus(major=1.0, minor=0.4, major_sections=24, minor_sections=12):
     m = trimesh.creation.torus(major, minor, major_sections=major_sections,
                                minor_sections=minor_sections)

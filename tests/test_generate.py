@@ -145,12 +145,9 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
 
 def _cylinder_and_box_field():
     import meshes
-    import trimesh
     from triflow.evaluate import exact_field
     V, F = meshes.capped_cylinder()
-    cage = trimesh.convex.convex_hull([[x, y, z] for x in (-.5, .5) for y in (-.5, .5)
-                                       for z in (-.6, .6)])
-    return V, F, exact_field(np.asarray(cage.vertices, float), np.asarray(cage.faces, np.int64))
+    return (V, F, exact_field(*meshes.box_cage()))
 
 
 def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
