@@ -277,8 +277,8 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
                     v = F[f, (k + 1) % 3]
                     if u > v:
                         continue
-                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                    if not ok or (phase == 0 and c > maxerr):
+                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
+                    if not ok:
                         continue
                     if hsize == hc.shape[0]:
                         hc, huv, hs = _grow3(hc, huv, hs)
@@ -290,8 +290,8 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
                 if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:
                     stats[7] += 1
                     continue
-                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                if not ok or (phase == 0 and cost > maxerr):
+                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
+                if not ok:
                     continue
                 xnew[0] = xbuf[0]; xnew[1] = xbuf[1]; xnew[2] = xbuf[2]
                 # faces of u and v
@@ -523,8 +523,8 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
                         if w == u or pushed[w] == collapses:
                             continue
                         pushed[w] = collapses
-                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, phase, xbuf, qbuf)
-                        if ok2 and not (phase == 0 and c2 > maxerr):
+                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
+                        if ok2:
                             if hsize == hc.shape[0]:
                                 hc, huv, hs = _grow3(hc, huv, hs)
                             hsize = _hpush(hc, huv, hs, hsize, c2, u, w, version[u], version[w])
@@ -546,9 +546,10 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
 
 
 @nb.njit(cache=True)
-def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xout, q):  # pragma: no cover
+def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xout, q):  # pragma: no cover
     """Cost and optimal position (into ``xout``) of collapsing edge (u, v); ``q`` is a
-    (10,) scratch array. Returns (cost, allowed, label kept)."""
+    (10,) scratch array. Returns (cost, allowed, label kept); a region-phase collapse
+    costlier than ``maxerr`` is not allowed."""
     lu = label[u]
     lv = label[v]
     keep = lu
@@ -571,7 +572,8 @@ def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, phase, xout, 
     _optimum(q, V[u], V[v], xout)
     tie = 1e-3 * l2  # shorter edges first among equal errors (keeps degrees low)
     if phase == 0:
-        return _qeval3(q, xout[0], xout[1], xout[2]) + tie, True, keep
+        c = _qeval3(q, xout[0], xout[1], xout[2]) + tie
+        return c, not c > maxerr, keep
     for k in range(10):
         q[k] = Q[u, k] + Q[v, k]
     return _qeval3(q, xout[0], xout[1], xout[2]) + tie, True, keep
