@@ -39,6 +39,9 @@ train: setup out/meshes.npz
 	$(PY) -m triflow.model.train configs/nvf_vae.json
 	$(PY) -m triflow.model.train configs/flow.json
 	$(PY) -m triflow.model.train configs/flow_continue.json
+	$(PY) -m triflow.model.train configs/flow_decoded.json
+	$(PY) -m triflow.model.train configs/flow_root.json
+	cp out/flow-root/flow.safetensors out/flow-root/flow.json weights/
 
 evaluate: setup
 	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
