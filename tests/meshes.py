@@ -24,9 +24,10 @@ def capped_cylinder(radius=0.5, height=1.2, sections=16):
 
 
 def box_cage(half=(0.5, 0.5, 0.6)):
-    """The 12-triangle box ``±half`` (around :func:`capped_cylinder`): a field that knows
-    only its 8 corners."""
-    m = trimesh.creation.box(extents=2 * np.asarray(half, float))
+    """The 12-triangle box ``±half`` (around :func:`capped_cylinder`), the convex hull of
+    its 8 corners: a field that knows only those corners."""
+    hx, hy, hz = half
+    m = trimesh.convex.convex_hull([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)])
     return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
 
 

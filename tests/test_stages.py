@@ -200,7 +200,7 @@ def _cylinder_box_regions():
 
 
 def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
-    # a cylinder's exact field from its 8-vertex box cage: 12 faces by the regions alone;
+    # a cylinder's exact field from its 8-vertex box cage: ~12 faces by the regions alone;
     # asked for at least 120 the region phase stops there, keeping several vertices per
     # region where merging them costs most (at 96³)
     V, F, s, Vp, Fp, tgt, lab, root = _cylinder_box_regions()
@@ -214,7 +214,7 @@ def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
     Vv = s.frame.to_voxel(V)
     c0 = metrics.chamfer_hausdorff(V0, F0, Vv, F)[0]
     c120 = metrics.chamfer_hausdorff(Vq, Fq, Vv, F)[0]
-    assert c120 < 0.05 * c0                                 # measured: 0.0004 vs 0.029
+    assert c120 < 0.05 * c0                                 # measured: 0.0006 vs 0.037
     with pytest.raises(TriflowError, match=r"min_faces must be an integer >= 0, got -1"):
         pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), min_faces=-1)
     with pytest.raises(TriflowError, match=r"max_error must be a number > 0 \(voxels²\), got nan"):
@@ -224,15 +224,15 @@ def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
 
 
 def test_qem_max_error_keeps_vertices_where_one_cannot_stand_for_its_region():
-    # the same cylinder and box-cage field: every region's one vertex stands 3.6 voxels
+    # the same cylinder and box-cage field: every region's one vertex stands 4.4 voxels
     # (RMS) from the proxy; with max_error the regions keep vertices until each merge
-    # stays within it (at 96³; measured RMS 0.84 and 0.05 voxels)
+    # stays within it (at 96³; measured RMS 0.62 and 0.10 voxels)
     V, F, s, Vp, Fp, tgt, lab, root = _cylinder_box_regions()
     faces = []
     for e in (np.inf, 4.0, 0.25):
         Vq, Fq, lq, _ = constrained_qem(Vp, Fp, lab, tgt, root, max_error=e)
         rms = np.sqrt(igl.point_mesh_squared_distance(Vp, Vq, Fq)[0].mean())
-        assert rms < (0.5 * np.sqrt(e) if np.isfinite(e) else np.inf) and rms > 0.01
+        assert rms < (0.5 * np.sqrt(e) if np.isfinite(e) else np.inf) and rms > 0.05
         assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
         assert metrics.winding_consistency(Fq) == 1.0 and set(lq) == set(lab)
         faces.append(len(Fq))
