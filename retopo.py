@@ -161,9 +161,10 @@ def max_error(sdf_e, grid, max_faces, tolerance) -> float:
     return (tolerance * sdf_e.frame.resolution / grid.frame.resolution) ** 2
 
 
-def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, match, tolerance):
+def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, match, tolerance,
+             cap_finish=None):
     kw = dict(lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy, fit=False,
-              max_error=max_error(sdf_e, grid, max_faces, tolerance))
+              max_error=max_error(sdf_e, grid, max_faces, tolerance), cap_finish=cap_finish)
     ex = extract(sdf_e, grid, tau=tau, **kw)
     best, t = ex, tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
@@ -178,25 +179,67 @@ def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, m
     return best
 
 
+#: under a cap that the cap phase's collapses stop above (their facing test refuses every
+#: one left), finishing passes that refuse only faces turned more than 120° from the
+#: surface they stand for (the QEM's ``cap_finish``, a cosine): one more candidate
+CAP_FINISH = -0.5
+
+
 def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
-    """:func:`_extract`; when even that leaves more faces than the cap ``max_faces``
-    (one part's handles need them: a genus-g surface needs ≳ 4g triangles), the
-    extraction is repeated on coarser grids (each 1/√2 of the last, down to 32³, where
-    small handles close) until it fits. The chosen mesh is then fitted to the proxy at
-    full resolution (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``."""
+    """:func:`_extract`, then each mesh fitted to the proxy at full resolution
+    (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``.
+
+    When that leaves more faces than the cap ``max_faces`` (the cap's collapses stop at a
+    floor: one part's handles need them, a genus-g surface needs ≳ 4g triangles, or the
+    facing test refuses the rest), the candidates are: at this grid and at coarser ones
+    (each 1/√2 of the last, down to 32³, where small handles close; until one fits the
+    cap whole, no part left out) the extraction, and where it stops at the floor also
+    the one whose cap collapses finish with a looser facing test (:data:`CAP_FINISH`).
+    Of those within the cap, the one nearest the full-resolution proxy (sampled
+    two-sided mean distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
+    when none is within it, the one with the fewest faces."""
+    from .extraction.metrics import chamfer_hausdorff
+
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
     ex = _extract(sdf_e, grid, proxy, faces, **kw)
-    at, r, used = resolution, resolution, V[np.unique(F)]
-    while max_faces is not None and len(ex.F) > max_faces and r > 32:
-        r = max(32, int(round(r / 2 ** 0.5)))
-        sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
-        ex_r = _extract(sdf_r, grid, proxy_parts(sdf_r), faces, **kw)
-        if len(ex_r.F) < len(ex.F):
-            ex, at = ex_r, r
+    cands = [(ex, resolution)]
+    if max_faces is not None and len(ex.F) > max_faces:
+        r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
+        while True:
+            if ex.qem.reached == "floor":
+                cands.append((_extract(sdf_r, grid, proxy_r, faces, cap_finish=CAP_FINISH, **kw), r))
+            if r <= 32:
+                break
+            r = max(32, int(round(r / 2 ** 0.5)))
+            sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
+            proxy_r = proxy_parts(sdf_r)
+            ex = _extract(sdf_r, grid, proxy_r, faces, **kw)
+            cands.append((ex, r))
+            if len(ex.F) <= max_faces and not ex.dropped_parts:
+                break
+    timings = {**cands[0][0].timings, "fit": 0.0}
+    stage = stager({}, progress)
+    Vp, Fp = proxy[0], proxy[1]
+
+    def fitted(e):
+        t0 = time.perf_counter()
+        Ve = stage("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, Vp, Fp).V
+        timings["fit"] += time.perf_counter() - t0
+        return Ve
+
+    within = [(e, q) for e, q in cands if len(e.F) <= max_faces] if len(cands) > 1 else []
+    if within:
+        scored = []
+        for e, q in within:
+            Ve = fitted(e)
+            scored.append((chamfer_hausdorff(Ve, e.F, Vp, Fp)[0], len(scored), e, q, Ve))
+        _, _, ex, at, Vfit = min(scored)
+    else:
+        ex, at = min(cands, key=lambda c: len(c[0].F))
+        Vfit = fitted(ex)
+    ex.timings = {**timings, **{k: v for k, v in ex.timings.items() if k not in timings}}
     warn = parts_warning(ex, at)
-    stage = stager(ex.timings, progress)
-    fitted = stage("fit", fit_surface, sdf_e.frame.to_voxel(ex.V), ex.F, proxy[0], proxy[1])
-    ex.V = sdf_e.frame.to_world(fitted.V)
+    ex.V = sdf_e.frame.to_world(Vfit)
     if at != resolution:
         warn.append(f"at {resolution}³ the shape needs more than {max_faces} faces (its handles and "
                     f"parts); it was extracted at {at}³, where the smaller ones close"

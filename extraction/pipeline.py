@@ -81,7 +81,8 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t: float = 0.1,
             max_faces: int | None = None, min_faces: int | None = None, max_error: float = np.inf,
-            smooth: bool = True, fit: bool = True, progress=None, proxy=None) -> Extraction:
+            smooth: bool = True, fit: bool = True, progress=None, proxy=None,
+            cap_finish: float | None = None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
@@ -93,7 +94,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t:
     merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
     several); ``fit`` moves the vertices onto the proxy keeping near-flat quads flat
     (:func:`~.fit.fit_surface`); ``proxy`` an already computed ``proxy_parts(sdf)``
-    (``(Vp, Fp, specks)``, reused across LODs).
+    (``(Vp, Fp, specks)``, reused across LODs); ``cap_finish`` the cap's finishing
+    passes (:func:`~.qem.constrained_qem`).
 
     ``grid=None`` is the control without a field: every proxy vertex its own region,
     so the QEM is a plain decimation to ``max_faces`` (which it then needs).
@@ -123,7 +125,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t:
         reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                              lambda_t=lambda_t, max_faces=max_faces, min_faces=min_faces,
-                             max_error=max_error)
+                             max_error=max_error, cap_finish=cap_finish)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
     dropped = 0
     if max_faces is not None and len(Fc) > max_faces:

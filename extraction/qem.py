@@ -36,6 +36,10 @@ for its surface within it keeps several, which the cap phase then chooses among.
 ``max_faces`` continues after the region phase with least-cost collapses across
 regions (cost by the summed quadrics, so large flat areas go first) down to the cap
 or until no valid collapse is left (the topological floor); the report says which.
+``cap_finish`` (a cosine): when those collapses stop above the cap,
+finishing passes whose facing test refuses only faces whose normal's cosine to their
+surface's is at most this (−0.5: turned more than 120°); the link, tetrahedron and area
+tests still hold, so the genus and the winding do not change.
 """
 
 from __future__ import annotations
@@ -61,7 +65,8 @@ class QEMReport:
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
-                    max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0):
+                    max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
+                    cap_finish: float | None = None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified."""
     V = np.array(V, np.float64, copy=True)
@@ -74,7 +79,8 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     least = 0 if min_faces is None else int(min_faces)
     stats = np.zeros(10, np.int64)
     falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
-                          least, float(max_error), int(max_passes), float(flip_cos), stats)
+                          least, float(max_error), int(max_passes), float(flip_cos),
+                          np.nan if cap_finish is None else float(cap_finish), stats)
     Fo = F[falive]
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
@@ -202,7 +208,7 @@ def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, flip_cos, stats):  # pragma: no cover - numba
+def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, flip_cos, finish_cos, stats):  # pragma: no cover - numba
     n = V.shape[0]
     m = F.shape[0]
     Q, A, N = _plane_quadrics(V, F)
@@ -257,6 +263,8 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
     lab_mark = np.full(target.shape[0], -1, np.int64)
     lstamp = 0
     fold_on = True
+    fold_cos = flip_cos
+    finishing = False
     for phase in range(2):
         if phase == 1:
             stats[0] = nfaces
@@ -445,7 +453,7 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
                         ln = np.sqrt(nx * nx + ny * ny + nz * nz)
                         lr = np.sqrt(rx * rx + ry * ry + rz * rz)
                         dotr = nx * rx + ny * ry + nz * rz
-                        if ln <= 2e-10 or (not deg3 and fold_on and dotr <= flip_cos * ln * lr):
+                        if ln <= 2e-10 or (not deg3 and fold_on and dotr <= fold_cos * ln * lr):
                             bad = True
                             break
                     if bad:
@@ -534,6 +542,11 @@ def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, 
                     # are collapsed with the area test alone (the field, not the
                     # intermediate shape, decides where the faces go)
                     fold_on = False
+                    continue
+                if phase == 1 and not finishing and nfaces > cap and not np.isnan(finish_cos):
+                    # the cap's finishing passes: a looser facing test
+                    finishing = True
+                    fold_cos = finish_cos
                     continue
                 break
         fold_on = True

@@ -143,6 +143,21 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
     assert len(lod.F) <= 60 and any("it was extracted at" in w for w in lod.warnings)
 
 
+def test_budget_mode_keeps_the_candidate_nearest_the_input(tiny):
+    # at 128³ the lattice's collapses stop above a 1,400 cap on every grid down to 45³
+    # (1,526 faces at 128³), 32³ is the first to meet it with the strict facing test, and
+    # the finishing passes meet it on 128³, 91³ and 64³. Nearest the proxy is 91³'s:
+    # Chamfer to the input 0.0037 (measured), where the first grid that fits, 32³, gave
+    # 0.0045 (the rule before this one).
+    import meshes
+    V, F = meshes.lattice()
+    r = retopo(V, F, 1400, resolution=128, steps=1, models=load_models(tiny, "cpu"), max_faces=1400,
+               match_faces=True)
+    assert len(r.F) <= 1400 and metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    assert not any("extracted at 32³" in w for w in r.warnings)
+    assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.0041
+
+
 def _cylinder_and_box_field():
     import meshes
     from triflow.evaluate import exact_field

@@ -239,6 +239,25 @@ def test_qem_max_error_keeps_vertices_where_one_cannot_stand_for_its_region():
     assert faces[0] <= 16 < faces[1] < faces[2]
 
 
+def test_the_caps_finishing_passes_go_below_the_facing_tests_floor():
+    # at 128³ the lattice's cap phase stops at 1,540 faces, every collapse left refused by
+    # the facing test (3,012 refusals), far above its genus-121 floor; finishing passes that
+    # refuse only faces turned more than 120° go on to 1,350 (measured), still a manifold,
+    # consistently wound genus-121 surface; at the strict test's own cosine they add nothing
+    V, F = meshes.lattice()
+    Vp, Fp = proxy_mesh(voxel_sdf(V, F, 128))
+    lab, root = np.arange(len(Vp), dtype=np.int64), np.zeros(len(Vp), bool)
+    reps = {}
+    for cf in (None, 0.0, -0.5):
+        Vq, Fq, _, reps[cf] = constrained_qem(Vp, Fp, lab, Vp.copy(), root, max_faces=100, cap_finish=cf)
+        assert reps[cf].reached == "floor" and len(Fq) == reps[cf].faces
+        assert metrics.edge_stats(Fq)["nonmanifold_edge_ratio"] == 0
+        assert metrics.winding_consistency(Fq) == 1.0
+        assert len(Vq) - len(Fq) * 3 // 2 + len(Fq) == 2 - 2 * 121     # Euler characteristic
+    assert reps[None].rejected["fold"] > 0 and reps[0.0].faces == reps[None].faces
+    assert reps[-0.5].faces < 0.9 * reps[None].faces
+
+
 def test_qem_never_merges_regions_without_a_cap():
     V, F = meshes.l_bracket()
     r = pipeline.transfer_topology(V, F, V, F, 96)
