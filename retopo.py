@@ -275,8 +275,9 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     one vertex a region, as the paper).
 
     The cap is hard: where the collapses stop above it, the smallest whole parts are
-    left out, and a shape whose handles alone need more faces is extracted on coarser
-    grids (:func:`_fit`); each of these adds a warning.
+    left out, and a shape whose handles alone need more faces is also extracted on coarser
+    grids and with looser finishing collapses, the candidate nearest the input kept
+    (:func:`_fit`); a part left out or a coarser grid adds a warning.
 
     ``nvf``: a callable ``nvf(sdf) → NVFGrid`` on the band at the model grid, used in
     place of the model's sampled field (the evaluation's ceiling: the exact NVF of the
