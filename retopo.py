@@ -217,14 +217,12 @@ def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
             cands.append((ex, r))
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break
-    timings = {**cands[0][0].timings, "fit": 0.0}
-    stage = stager({}, progress)
-    Vp, Fp = proxy[0], proxy[1]
+    Vp, Fp, spent = proxy[0], proxy[1], []
 
     def fitted(e):
-        t0 = time.perf_counter()
-        Ve = stage("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, Vp, Fp).V
-        timings["fit"] += time.perf_counter() - t0
+        t = {}
+        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, Vp, Fp).V
+        spent.append(t["fit"])
         return Ve
 
     within = [(e, q) for e, q in cands if len(e.F) <= max_faces] if len(cands) > 1 else []
@@ -237,7 +235,7 @@ def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
     else:
         ex, at = min(cands, key=lambda c: len(c[0].F))
         Vfit = fitted(ex)
-    ex.timings = {**timings, **{k: v for k, v in ex.timings.items() if k not in timings}}
+    ex.timings["fit"] = sum(spent)
     warn = parts_warning(ex, at)
     ex.V = sdf_e.frame.to_world(Vfit)
     if at != resolution:
