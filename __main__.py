@@ -47,7 +47,7 @@ def _cmd_retopo(a) -> int:
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
                max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
                weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
-               temperature=a.temperature, tolerance=a.tolerance)
+               temperature=a.temperature, tolerance=a.tolerance, views=a.views)
     for w in r.warnings:
         print(f"warning: {w}", file=sys.stderr)
     write_mesh(a.output, r.V, r.F, protect=(a.input,))
@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     r.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     r.add_argument("--temperature", type=float, default=None,
                    help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
+    r.add_argument("--views", type=int, default=None,
+                   help="mirrored views of the input averaged, 1-4 (default: the weights' own)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
     r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
     r.add_argument("--lambda-t", type=float, default=0.0,

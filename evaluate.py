@@ -570,8 +570,9 @@ def main(argv=None) -> int:
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature
+    views = "one view" if models.views == 1 else f"{models.views} mirrored views averaged"
     header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps or models.steps} steps, temperature {temp}, "
-              f"budget tolerance {a.tolerance} model voxels; "
+              f"{views}, budget tolerance {a.tolerance} model voxels; "
               f"weights: {a.weights or 'bundled'} on {models.device}.")
     _, notes = available_peers()
     md = markdown(net, summarise(rows), stage, header, notes + skipped)

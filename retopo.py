@@ -99,16 +99,18 @@ def check_temperature(temperature) -> float | None:
 def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int | None = None,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
          tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
-         temperature: float | None = None, tolerance: float | None = TOLERANCE) -> list[Retopo]:
+         temperature: float | None = None, tolerance: float | None = TOLERANCE,
+         views: int | None = None) -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
     and capped at it (``max_faces``; ``tolerance`` as in :func:`retopo`), all reusing
     the two band SDFs, the SDF latent's input and the proxy."""
     import torch
 
-    from .model.generate import load_models, predict_nvf
+    from .model.generate import check_views, load_models, predict_nvf
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
     temperature = check_temperature(temperature)
+    views = None if views is None else check_views(views)
     tolerance = check_tolerance(tolerance)
     if not budgets:
         raise TriflowError("give at least one LOD budget")
@@ -129,7 +131,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(seed))
-        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature)
+        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature, views)
         ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=tau, lambda_t=lambda_t, max_faces=b,
                             progress=None, match=False, tolerance=tolerance)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
@@ -250,11 +252,12 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
            temperature: float | None = None, nvf=None,
-           tolerance: float | None = TOLERANCE) -> Retopo:
+           tolerance: float | None = TOLERANCE, views: int | None = None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
-    ``steps`` is the flow's Euler steps and ``temperature`` scales its starting noise
-    (default, ``None``: the weights' own, recorded with them).
+    ``steps`` is the flow's Euler steps, ``temperature`` scales its starting noise and
+    ``views`` is how many mirrored views of the band are averaged (1–4,
+    :mod:`.model.generate`; default, ``None``: the weights' own, recorded with them).
 
     ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
     the proxy of the last call; a call with the same input and conditions only
@@ -284,10 +287,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     import torch
 
-    from .model.generate import load_models, predict_nvf
+    from .model.generate import check_views, load_models, predict_nvf
 
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
     temperature = check_temperature(temperature)
+    views = None if views is None else check_views(views)
     tolerance = check_tolerance(tolerance)
     opts = dict(tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
                 match=match_faces, tolerance=tolerance)
@@ -298,7 +302,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
            faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature,
-           None if nvf is None else id(nvf))
+           views, None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
@@ -308,7 +312,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
     gen = torch.Generator().manual_seed(int(seed))
-    grid = (stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature)
+    grid = (stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature, views)
             if nvf is None else stage("model", nvf, sdf_m))
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
     warnings += thin_warning(sdf_e)

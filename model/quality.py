@@ -11,8 +11,8 @@ band voxels, then the mean over meshes:
   ``n`` the unit vector from the voxel centre to its closest surface point; over voxels
   with ``|t⊥| > 0.05`` voxels; a predictor with no tangential part scores 0 there.
 
-Predictors: **model** (the SDF latent → flow sample, Euler steps and sampling
-temperature the weights' own unless given, conditioned on the mesh's own face count and quad ratio → NVF-VAE
+Predictors: **model** (the SDF latent → flow sample, Euler steps, sampling
+temperature and mirrored views the weights' own unless given, conditioned on the mesh's own face count and quad ratio → NVF-VAE
 decoding; what ``retopo`` uses),
 **vae** (the NVF VAE decoding its own posterior mean: an upper bound for the flow), and
 two geometric baselines that need no learning: **closest point** (``q − p``, the vector
@@ -102,7 +102,7 @@ def curvature_offsets(sample: dict, share: float = 0.10) -> np.ndarray:
 
 @torch.no_grad()
 def network_quality(models, samples, steps: int | None = None, seed: int = 0,
-                    temperature: float | None = None) -> dict:
+                    temperature: float | None = None, views: int | None = None) -> dict:
     """``{"sdf_error_voxels", "samples", "<predictor>": {"all", "near", "tangential"}}``
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
     from .generate import reorder, sample_offsets
@@ -126,7 +126,7 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
         out = reorder((d * (sq ** 2)[:, None]).double().cpu().numpy(), xn.coords[:, 1:].cpu().numpy(), C)
         g = torch.Generator().manual_seed(seed + k)
         model = sample_offsets(models, C, smp["sdf"], int(smp["faces"]), float(smp["quad_ratio"]), steps, g,
-                               temperature)
+                               temperature, views)
         for name, pred in (("model", model), ("vae", out), ("closest point", qp),
                            ("curvature", curvature_offsets(smp))):
             per[name].append(cosines(pred, true, normal))
@@ -173,16 +173,19 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--temperature", type=float, default=None, help="the flow's starting-noise scale "
                    "(default: the weights' own)")
+    p.add_argument("--views", type=int, default=None, help="mirrored views averaged, 1–4 "
+                   "(model/generate.py; default: the weights' own)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default=None, help="also write the table here")
     a = p.parse_args(argv)
     models = load_models(a.weights, a.device)
     samples = validation_samples(models, a.data, a.cache, a.limit, a.seed)
     temp = models.temperature if a.temperature is None else a.temperature
-    res = network_quality(models, samples, a.steps, a.seed, temp)
+    views = models.views if a.views is None else a.views
+    res = network_quality(models, samples, a.steps, a.seed, temp, views)
     md = markdown(res, f"NVF skill on {len(samples)} filtered validation samples at {models.resolution}³ "
                        f"(weights: {a.weights or 'bundled'}, {a.steps or models.steps} steps, temperature {temp}, "
-                       f"seed {a.seed})")
+                       f"{views} view{'s' if views > 1 else ''}, seed {a.seed})")
     print(md)
     if a.out:
         with open(a.out, "w") as fh:

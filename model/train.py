@@ -9,8 +9,9 @@ of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``work
 (preparation processes), ``limit`` (first samples only, for tests); for
 ``LatentFlow`` also ``sdf_model`` and ``nvf_model`` (``[directory, name]`` of trained,
 frozen autoencoders), ``decoded`` (weight of the decoded loss below, default 0) and
-``near_weight`` (default 2), ``root_weight`` (default 0); ``temperature`` and ``sampling_steps``, when given, are
-recorded with the flow weights as the sampler's defaults. Out: ``out/name.safetensors`` + ``name.json`` (the
+``near_weight`` (default 2), ``root_weight`` (default 0); ``temperature``, ``sampling_steps`` and ``views``
+(mirrored views averaged, :mod:`.generate`), when given, are recorded with the flow weights as the
+sampler's defaults. Out: ``out/name.safetensors`` + ``name.json`` (the
 bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
 optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
 checkpoint is missing continues, with a fresh optimiser, from ``init`` (``[directory,
@@ -311,6 +312,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
              **({"root_weight": root_weight} if decoded and root_weight else {}),
              **({"temperature": float(cfg["temperature"])} if "temperature" in cfg else {}),
              **({"sampling_steps": int(cfg["sampling_steps"])} if "sampling_steps" in cfg else {}),
+             **({"views": int(cfg["views"])} if "views" in cfg else {}),
              faces_range=[int(np.percentile(faces, 1)), int(np.percentile(faces, 99))],
              hardware=f"{world}× {device.type} ({platform.machine()}, {torch.get_num_threads()} threads)")
     return {"losses": losses, "step": step, "model": model}

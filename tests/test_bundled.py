@@ -33,6 +33,7 @@ def test_bundled_weights_load_and_are_documented():
     # the sampler's defaults are the ones recorded with the flow weights
     flow = m.configs["flow"]
     assert m.steps == flow.get("sampling_steps", 25) and m.temperature == flow.get("temperature", 1.0)
+    assert m.views == flow.get("views", 1)
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-and-rehash"])

@@ -60,3 +60,6 @@ def test_errors_exit_2_with_a_message_and_never_touch_inputs(tmp_path):
     assert not os.path.exists(tmp_path / "o.ply")
     r = run("densify", str(src), str(tmp_path / "o.xyz"), cwd=tmp_path)
     assert r.returncode == 2 and "unsupported" in r.stderr
+    r = run("retopo", str(src), str(tmp_path / "o.ply"), "--faces", "8", "--views", "5", cwd=tmp_path)
+    assert r.returncode == 2 and "views must be an integer from 1 to 4, got 5" in r.stderr
+    assert not os.path.exists(tmp_path / "o.ply") and src.read_bytes() == before

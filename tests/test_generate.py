@@ -11,7 +11,7 @@ from triflow.extraction import metrics
 from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
-from triflow.model.generate import load_models, pick_device, predict_nvf
+from triflow.model.generate import check_views, load_models, pick_device, predict_nvf, sample_offsets
 from triflow.retopo import (check_conditions, check_temperature, check_tolerance, lods, retopo,
                             tolerance_arg)
 
@@ -64,6 +64,37 @@ def test_sampler_is_deterministic_per_seed(tiny):
     models.steps = 2
     assert not np.allclose(predict_nvf(models, sdf, 44, 0.9, None, torch.Generator().manual_seed(3)).targets,
                            a.targets)
+
+
+def test_views_average_mirrors_into_a_mirror_symmetric_sampler(tiny):
+    """Four views (none, x, y, both mirrored) make the sampler commute with mirroring the
+    band in x or y (at temperature 0, where each view is deterministic); one view is the
+    plain sampler and does not; the weights' own ``views`` is the default."""
+    models = load_models(tiny, "cpu")
+    assert models.views == 1                                  # these weights record none
+    _, _, sdf = _band()
+    R, C = 32, np.asarray(sdf.coords, np.int64)
+
+    def offsets(coords, views):
+        return sample_offsets(models, coords, sdf.values, 44, 0.9, 2, torch.Generator().manual_seed(0),
+                              temperature=0.0, views=views)
+
+    plain = offsets(C, None)
+    assert np.array_equal(plain, offsets(C, 1))
+    four = offsets(C, 4)
+    assert not np.allclose(four, plain, atol=1e-3)
+    for axis in (0, 1):
+        M = C.copy()
+        M[:, axis] = R - 1 - M[:, axis]
+        flip = np.ones(3)
+        flip[axis] = -1.0
+        np.testing.assert_allclose(offsets(M, 4), four * flip, atol=1e-5)
+        assert not np.allclose(offsets(M, 1), plain * flip, atol=1e-3)
+    models.views = 4                                          # as if recorded in flow.json
+    assert np.array_equal(offsets(C, None), four)
+    for bad in (0, 5, 2.0, True, "4"):
+        with pytest.raises(TriflowError, match=r"views must be an integer from 1 to 4, got "):
+            check_views(bad)
 
 
 def test_retopo_end_to_end_is_manifold_and_capped(tiny):

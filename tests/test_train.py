@@ -62,11 +62,12 @@ def test_loss_falls_and_training_resumes(tmp_path):
     # ... and through the frozen decoder (decoded loss), continuing from those weights
     fd = train({**_cfg(tmp_path, pack, 46, name="flow", model="LatentFlow", lr=2e-3, args=cfg["args"],
                        sdf_model=[str(tmp_path / "out"), "ae"], nvf_model=[str(tmp_path / "out"), "vae"],
-                       decoded=1.0, near_weight=2.0, root_weight=0.5, augment=0.5),
+                       decoded=1.0, near_weight=2.0, root_weight=0.5, augment=0.5, views=4),
                 "out": str(tmp_path / "dec"), "init": [str(tmp_path / "out"), "flow"]})
     assert fd["step"] == 46 and len(fd["losses"]) == 6 and all(v == v for v in fd["losses"])
     _, cfgd = weights.load(str(tmp_path / "dec"), "flow")
     assert cfgd["decoded"] == 1.0 and cfgd["near_weight"] == 2.0 and cfgd["root_weight"] == 0.5
+    assert cfgd["views"] == 4 and "views" not in cfg              # the sampler's default, as given
     assert cfgd["trained_from"] == f"{tmp_path / 'out'}/flow at 40 steps"
     # a run without a checkpoint continues from the committed weights
     os.remove(tmp_path / "out" / "ae.ckpt.pt")
