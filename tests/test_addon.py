@@ -105,11 +105,18 @@ def test_two_objects_curve_and_modifier_stack(scene):
         assert 0.9 * 300 <= _tris(bpy.data.objects[name]) <= 300
 
 
-def test_lods_are_capped_and_collected(scene):
+def test_lods_are_capped_and_collected(scene, monkeypatch):
     ob = _suzanne()
     scene.triflow.lod_budgets = "400,120"
+    from triflow.model import generate
+    from triflow.triflow_addon import props
+    assert props.params(scene.triflow)["views"] is None           # 0: the weights' own
+    scene.triflow.views = 1                                       # the panel's views reach the sampler
+    seen, real = [], generate.predict_nvf
+    monkeypatch.setattr(generate, "predict_nvf", lambda *a, **k: (seen.append(a[7]), real(*a, **k))[1])
     _select(ob)
     assert bpy.ops.triflow.generate_lods() == {"FINISHED"}
+    assert seen == [1, 1]
     coll = bpy.data.collections["Suzanne_LODs"]
     names = sorted(o.name for o in coll.objects)
     assert names == ["Suzanne_LOD0", "Suzanne_LOD1"]

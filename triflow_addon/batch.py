@@ -86,7 +86,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     if not objs:
         raise TriflowError("no geometry in it")
     V, F = _merged(objs)
-    common = {"resolution": a.resolution, "steps": a.steps, "seed": a.seed, "device": a.device,
+    common = {"resolution": a.resolution, "steps": a.steps, "views": a.views, "seed": a.seed, "device": a.device,
               "quad_ratio": a.quad_ratio, "weights": a.weights}
     if a.lods:
         budgets = [int(x) for x in a.lods.split(",")]
@@ -123,6 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--quad-ratio", type=float, default=0.95)
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
+    p.add_argument("--views", type=int, default=None, help="mirrored views averaged, 1-4 (default: the weights' own)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--weights", default=None)

@@ -30,6 +30,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
             box.prop(s, "lambda_t")
             box.prop(s, "tolerance")
             box.prop(s, "steps")
+            box.prop(s, "views")
         out = col.box()
         out.label(text="Output")
         out.prop(s, "join_quads")

@@ -49,6 +49,9 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                          "the region keeps more vertices (0: one vertex a region)")
     steps: IntProperty(name="Sampling Steps", default=0, min=0, max=200,
                        description="Euler steps of the flow (0: the weights' own)")
+    views: IntProperty(name="Mirrored Views", default=0, min=0, max=4,
+                       description="Copies of the input mirrored in x, y and both whose fields are "
+                                   "mirrored back and averaged (0: the weights' own)")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
                              description="Smooth shading with sharp edges above the angle")
@@ -65,6 +68,7 @@ def params(s: TriflowSettings) -> dict:
     return {"faces": int(s.faces), "quad_ratio": float(s.quad_ratio), "resolution": int(s.resolution),
             "device": s.device.lower(), "seed": int(s.seed), "tau": float(s.tau),
             "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None,
+            "views": int(s.views) or None,
             "tolerance": float(s.tolerance) or None}
 
 
