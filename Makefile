@@ -25,7 +25,7 @@ test: setup
 
 demo: setup
 	$(PY) -m triflow example out/demo
-	$(PY) -m triflow retopo out/demo/dense.ply out/demo/retopo.obj --faces 300 --resolution 256
+	$(PY) -m triflow retopo out/demo/dense.ply out/demo/retopo.obj --faces 300 --max-faces 300 --match-faces --resolution 256
 	$(PY) -m triflow transfer --guide out/demo/guide.obj out/demo/dense.ply out/demo/transfer.obj --resolution 256
 	@echo "result: $(CURDIR)/out/demo/retopo.obj (learned model; topology transfer of the cage: out/demo/transfer.obj; dense input: out/demo/dense.ply)"
 
@@ -41,7 +41,8 @@ train: setup out/meshes.npz
 	$(PY) -m triflow.model.train configs/flow_continue.json
 	$(PY) -m triflow.model.train configs/flow_decoded.json
 	$(PY) -m triflow.model.train configs/flow_root.json
-	cp out/flow-root/flow.safetensors out/flow-root/flow.json weights/
+	$(PY) -m triflow.model.train configs/flow_root_more.json
+	cp out/flow-root-more/flow.safetensors out/flow-root-more/flow.json weights/
 
 evaluate: setup
 	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval

@@ -45,7 +45,7 @@ def _cmd_retopo(a) -> int:
           f"extraction at {a.resolution}³, seed {a.seed}, {a.steps or 'the weights’ own'} sampling steps",
           file=sys.stderr)
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
-               max_faces=a.max_faces, steps=a.steps, seed=a.seed, device=a.device,
+               max_faces=a.max_faces, match_faces=a.match_faces, steps=a.steps, seed=a.seed, device=a.device,
                weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
                temperature=a.temperature, tolerance=a.tolerance, views=a.views)
     for w in r.warnings:
@@ -111,6 +111,9 @@ def main(argv=None) -> int:
     r.add_argument("output")
     r.add_argument("--faces", type=int, required=True, help="target triangle count (conditions the model)")
     r.add_argument("--max-faces", type=int, default=None, help="hard cap on triangles")
+    r.add_argument("--match-faces", action="store_true",
+                   help="when the field implies fewer than 90%% of --faces, add vertices until it does "
+                        "(with --max-faces N --faces N: the Blender panel's budget)")
     r.add_argument("--quad-ratio", type=float, default=0.95, help="target quad ratio in [0, 1]")
     r.add_argument("--resolution", type=int, default=256, help="extraction grid")
     r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])

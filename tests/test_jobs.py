@@ -53,7 +53,7 @@ def progress_lines(job):
 
 
 def test_retopo_by_file_path_reports_progress(tmp_path):
-    job = Job("retopo", {"faces": 200, "resolution": 64, "steps": 3}, {"V": V, "F": F},
+    job = Job("retopo", {"faces": 200, "resolution": 64}, {"V": V, "F": F},
               workdir=tmp_path / "job")
     assert job.command()[1] == jobs.WORKER and os.path.basename(jobs.WORKER) == "worker.py"
     job.start()
