@@ -8,10 +8,11 @@ conditions (face count, quad ratio), and the NVF VAE decodes it onto the *known*
 (``t = d̂·ŝ²``). Same generator seed → same field.
 
 *Views* (test-time symmetry): with ``views = k > 1`` the band is also mirrored in x, in
-y and in both (the first ``k`` of :data:`MIRRORS`; the up axis z is never flipped,
-artist meshes are upright), each mirror is sampled, its offsets mirrored back, and the
-``k`` offset fields are averaged voxel by voxel — what the networks know from each side
-of a symmetric shape, combined; ``k`` times the networks' time.
+y and in both (the first ``k`` of :data:`MIRRORS`; z is never mirrored), each mirror is
+sampled, its offsets mirrored back, and the ``k`` offset fields are averaged voxel by
+voxel — what the networks know from each side of a shape, combined; ``k`` times the
+networks' time. The training meshes are y-up, so for them the y mirror is upside down:
+what was measured and shipped (README, model card).
 """
 
 from __future__ import annotations
