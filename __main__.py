@@ -47,7 +47,7 @@ def _cmd_retopo(a) -> int:
     r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
                max_faces=a.max_faces, match_faces=a.match_faces, steps=a.steps, seed=a.seed, device=a.device,
                weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
-               temperature=a.temperature, tolerance=a.tolerance, views=a.views)
+               temperature=a.temperature, tolerance=a.tolerance, views=a.views, up=a.up)
     for w in r.warnings:
         print(f"warning: {w}", file=sys.stderr)
     write_mesh(a.output, r.V, r.F, protect=(a.input,))
@@ -123,6 +123,8 @@ def main(argv=None) -> int:
                    help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
     r.add_argument("--views", type=int, default=None,
                    help="mirrored views of the input averaged, 1-4 (default: the weights' own)")
+    r.add_argument("--up", default="y", choices=["y", "z"],
+                   help="the input's up axis (the model learned y-up meshes; z-up ones are turned for it)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
     r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
     r.add_argument("--lambda-t", type=float, default=0.0,

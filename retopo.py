@@ -87,6 +87,29 @@ def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int | None]:
     return int(faces), float(quad_ratio), None if steps is None else int(steps)
 
 
+#: Up axes an input may have. The networks learned from y-up meshes (the game assets' own
+#: convention); a z-up input (Blender's world) is turned y-up for them and the result back.
+UP_AXES = ("y", "z")
+
+
+def check_up(up) -> str:
+    """``"y"`` or ``"z"``, else a :class:`TriflowError`."""
+    if not isinstance(up, str) or up not in UP_AXES:
+        raise TriflowError(f"up must be 'y' or 'z', got {up!r}")
+    return up
+
+
+def y_up(V: np.ndarray, up: str) -> np.ndarray:
+    """``V (n,3)`` turned so that its up axis ``up`` becomes +y: z-up ``(x, y, z) → (x, z, −y)``,
+    a rotation (faces keep their winding) that is exact in floating point."""
+    return V if up == "y" else np.stack([V[:, 0], V[:, 2], -V[:, 1]], 1)
+
+
+def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
+    """The inverse of :func:`y_up`."""
+    return V if up == "y" else np.stack([V[:, 0], -V[:, 2], V[:, 1]], 1)
+
+
 def check_temperature(temperature) -> float | None:
     """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
     if temperature is None:
@@ -100,10 +123,10 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
          tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
          temperature: float | None = None, tolerance: float | None = TOLERANCE,
-         views: int | None = None) -> list[Retopo]:
+         views: int | None = None, up: str = "y") -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
-    and capped at it (``max_faces``; ``tolerance`` as in :func:`retopo`), all reusing
-    the two band SDFs, the SDF latent's input and the proxy."""
+    and capped at it (``max_faces``; ``tolerance``, ``up`` as in :func:`retopo`), all
+    reusing the two band SDFs, the SDF latent's input and the proxy."""
     import torch
 
     from .model.generate import check_views, load_models, predict_nvf
@@ -112,9 +135,11 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     temperature = check_temperature(temperature)
     views = None if views is None else check_views(views)
     tolerance = check_tolerance(tolerance)
+    up = check_up(up)
     if not budgets:
         raise TriflowError("give at least one LOD budget")
     V, F = check_mesh(V, F)
+    V = y_up(V, up)
     resolution = check_resolution(resolution)
     progress = progress or (lambda stage, fraction: None)
     models = models or load_models(weights, device)
@@ -135,6 +160,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
         ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=tau, lambda_t=lambda_t, max_faces=b,
                             progress=None, match=False, tolerance=tolerance)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
+        ex.V = from_y_up(ex.V, up)
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
@@ -252,7 +278,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
            models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
            progress=None, reuse: dict | None = None, match_faces: bool = False,
            temperature: float | None = None, nvf=None,
-           tolerance: float | None = TOLERANCE, views: int | None = None) -> Retopo:
+           tolerance: float | None = TOLERANCE, views: int | None = None, up: str = "y") -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
     ``steps`` is the flow's Euler steps, ``temperature`` scales its starting noise and
@@ -282,7 +308,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     ``nvf``: a callable ``nvf(sdf) → NVFGrid`` on the band at the model grid, used in
     place of the model's sampled field (the evaluation's ceiling: the exact NVF of the
-    artist mesh); ``models`` then only gives that grid's resolution."""
+    artist mesh); ``models`` then only gives that grid's resolution.
+
+    ``up``: the input's up axis, ``"y"`` (the training meshes') or ``"z"`` (Blender's
+    world): a z-up input is turned y-up for the whole pipeline (:func:`y_up`) and the
+    result turned back."""
     import hashlib
 
     import torch
@@ -293,9 +323,11 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     temperature = check_temperature(temperature)
     views = None if views is None else check_views(views)
     tolerance = check_tolerance(tolerance)
+    up = check_up(up)
     opts = dict(tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
                 match=match_faces, tolerance=tolerance)
     V, F = check_mesh(V, F)
+    V = y_up(V, up)
     resolution = check_resolution(resolution)
     timings, warnings = {}, []
     stage = stager(timings, progress)
@@ -306,6 +338,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
+        ex.V = from_y_up(ex.V, up)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
     models = models or stage("load", load_models, weights, device)
     warnings += range_warning(models, faces)
@@ -322,4 +355,5 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))
     timings.update(ex.timings)
+    ex.V = from_y_up(ex.V, up)
     return Retopo(ex.V, ex.F, ex, warnings + warn, timings)

@@ -24,7 +24,7 @@ from .errors import TriflowError
 
 KINDS = ("retopo", "lods", "transfer")
 _MODEL_OPTS = ("quad_ratio", "resolution", "steps", "seed", "device", "weights", "tau", "lambda_t",
-               "temperature", "views")
+               "temperature", "views", "up")
 _RETOPO_OPTS = ("match_faces",)
 
 

@@ -111,6 +111,7 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
     from triflow.model import generate
     from triflow.triflow_addon import props
     assert props.params(scene.triflow)["views"] is None           # 0: the weights' own
+    assert props.params(scene.triflow)["up"] == "z"               # Blender's world, turned for the model
     scene.triflow.views = 1                                       # the panel's views reach the sampler
     seen, real = [], generate.predict_nvf
     monkeypatch.setattr(generate, "predict_nvf", lambda *a, **k: (seen.append(a[7]), real(*a, **k))[1])

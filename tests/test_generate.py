@@ -12,7 +12,7 @@ from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
 from triflow.model.generate import check_views, load_models, pick_device, predict_nvf, sample_offsets
-from triflow.retopo import (check_conditions, check_temperature, check_tolerance, lods, retopo,
+from triflow.retopo import (check_conditions, check_temperature, check_tolerance, check_up, lods, retopo,
                             tolerance_arg)
 
 
@@ -95,6 +95,27 @@ def test_views_average_mirrors_into_a_mirror_symmetric_sampler(tiny):
     for bad in (0, 5, 2.0, True, "4"):
         with pytest.raises(TriflowError, match=r"views must be an integer from 1 to 4, got "):
             check_views(bad)
+
+
+def test_a_z_up_input_is_turned_for_the_model_and_back(tiny):
+    """``up="z"`` (Blender's world) gives exactly the y-up input's mesh, turned back: the
+    networks see the orientation they learned (y-up game meshes)."""
+    models = load_models(tiny, "cpu")
+    Vy, F = sculpted(*beveled_cube(), subdivisions=2, seed=0)
+    Vy = Vy * np.array([1.0, 1.6, 0.8])                       # no symmetry that hides a wrong turn
+    Vz = np.stack([Vy[:, 0], -Vy[:, 2], Vy[:, 1]], 1)          # the same mesh, z up
+    ry = retopo(Vy, F, 44, resolution=64, steps=2, models=models, max_faces=120)
+    rz = retopo(Vz, F, 44, resolution=64, steps=2, models=models, max_faces=120, up="z")
+    assert np.array_equal(rz.F, ry.F)
+    np.testing.assert_allclose(rz.V, np.stack([ry.V[:, 0], -ry.V[:, 2], ry.V[:, 1]], 1), atol=1e-12)
+    plain = retopo(Vz, F, 44, resolution=64, steps=2, models=models, max_faces=120)
+    assert len(plain.F) != len(rz.F) or not np.allclose(plain.V, rz.V)   # the turn changes what is sampled
+    (lz,) = lods(Vz, F, [120], resolution=64, steps=2, models=models, up="z")
+    (ly,) = lods(Vy, F, [120], resolution=64, steps=2, models=models)
+    assert np.array_equal(lz.F, ly.F) and np.allclose(lz.V, np.stack([ly.V[:, 0], -ly.V[:, 2], ly.V[:, 1]], 1))
+    for bad in ("x", "Z", None, 1):
+        with pytest.raises(TriflowError, match=r"up must be 'y' or 'z', got "):
+            check_up(bad)
 
 
 def test_retopo_end_to_end_is_manifold_and_capped(tiny):

@@ -86,8 +86,9 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     if not objs:
         raise TriflowError("no geometry in it")
     V, F = _merged(objs)
-    common = {"resolution": a.resolution, "steps": a.steps, "views": a.views, "seed": a.seed, "device": a.device,
-              "quad_ratio": a.quad_ratio, "weights": a.weights}
+    common = {"resolution": a.resolution, "steps": a.steps, "views": a.views, "seed": a.seed,
+              "device": a.device, "quad_ratio": a.quad_ratio, "weights": a.weights,
+              "up": "z"}                                      # Blender's world is z-up
     if a.lods:
         budgets = [int(x) for x in a.lods.split(",")]
         res = run_task("lods", {**common, "budgets": budgets}, {"V": V, "F": F})

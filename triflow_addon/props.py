@@ -69,6 +69,7 @@ def params(s: TriflowSettings) -> dict:
             "device": s.device.lower(), "seed": int(s.seed), "tau": float(s.tau),
             "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None,
             "views": int(s.views) or None,
+            "up": "z",                                  # Blender's world is z-up
             "tolerance": float(s.tolerance) or None}
 
 
