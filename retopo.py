@@ -133,7 +133,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
     temperature = check_temperature(temperature)
-    views = None if views is None else check_views(views)
+    views = check_views(views)
     tolerance = check_tolerance(tolerance)
     up = check_up(up)
     if not budgets:
@@ -321,7 +321,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
     temperature = check_temperature(temperature)
-    views = None if views is None else check_views(views)
+    views = check_views(views)
     tolerance = check_tolerance(tolerance)
     up = check_up(up)
     opts = dict(tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,

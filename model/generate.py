@@ -83,8 +83,11 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
                   check_views(got["flow"][1].get("views", 1)))
 
 
-def check_views(views) -> int:
-    """``views`` as an int in 1…len(MIRRORS), or a :class:`TriflowError`."""
+def check_views(views) -> int | None:
+    """``None`` (the weights' own) or ``views`` as an int in 1…len(MIRRORS), else a
+    :class:`TriflowError`."""
+    if views is None:
+        return None
     if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or not 1 <= views <= len(MIRRORS):
         raise TriflowError(f"views must be an integer from 1 to {len(MIRRORS)}, got {views!r}")
     return int(views)
@@ -105,7 +108,9 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
     as ``None``, to the ones recorded with the flow weights (``models.steps``,
     ``models.temperature``, ``models.views``); each view draws its own noise."""
     R = models.resolution
-    views = models.views if views is None else check_views(views)
+    views = check_views(views) or models.views
+    steps = models.steps if steps is None else int(steps)
+    temperature = models.temperature if temperature is None else float(temperature)
     coords = np.asarray(coords, np.int64)
     total = np.zeros((len(coords), 3))
     for axes in MIRRORS[:views]:
@@ -118,10 +123,9 @@ def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, f
 
 
 def _sample_view(models, coords, sdf_values, faces, quad_ratio, steps, generator, temperature):
-    """:func:`sample_offsets` of one view, in the order of ``coords``."""
+    """:func:`sample_offsets` of one view (``steps``, ``temperature`` given), in the order
+    of ``coords``."""
     R, dev = models.resolution, models.device
-    temperature = models.temperature if temperature is None else float(temperature)
-    steps = models.steps if steps is None else int(steps)
     c = torch.from_numpy(coords)
     cs = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
     x = SparseVoxels.create(cs, sdf_features(torch.from_numpy(np.asarray(sdf_values, np.float32))), R)
