@@ -2,8 +2,8 @@
 
 Data form: world-space ``V (n,3) float64``, ``F (m,3) int64`` in and out.
 :func:`retopo` reads as its stages: the band SDF at the model's grid → the sampled
-NVF (:mod:`.model.generate`) → the band SDF at the extraction grid → :func:`extract`.
-torch is imported only when this runs.
+NVF (:mod:`.model.generate`; on the CPU its numpy runtime, torch only on a GPU) → the
+band SDF at the extraction grid → :func:`extract`.
 """
 
 from __future__ import annotations
@@ -110,15 +110,6 @@ def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
     return V if up == "y" else np.stack([V[:, 0], -V[:, 2], V[:, 1]], 1)
 
 
-def check_temperature(temperature) -> float | None:
-    """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
-    if temperature is None:
-        return None
-    if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.floating)) \
-            or not 0.0 <= temperature <= 1.0:
-        raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
-    return float(temperature)
-
 def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int | None = None,
          seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
          tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
@@ -127,9 +118,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
     and capped at it (``max_faces``; ``tolerance``, ``up`` as in :func:`retopo`), all
     reusing the two band SDFs, the SDF latent's input and the proxy."""
-    import torch
-
-    from .model.generate import check_views, load_models, predict_nvf
+    from .model.generate import check_temperature, check_views, load_models, predict_nvf
 
     budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
     temperature = check_temperature(temperature)
@@ -155,7 +144,7 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     for k, b in enumerate(budgets):
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
-        gen = torch.Generator().manual_seed(int(seed))
+        gen = np.random.default_rng(int(seed))
         grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature, views)
         ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=tau, lambda_t=lambda_t, max_faces=b,
                             progress=None, match=False, tolerance=tolerance)
@@ -315,9 +304,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     result turned back."""
     import hashlib
 
-    import torch
-
-    from .model.generate import check_views, load_models, predict_nvf
+    from .model.generate import check_temperature, check_views, load_models, predict_nvf
 
     faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
     temperature = check_temperature(temperature)
@@ -344,7 +331,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     warnings += range_warning(models, faces)
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = np.random.default_rng(int(seed))
     grid = (stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature, views)
             if nvf is None else stage("model", nvf, sdf_m))
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))

@@ -18,8 +18,8 @@ Data form, all files in ``JOBDIR``:
 * on any other exception: ``{"state": "crashed", "message": <last traceback line>,
   "traceback": <full text>}`` and exit status 1.
 
-Environment: ``TRIFLOW_THREADS`` sets torch's intra-op thread count (torch is imported
-only then, and only if it is installed). Test hook: ``TRIFLOW_TEST_CRASH=1`` makes the
+Environment: ``TRIFLOW_THREADS`` sets the CPU threads of numba's kernels and, where
+torch is installed, torch's (:func:`triflow.model.generate.set_threads`). Test hook: ``TRIFLOW_TEST_CRASH=1`` makes the
 worker ``os._exit(3)`` right after writing its first progress line, to simulate a hard
 crash that leaves no status (used by ``tests/test_jobs.py``).
 """
@@ -27,7 +27,6 @@ crash that leaves no status (used by ``tests/test_jobs.py``).
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import json
 import os
 import sys
@@ -45,8 +44,10 @@ if not __package__:
     _pkg = importlib.import_module(os.path.basename(_here))
     run_task = importlib.import_module(_pkg.__name__ + ".tasks").run_task
     TriflowError = importlib.import_module(_pkg.__name__ + ".errors").TriflowError
+    set_threads = importlib.import_module(_pkg.__name__ + ".model.generate").set_threads
 else:
     from .errors import TriflowError
+    from .model.generate import set_threads
     from .tasks import run_task
 
 import numpy as np
@@ -61,13 +62,8 @@ def _write_json_atomic(path: str, obj: dict) -> None:
 
 def _set_threads() -> None:
     n = os.environ.get("TRIFLOW_THREADS")
-    if not n:
-        return
-    if importlib.util.find_spec("torch") is None:
-        return
-    import torch
-
-    torch.set_num_threads(max(1, int(n)))
+    if n:
+        set_threads(int(n))
 
 
 def run(jobdir: str) -> int:

@@ -10,11 +10,15 @@ most of its band neighbours have (inside pockets negative, the outside positive)
 Marching cubes then runs on a complete scalar field, slab by slab, so the proxy is
 closed by construction, even where the winding number makes the inside ambiguous
 (open inputs with holes). Vertices on shared slab faces are welded by position.
+
+Marching cubes is libigl's, its output put in PyMCubes' order (:func:`marching_cubes`):
+the same vertices, faces and order that PyMCubes 0.1.6 gives (tested), from a library
+with wheels for every Python Blender embeds.
 """
 
 from __future__ import annotations
 
-import mcubes
+import igl
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -43,7 +47,7 @@ def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
         sel = (c[:, 0] - lo[0] + 1 >= z0) & (c[:, 0] - lo[0] + 1 <= z1)
         cs = c[sel] - lo + 1 - np.array([z0, 0, 0])
         vol[cs[:, 0], cs[:, 1], cs[:, 2]] = sdf.values[sel]
-        v, f = mcubes.marching_cubes(vol, 0.0)
+        v, f = marching_cubes(vol)
         if len(f) == 0:
             continue
         f = f.astype(np.int64)
@@ -56,8 +60,54 @@ def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
     V = np.concatenate(verts)
     F = np.concatenate(faces)
     V, F = _weld(V, F, float(lo[0] - 1) + 0.5)
-    # mcubes winds faces inward for an SDF that is negative inside
+    # marching_cubes winds faces inward for an SDF that is negative inside
     return V, F[:, ::-1].copy()
+
+
+# PyMCubes' cube corners 0–7 are (0,0,0) (1,0,0) (1,1,0) (0,1,0) and the same at z + 1; edge
+# e joins _EDGES[e]. A vertex is made by the first cube (x, then y, then z order) that has
+# its edge, and within a cube in the order of _EDGE_RANK (the 3 edges at the cube's far
+# corner first, then the boundary edges only the first cube on a face owns).
+_CORNERS = np.array([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)])
+_EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+_EDGE_RANK = np.argsort([6, 5, 10, 0, 1, 2, 3, 4, 7, 8, 9, 11])
+_EDGE_ID = np.full((3, 2, 2, 2), -1, np.int64)      # (axis, low corner in the cube) → edge
+for _e, (_a, _b) in enumerate(_EDGES):
+    _EDGE_ID[(int(np.flatnonzero(_CORNERS[_a] != _CORNERS[_b])[0]), *np.minimum(_CORNERS[_a], _CORNERS[_b]))] = _e
+
+
+def marching_cubes(vol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Level 0 of a dense ``vol (nx,ny,nz) float64`` (no value exactly 0): ``V (n,3)`` in
+    index units and ``F (m,3) int64`` wound inward where ``vol`` is negative inside,
+    vertex for vertex and face for face as ``mcubes.marching_cubes(vol, 0.0)``."""
+    shape = np.array(vol.shape)
+    if (shape < 2).any():
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    # only the cubes the surface crosses go to igl (its sparse form: corner values, corner
+    # positions and each cube's 8 corners in _CORNERS order)
+    inside = vol < 0
+    n = np.zeros(tuple(shape - 1), np.int8)
+    for c in _CORNERS:
+        n += inside[c[0]:shape[0] - 1 + c[0], c[1]:shape[1] - 1 + c[1], c[2]:shape[2] - 1 + c[2]]
+    cubes = np.argwhere((n > 0) & (n < 8))
+    if len(cubes) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    corners = (cubes[:, None, :] + _CORNERS[None]).reshape(-1, 3)
+    key, gi = np.unique(np.ravel_multi_index(corners.T, vol.shape), return_inverse=True)
+    gv = np.stack(np.unravel_index(key, vol.shape), 1).astype(np.float64)
+    V, F, _ = igl.marching_cubes(-vol.reshape(-1)[key], gv, gi.reshape(-1, 8).astype(np.int64), 0.0)
+    rows = np.arange(len(V))
+    low = np.floor(V).astype(np.int64)
+    axis = np.argmax(V - low > 0, axis=1)                 # the edge's axis: the one coordinate off the grid
+    cube = np.minimum(np.maximum(low - 1, 0), shape - 2)  # the first cube holding the edge ...
+    cube[rows, axis] = low[rows, axis]
+    at = low - cube                                       # ... and where in it the edge lies
+    edge = _EDGE_ID[axis, at[:, 0], at[:, 1], at[:, 2]]
+    order = np.lexsort((_EDGE_RANK[edge], cube[:, 2], cube[:, 1], cube[:, 0]))
+    new = np.empty_like(order)
+    new[order] = rows
+    fc = np.floor(V[F].mean(axis=1)).astype(np.int64)     # faces: by cube, the table's order within
+    return V[order], new[F][np.lexsort((fc[:, 2], fc[:, 1], fc[:, 0]))].astype(np.int64)
 
 
 def _outside_signs(cc, values, shape):

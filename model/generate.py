@@ -7,12 +7,18 @@ into the latent grid, the flow model integrates the NVF latent from noise under 
 conditions (face count, quad ratio), and the NVF VAE decodes it onto the *known* band
 (``t = d̂·ŝ²``). Same generator seed → same field.
 
+Two runtimes run the same checkpoints: on the CPU the bundled numpy runtime
+(:mod:`.runtime`, what Blender runs: no torch needed), on ``cuda``/``mps`` torch (a torch
+the user has; ``torch-cpu`` is torch on the CPU, the reference). The noise is drawn on
+the CPU with a ``numpy.random.Generator``, so one seed gives the same field on every
+runtime and device (up to floating-point differences). Importing this module imports
+neither torch nor the trainer.
+
 *Views* (test-time symmetry): with ``views = k > 1`` the band is also mirrored in x, in
 y and in both (the first ``k`` of :data:`MIRRORS`; z is never mirrored), each mirror is
 sampled, its offsets mirrored back, and the ``k`` offset fields are averaged voxel by
 voxel — what the networks know from each side of a shape, combined; ``k`` times the
-networks' time. The training meshes are y-up, so for them the y mirror is upside down:
-what was measured and shipped (README, model card).
+networks' time. The training meshes are y-up, so for them the y mirror is upside down.
 """
 
 from __future__ import annotations
@@ -21,66 +27,152 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..errors import TriflowError
 from ..extraction.field import NVFGrid
-from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
-from .sparse import SparseVoxels
-from .train import SDF_SCALE, sdf_features
-from .weights import load
+from . import flow, runtime
+from .weights import checked_files
 
 #: The bundled weights (``sdf_ae``, ``nvf_vae``, ``flow``) ship in the package.
 BUNDLED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
 NAMES = ("sdf_ae", "nvf_vae", "flow")
+CLASSES = {"sdf_ae": "SDFAutoencoder", "nvf_vae": "NVFVAE", "flow": "LatentFlow"}
 #: Axes mirrored by each view (module doc): none, x, y, x and y.
 MIRRORS = ((), (0,), (1,), (0, 1))
+#: Devices: ``cpu`` is the numpy runtime; the others run torch.
+DEVICES = ("auto", "cpu", "cuda", "mps", "torch-cpu")
 
 
-def pick_device(name: str = "auto") -> torch.device:
-    """``auto`` → CUDA if available, else MPS, else CPU; a named device must exist."""
-    name = (name or "auto").lower()
-    cuda = torch.cuda.is_available()
+def _torch_gpus() -> list[str]:
+    """The torch GPU devices usable here (none where torch is not installed)."""
+    import importlib.util
+    if importlib.util.find_spec("torch") is None:
+        return []
+    import torch
     mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    return (["cuda"] if torch.cuda.is_available() else []) + (["mps"] if mps else [])
+
+
+def pick_device(name: str = "auto") -> str:
+    """``auto`` → ``cuda``, else ``mps`` where a torch with one is installed, else ``cpu``
+    (the numpy runtime); a named GPU must exist."""
+    name = (name or "auto").lower()
+    if name not in DEVICES:
+        raise TriflowError(f"device must be auto, cpu, cuda, mps or torch-cpu, got {name!r}")
+    if name in ("cpu", "torch-cpu"):
+        return name
+    gpus = _torch_gpus()
     if name == "auto":
-        return torch.device("cuda" if cuda else "mps" if mps else "cpu")
-    if name not in ("cpu", "cuda", "mps"):
-        raise TriflowError(f"device must be auto, cpu, cuda or mps, got {name!r}")
-    if (name == "cuda" and not cuda) or (name == "mps" and not mps):
-        raise TriflowError(f"device {name!r} is not available in this torch "
-                           f"({torch.__version__}); use --device cpu or auto")
-    return torch.device(name)
+        return gpus[0] if gpus else "cpu"
+    if name not in gpus:
+        raise TriflowError(f"device {name!r} is not available here (it needs a torch built with it); "
+                           f"use --device cpu or auto")
+    return name
+
+
+def set_threads(n: int) -> None:
+    """Run the CPU work on ``n`` threads: numba's kernels and, where torch is installed,
+    torch's. The numpy runtime's BLAS reads ``OMP_NUM_THREADS`` once, when numpy loads:
+    the worker process gets it in its environment (:mod:`triflow.triflow_addon.jobs`)."""
+    import importlib.util
+
+    import numba
+    n = max(1, int(n))
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+        torch.set_num_threads(n)
+
+
+class TorchNetworks:
+    """The three torch modules on a device, with the numpy runtime's three calls."""
+
+    def __init__(self, directory: str, device: str):
+        import torch
+
+        from . import flownet, nets  # noqa: F401  (registers the model classes)
+        from .weights import load
+        self.torch = torch
+        self.device = torch.device("cpu" if device == "torch-cpu" else device)
+        self.sdf_ae, self.nvf_vae, self.flow = (load(directory, n, device=self.device)[0] for n in NAMES)
+        self.latent_channels = int(self.flow.latent_mean.shape[0])
+
+    def array(self, a):
+        return self.torch.as_tensor(a, device=self.device)
+
+    def encode_sdf(self, coords, R, sdf):
+        from .sparse import SparseVoxels
+        t = self.torch
+        c = t.cat([t.zeros(len(coords), 1, dtype=t.long), t.from_numpy(coords)], 1).to(self.device)
+        x = SparseVoxels(c, self.array(np.asarray(sdf, np.float32) / np.float32(runtime.SDF_SCALE))[:, None], R)
+        with t.no_grad():
+            lat, pyr = self.sdf_ae.encode(x)
+        return (lat, pyr), lat.feats
+
+    def velocity(self, z, latent, band, i, faces, quad):
+        t, lat = self.torch, band[0]
+        with t.no_grad():
+            return self.flow(lat.with_feats(z), latent, self.array(np.float32([i])),
+                             self.array(np.float32([faces])), self.array(np.float32([quad])))
+
+    def decode_offsets(self, z, band, sdf):
+        lat, pyr = band
+        with self.torch.no_grad():
+            d, s = self.nvf_vae.decode(lat.with_feats(self.flow.denormalise(z)), pyr,
+                                       self.array(np.asarray(sdf, np.float32)))
+        return (d * (s ** 2)[:, None]).double().cpu().numpy()
 
 
 @dataclass
 class Models:
-    sdf_ae: torch.nn.Module
-    nvf_vae: torch.nn.Module
-    flow: torch.nn.Module
+    nets: object                   # runtime.Networks (cpu) or TorchNetworks
     resolution: int
     faces_range: tuple[int, int]   # face counts the flow model was trained on (1st–99th pct)
-    device: torch.device
+    device: str
     configs: dict
     temperature: float = 1.0       # the flow weights' measured sampling temperature
     steps: int = 25                # ... and sampling steps (what they were trained for)
     views: int = 1                 # ... and mirrored views averaged (module doc)
+    directory: str = BUNDLED       # where the weights were read
+
+    def torch_networks(self) -> "TorchNetworks":
+        """The torch modules of these weights (the trainer's tools need them): this
+        runtime's own on a torch device, else loaded on the CPU."""
+        return self.nets if isinstance(self.nets, TorchNetworks) else TorchNetworks(self.directory, "torch-cpu")
 
 
 def load_models(directory: str | None = None, device: str = "auto") -> Models:
-    """The three networks from ``directory`` (default: the bundled weights), sha256-checked."""
+    """The three networks from ``directory`` (default: the bundled weights), sha256-checked,
+    on the runtime of ``device`` (:func:`pick_device`)."""
     directory = directory or BUNDLED
     dev = pick_device(device)
-    got = {n: load(directory, n, device=dev) for n in NAMES}
-    res = {n: c.get("resolution") for n, (_, c) in got.items()}
+    configs, files = {}, {}
+    for n in NAMES:
+        configs[n], files[n] = checked_files(directory, n)
+        if configs[n]["class"] != CLASSES[n]:
+            raise TriflowError(f"model '{n}': unknown model class {configs[n]['class']!r} (expected {CLASSES[n]})")
+    res = {n: c.get("resolution") for n, c in configs.items()}
     if len(set(res.values())) != 1:
         raise TriflowError(f"the models in {directory} were trained at different resolutions: {res}")
-    if got["sdf_ae"][0].levels != got["nvf_vae"][0].levels:
+    levels = {n: len(configs[n]["args"].get("widths", (16, 32, 48))) - 1 for n in ("sdf_ae", "nvf_vae")}
+    if levels["sdf_ae"] != levels["nvf_vae"]:
         raise TriflowError(f"the models in {directory} do not share a latent grid")
-    fr = got["flow"][1].get("faces_range", [1, 10 ** 9])
-    return Models(got["sdf_ae"][0], got["nvf_vae"][0], got["flow"][0], int(res["flow"]),
-                  (int(fr[0]), int(fr[1])), dev, {n: c for n, (_, c) in got.items()},
-                  float(got["flow"][1].get("temperature", 1.0)), int(got["flow"][1].get("sampling_steps", 25)),
-                  check_views(got["flow"][1].get("views", 1)))
+    nets = runtime.load_networks(files, configs) if dev == "cpu" else TorchNetworks(directory, dev)
+    f = configs["flow"]
+    fr = f.get("faces_range", [1, 10 ** 9])
+    return Models(nets, int(res["flow"]), (int(fr[0]), int(fr[1])), dev, configs,
+                  float(f.get("temperature", 1.0)), int(f.get("sampling_steps", 25)),
+                  check_views(f.get("views", 1)), directory)
+
+
+def check_temperature(temperature) -> float | None:
+    """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
+    if temperature is None:
+        return None
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.floating)) \
+            or not 0.0 <= temperature <= 1.0:
+        raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
+    return float(temperature)
 
 
 def check_views(views) -> int | None:
@@ -93,55 +185,47 @@ def check_views(views) -> int | None:
     return int(views)
 
 
-@torch.no_grad()
 def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, faces: int,
-                   quad_ratio: float, steps: int | None, generator: torch.Generator,
+                   quad_ratio: float, steps: int | None, generator: np.random.Generator,
                    temperature: float | None = None, views: int | None = None) -> np.ndarray:
     """Sampled NVF offsets ``t (n,3) float64`` (voxel units, target − centre) at band
     voxels ``coords (n,3) int`` with signed distances ``sdf_values (n,)`` (voxels, at
     ``models.resolution``), in the order of ``coords``.
 
-    ``generator`` is a CPU ``torch.Generator``: the noise is drawn on the CPU, so one
-    seed gives the same field on every device (up to floating-point differences).
-    ``steps`` (Euler steps), ``temperature`` (the starting noise's scale,
-    :func:`.flow.sample`) and ``views`` (mirrored views averaged, module doc) default,
-    as ``None``, to the ones recorded with the flow weights (``models.steps``,
+    ``generator`` (a ``numpy.random.Generator``) draws the starting noise on the CPU,
+    whatever the runtime. ``steps`` (Euler steps), ``temperature`` (the starting noise's
+    scale, :func:`.flow.sample`) and ``views`` (mirrored views averaged, module doc)
+    default, as ``None``, to the ones recorded with the flow weights (``models.steps``,
     ``models.temperature``, ``models.views``); each view draws its own noise."""
+    if not isinstance(generator, np.random.Generator):
+        raise TriflowError(f"generator must be a numpy.random.Generator, got {type(generator).__name__}")
     R = models.resolution
     views = check_views(views) or models.views
     steps = models.steps if steps is None else int(steps)
-    temperature = models.temperature if temperature is None else float(temperature)
+    temperature = check_temperature(temperature)
+    temperature = models.temperature if temperature is None else temperature
     coords = np.asarray(coords, np.int64)
+    sdf_values = np.asarray(sdf_values, np.float64)
     total = np.zeros((len(coords), 3))
     for axes in MIRRORS[:views]:
         c = coords.copy()
         c[:, list(axes)] = R - 1 - c[:, list(axes)]          # centre p → R − p on those axes
-        t = _sample_view(models, c, sdf_values, faces, quad_ratio, steps, generator, temperature)
+        order = runtime.sort_band(c, R)
+        t = np.empty((len(c), 3))
+        t[order] = _sample_view(models.nets, c[order], R, sdf_values[order], faces, quad_ratio, steps,
+                                generator, temperature)
         t[:, list(axes)] *= -1.0
         total += t
     return total / views
 
 
-def _sample_view(models, coords, sdf_values, faces, quad_ratio, steps, generator, temperature):
-    """:func:`sample_offsets` of one view (``steps``, ``temperature`` given), in the order
-    of ``coords``."""
-    R, dev = models.resolution, models.device
-    c = torch.from_numpy(coords)
-    cs = torch.cat([torch.zeros(len(c), 1, dtype=torch.long), c], 1)
-    x = SparseVoxels.create(cs, sdf_features(torch.from_numpy(np.asarray(sdf_values, np.float32))), R)
-    x = SparseVoxels(x.coords.to(dev), x.feats.to(dev), R)
-    lat, pyr = models.sdf_ae.encode(x)
-    f = torch.tensor([float(faces)], device=dev)
-    q = torch.tensor([float(quad_ratio)], device=dev)
-
-    def velocity(z, i):
-        return models.flow(lat.with_feats(z), lat.feats, i, f, q)
-
-    shape = (len(lat.coords), models.flow.latent_mean.shape[0])
-    z = flow.sample(velocity, shape, steps, generator, device=dev, items=1, temperature=temperature)
-    d, s = models.nvf_vae.decode(lat.with_feats(models.flow.denormalise(z)), pyr, x.feats[:, 0] * SDF_SCALE)
-    t = (d * (s ** 2)[:, None]).double().cpu().numpy()
-    return reorder(t, x.coords[:, 1:].cpu().numpy(), coords)
+def _sample_view(nets, coords, R, sdf, faces, quad_ratio, steps, generator, temperature):
+    """Offsets ``(n,3) float64`` of one view on band voxels ``coords`` sorted by key."""
+    band, latent = nets.encode_sdf(coords, R, sdf)
+    noise = generator.standard_normal((len(latent), nets.latent_channels), dtype=np.float32)
+    z = flow.integrate(lambda z, i: nets.velocity(z, latent, band, i, faces, quad_ratio),
+                       nets.array(noise * np.float32(temperature)), steps)
+    return nets.decode_offsets(z, band, sdf)
 
 
 def reorder(values: np.ndarray, have: np.ndarray, want: np.ndarray) -> np.ndarray:
@@ -154,7 +238,7 @@ def reorder(values: np.ndarray, have: np.ndarray, want: np.ndarray) -> np.ndarra
 
 
 def predict_nvf(models: Models, sdf, faces: int, quad_ratio: float, steps: int | None,
-                generator: torch.Generator, temperature: float | None = None,
+                generator: np.random.Generator, temperature: float | None = None,
                 views: int | None = None) -> NVFGrid:
     """NVF grid for band ``sdf`` (at ``models.resolution``) under the conditions
     (:func:`sample_offsets` at the band's voxels)."""

@@ -108,7 +108,8 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
     from .generate import reorder, sample_offsets
     from .sparse import SparseVoxels
     from .train import SDF_SCALE, batch
-    dev = models.device
+    tn = models.torch_networks()
+    dev = tn.device
     per = {p: [] for p in PREDICTORS}
     err = []
     for k, smp in enumerate(samples):
@@ -118,13 +119,13 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
         xs, xn, _ = batch(samples, [k], "NVFVAE", models.resolution)
         xs = SparseVoxels(xs.coords.to(dev), xs.feats.to(dev), xs.resolution)
         xn = SparseVoxels(xn.coords.to(dev), xn.feats.to(dev), xn.resolution)
-        y, _ = models.sdf_ae(xs)
+        y, _ = tn.sdf_ae(xs)
         err.append(float((y.feats - xs.feats).abs().mean()) * SDF_SCALE)
-        mean, _, h, pyr = models.nvf_vae.encode(xn)
-        d, sq = models.nvf_vae.decode(h.with_feats(mean), pyr, xn.feats[:, 4])
+        mean, _, h, pyr = tn.nvf_vae.encode(xn)
+        d, sq = tn.nvf_vae.decode(h.with_feats(mean), pyr, xn.feats[:, 4])
         C = smp["coords"].astype(np.int64)
         out = reorder((d * (sq ** 2)[:, None]).double().cpu().numpy(), xn.coords[:, 1:].cpu().numpy(), C)
-        g = torch.Generator().manual_seed(seed + k)
+        g = np.random.default_rng(seed + k)
         model = sample_offsets(models, C, smp["sdf"], int(smp["faces"]), float(smp["quad_ratio"]), steps, g,
                                temperature, views)
         for name, pred in (("model", model), ("vae", out), ("closest point", qp),

@@ -5,7 +5,9 @@ constructor's keyword arguments), ``sha256`` (of the safetensors file) and free
 metadata (resolution, training data, steps, hardware). Loading rebuilds the model by
 name from its config and refuses — with a :class:`TriflowError` — a missing file, a
 checksum that does not match, a file safetensors cannot parse, or an unknown class.
-Nothing is ever unpickled.
+Nothing is ever unpickled. Importing this module needs no torch: the checks
+(:func:`checked_files`) serve the torch loader here and the numpy runtime
+(:mod:`.runtime`) alike.
 """
 
 from __future__ import annotations
@@ -13,9 +15,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-
-import torch
-from safetensors.torch import load_file, save_file
 
 from ..errors import TriflowError
 
@@ -37,8 +36,11 @@ def sha256_file(path: str) -> str:
     return h.hexdigest()
 
 
-def save(model: torch.nn.Module, directory: str, name: str, args: dict, **meta) -> str:
-    """Write ``directory/name.safetensors`` and ``name.json``; returns the sha256."""
+def save(model, directory: str, name: str, args: dict, **meta) -> str:
+    """Write ``directory/name.safetensors`` and ``name.json`` of a torch ``model``; returns
+    the sha256."""
+    from safetensors.torch import save_file
+
     cls = type(model).__name__
     if REGISTRY.get(cls) is not type(model):
         raise TriflowError(f"{cls} is not a registered model class")
@@ -52,8 +54,10 @@ def save(model: torch.nn.Module, directory: str, name: str, args: dict, **meta) 
     return digest
 
 
-def load(directory: str, name: str, device="cpu") -> tuple[torch.nn.Module, dict]:
-    """Rebuild and load a checkpoint after checking its sha256. Returns (model, config)."""
+def checked_files(directory: str, name: str) -> tuple[dict, str]:
+    """``(config, safetensors path)`` of checkpoint ``name`` once its file matches the
+    recorded sha256; a :class:`TriflowError` for a missing or unreadable pair or a
+    mismatch."""
     js = os.path.join(directory, f"{name}.json")
     st = os.path.join(directory, f"{name}.safetensors")
     if not (os.path.isfile(js) and os.path.isfile(st)):
@@ -61,13 +65,24 @@ def load(directory: str, name: str, device="cpu") -> tuple[torch.nn.Module, dict
     try:
         with open(js) as fh:
             cfg = json.load(fh)
-        cls_name, args, want = cfg["class"], cfg["args"], cfg["sha256"]
+        want = cfg["sha256"]
+        if not (isinstance(cfg["class"], str) and isinstance(cfg["args"], dict)):
+            raise TypeError("class must be a name and args an object")
     except (ValueError, KeyError, TypeError) as exc:
         raise TriflowError(f"model '{name}': unreadable config {js} ({exc})") from None
     got = sha256_file(st)
     if got != want:
         raise TriflowError(f"model '{name}': {st} does not match its recorded sha256 "
                            f"(expected {want[:12]}…, got {got[:12]}…); refusing to load it")
+    return cfg, st
+
+
+def load(directory: str, name: str, device="cpu"):
+    """Rebuild and load a torch checkpoint after checking its sha256. Returns (model, config)."""
+    from safetensors.torch import load_file
+
+    cfg, st = checked_files(directory, name)
+    cls_name, args = cfg["class"], cfg["args"]
     cls = REGISTRY.get(cls_name)
     if cls is None:
         raise TriflowError(f"model '{name}': unknown model class {cls_name!r}")

@@ -11,9 +11,9 @@ from triflow.extraction import metrics
 from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
-from triflow.model.generate import check_views, load_models, pick_device, predict_nvf, sample_offsets
-from triflow.retopo import (check_conditions, check_temperature, check_tolerance, check_up, lods, retopo,
-                            tolerance_arg)
+from triflow.model.generate import (check_temperature, check_views, load_models, pick_device, predict_nvf,
+                                    sample_offsets)
+from triflow.retopo import check_conditions, check_tolerance, check_up, lods, retopo, tolerance_arg
 
 
 @pytest.fixture(scope="module")
@@ -41,28 +41,28 @@ def _band(R=32):
 def test_sampler_is_deterministic_per_seed(tiny):
     models = load_models(tiny, "cpu")
     V, F, sdf = _band()
-    a = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3))
-    b = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3))
-    c = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(4))
+    a = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(3))
+    b = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(3))
+    c = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(4))
     assert np.array_equal(a.targets, b.targets)
     assert not np.allclose(a.targets, c.targets)
     assert np.array_equal(a.coords, sdf.coords) and np.isfinite(a.targets).all()
     # the conditions reach the field
-    d = predict_nvf(models, sdf, 4000, 0.9, 4, torch.Generator().manual_seed(3))
+    d = predict_nvf(models, sdf, 4000, 0.9, 4, np.random.default_rng(3))
     assert not np.allclose(a.targets, d.targets)
     # temperature 0 starts from zero: the seed no longer matters; 0.5 lies in between
-    z3 = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3), temperature=0.0)
-    z4 = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(4), temperature=0.0)
+    z3 = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(3), temperature=0.0)
+    z4 = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(4), temperature=0.0)
     assert np.array_equal(z3.targets, z4.targets)
-    h = predict_nvf(models, sdf, 44, 0.9, 4, torch.Generator().manual_seed(3), temperature=0.5)
+    h = predict_nvf(models, sdf, 44, 0.9, 4, np.random.default_rng(3), temperature=0.5)
     assert not np.allclose(h.targets, a.targets) and not np.allclose(h.targets, z3.targets)
     assert models.temperature == 1.0 and models.steps == 25   # these weights record neither
     # steps=None: the weights' own sampling steps
     models.steps = 4
-    n = predict_nvf(models, sdf, 44, 0.9, None, torch.Generator().manual_seed(3))
+    n = predict_nvf(models, sdf, 44, 0.9, None, np.random.default_rng(3))
     assert np.array_equal(n.targets, a.targets)
     models.steps = 2
-    assert not np.allclose(predict_nvf(models, sdf, 44, 0.9, None, torch.Generator().manual_seed(3)).targets,
+    assert not np.allclose(predict_nvf(models, sdf, 44, 0.9, None, np.random.default_rng(3)).targets,
                            a.targets)
 
 
@@ -76,7 +76,7 @@ def test_views_average_mirrors_into_a_mirror_symmetric_sampler(tiny):
     R, C = 32, np.asarray(sdf.coords, np.int64)
 
     def offsets(coords, views):
-        return sample_offsets(models, coords, sdf.values, 44, 0.9, 2, torch.Generator().manual_seed(0),
+        return sample_offsets(models, coords, sdf.values, 44, 0.9, 2, np.random.default_rng(0),
                               temperature=0.0, views=views)
 
     plain = offsets(C, None)
@@ -152,14 +152,21 @@ def test_conditions_and_devices_are_checked(tiny):
     if not torch.cuda.is_available():
         with pytest.raises(TriflowError, match="not available"):
             pick_device("cuda")
-    assert pick_device("cpu").type == "cpu"
+    assert pick_device("cpu") == "cpu" and pick_device("torch-cpu") == "torch-cpu"
 
 
-def _same_on(device, tiny):
+def _same_on(device, tiny, tol=1e-2):
     V, F, sdf = _band()
-    cpu = predict_nvf(load_models(tiny, "cpu"), sdf, 44, 0.9, 3, torch.Generator().manual_seed(0))
-    dev = predict_nvf(load_models(tiny, device), sdf, 44, 0.9, 3, torch.Generator().manual_seed(0))
-    assert np.abs(cpu.targets - dev.targets).max() < 1e-2
+    cpu = predict_nvf(load_models(tiny, "cpu"), sdf, 44, 0.9, 3, np.random.default_rng(0), views=4)
+    dev = predict_nvf(load_models(tiny, device), sdf, 44, 0.9, 3, np.random.default_rng(0), views=4)
+    assert np.abs(cpu.targets - dev.targets).max() < tol
+
+
+def test_the_numpy_runtime_matches_torch(tiny):
+    """The CPU device runs the bundled numpy runtime; torch on the CPU gives the same field
+    (to float32 rounding) from the same seed, noise and all."""
+    assert type(load_models(tiny, "cpu").nets).__module__.endswith("model.runtime")
+    _same_on("torch-cpu", tiny, tol=1e-4)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
@@ -259,7 +266,9 @@ def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):
         torch.manual_seed(1)
         weights.save(nets.NVFVAE(**a), str(tmp_path), "nvf_vae", a, resolution=32, faces_range=[50, 5000])
     models = load_models(str(tmp_path), "cpu")
-    assert models.nvf_vae.geo is not None
+    assert models.nets.geometry
     V, F, sdf = _band()
-    g = predict_nvf(models, sdf, 200, 0.9, 2, torch.Generator().manual_seed(0))
+    g = predict_nvf(models, sdf, 200, 0.9, 2, np.random.default_rng(0))
     assert g.targets.shape == (len(sdf.coords), 3) and np.isfinite(g.targets).all()
+    t = predict_nvf(load_models(str(tmp_path), "torch-cpu"), sdf, 200, 0.9, 2, np.random.default_rng(0))
+    assert np.abs(g.targets - t.targets).max() < 1e-4          # the numpy runtime's skip path is torch's

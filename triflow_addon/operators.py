@@ -113,8 +113,8 @@ class _TriflowOperator:
     def _threads(context):
         pr = prefs.get(context)
         if pr is not None and pr.threads:
-            import torch
-            torch.set_num_threads(int(pr.threads))
+            from ..model.generate import set_threads
+            set_threads(int(pr.threads))
 
     # -- modal path -----------------------------------------------------------------
     def invoke(self, context, event):
@@ -127,7 +127,8 @@ class _TriflowOperator:
             return {"CANCELLED"}
         pr = prefs.get(context)
         self._python = bpy.path.abspath(pr.external_python) if pr and pr.external_python else None
-        self._env = dict(os.environ, TRIFLOW_THREADS=str(pr.threads)) if pr and pr.threads else None
+        n = str(pr.threads) if pr and pr.threads else None
+        self._env = dict(os.environ, TRIFLOW_THREADS=n, OMP_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n) if n else None
         self._results, self._job = [], None
         self._start_next()
         wm = context.window_manager

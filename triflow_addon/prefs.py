@@ -9,19 +9,18 @@ from __future__ import annotations
 import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
+from . import props
+
 ADDON = __package__.rpartition(".")[0]
 
 
 class TriflowPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON
 
-    device: EnumProperty(name="Default Device", default="AUTO",
-                         items=[("AUTO", "Auto", "CUDA, then MPS, then CPU"), ("CPU", "CPU", ""),
-                                ("CUDA", "CUDA", "NVIDIA (needs a CUDA torch: see External Python)"),
-                                ("MPS", "MPS", "Apple GPU")],
+    device: EnumProperty(name="Default Device", default="AUTO", items=props.DEVICE_ITEMS,
                          description="Used when the panel's device is Auto")
     threads: IntProperty(name="Threads", default=0, min=0, max=256,
-                         description="CPU threads for the model (0 = all)")
+                         description="CPU threads for the model and the extraction (0 = all)")
     external_python: StringProperty(
         name="External Python", subtype="FILE_PATH",
         description="A Python with a CUDA torch and this package installed; jobs then run there")

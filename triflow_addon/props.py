@@ -11,24 +11,16 @@ import math
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-_DEVICES = None
-
-
-def device_items(self, context):
-    """``auto`` plus what torch reports (imported on first use, never at register)."""
-    global _DEVICES
-    if _DEVICES is None:
-        items = [("AUTO", "Auto", "CUDA, then MPS, then CPU"), ("CPU", "CPU", "The processor")]
-        try:
-            import torch
-            if torch.cuda.is_available():
-                items.append(("CUDA", f"CUDA ({torch.cuda.get_device_name(0)})", "NVIDIA GPU"))
-            if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-                items.append(("MPS", "MPS (Apple GPU)", "Metal"))
-        except ImportError:
-            pass
-        _DEVICES = items
-    return _DEVICES
+#: Devices the panel offers; none of them imports anything to be listed (the UI thread
+#: never loads torch). CPU is the bundled numpy runtime; a GPU needs a torch built with
+#: it, in Blender's Python or in the External Python of the preferences; a job asked for
+#: a GPU that is not there fails with a message that says so.
+DEVICE_ITEMS = [
+    ("AUTO", "Auto", "A GPU where a torch with CUDA or MPS is installed, else the CPU"),
+    ("CPU", "CPU", "The processor (the bundled runtime, no torch needed)"),
+    ("CUDA", "CUDA", "NVIDIA GPU (needs a CUDA torch: see External Python in the preferences)"),
+    ("MPS", "MPS", "Apple GPU (needs torch in Blender's Python or the External Python)"),
+]
 
 
 class TriflowSettings(bpy.types.PropertyGroup):
@@ -37,7 +29,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
     quad_ratio: FloatProperty(name="Quad Ratio", default=0.95, min=0.0, max=1.0)
     resolution: IntProperty(name="Resolution", default=256, min=64, max=512,
                             description="Extraction grid (voxels per side)")
-    device: EnumProperty(name="Device", items=device_items)
+    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
+                         description="Where the networks run (Auto: the preferences' Default Device)")
     seed: IntProperty(name="Seed", default=0, min=0)
     tau: FloatProperty(name="τ (root threshold)", default=0.5, min=0.05, max=4.0,
                        description="Root threshold in voxels")
