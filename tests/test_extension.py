@@ -1,27 +1,30 @@
-"""The Blender extension zip, end to end (slow: a few minutes the first time).
+"""The Blender extension zips, end to end, in the oldest and the newest Blender (slow: a few
+minutes the first time).
 
-1. ``tools/build_extension.py --platforms linux-x64`` builds the zip into a temporary folder
-   with Blender's own builder (wheels are cached in ``out/wheels`` so a re-run downloads
-   nothing; the Linux torch wheel alone is ~180 MB) and Blender's ``blender_ext.py validate``
-   accepts it; the zip holds the run-time tree and its wheels, no dev files, no numpy.
-2. In a clean venv that has only ``bpy`` (and what bpy itself pulls in: numpy, requests,
-   zstandard, cython; cached in ``out/extension-test/blender-venv``), a child Blender with a
-   throw-away user directory (``BLENDER_USER_*`` and ``HOME`` in the temporary folder, so
-   ``~/.config/blender`` is never touched) installs the zip with
+1. ``tools/build_extension.py --platforms linux-x64`` builds the two linux zips (Blender 4.2-5.0,
+   Python 3.11; Blender 5.1+, Python 3.13) into a temporary folder with Blender's own builder
+   (wheels are cached in ``out/wheels`` so a re-run downloads nothing) and Blender's
+   ``blender_ext.py validate`` accepts them; each zip holds the run-time tree and its own
+   Python's wheels, no dev files, no numpy, no torch, and says which Blenders it serves.
+2. For each Blender in :data:`BLENDERS` — bpy 4.2 LTS on Python 3.11 and bpy 5.3 on Python
+   3.13 — a clean venv that has only ``bpy`` (and what bpy itself pulls in; cached in
+   ``out/extension-test/bpy-<version>``, made from nothing by the first run) runs a child Blender
+   with a throw-away user directory (``BLENDER_USER_*`` and ``HOME`` in the temporary folder, so
+   ``~/.config/blender`` is never touched) that installs its zip with
    ``bpy.ops.extensions.package_install_files(..., enable_on_install=True)``. The add-on is
-   enabled, its operators (``triflow.retopologize``, ``triflow.generate_lods``,
-   ``triflow.transfer_topology``) and panel (``TRIFLOW_PT_main``) are registered, torch,
-   numba, llvmlite, igl, mcubes, scipy, trimesh and safetensors come from the extension's
-   wheels (Blender's ``extensions/.local/lib/python3.11/site-packages``) while numpy stays
-   Blender's own, a small ``retopo`` runs on the bundled weights, and after
+   enabled without loading anything heavy (no numba, scipy or llvmlite until the first job), its
+   operators and panel are registered, numba, llvmlite, igl, scipy, trimesh and networkx come from
+   the extension's wheels while numpy stays Blender's own and torch is nowhere, the operator
+   retopologizes Suzanne on the bundled weights (the numpy runtime), and after
    ``preferences.addon_disable`` the operators and panel are gone.
 
-Set ``TRIFLOW_EXT_CACHE`` to keep the wheel cache and the bpy venv somewhere other than
-``out/``.
+A Blender whose Python is not on this machine is skipped with the reason. Set
+``TRIFLOW_EXT_CACHE`` to keep the wheel cache and the bpy venvs somewhere other than ``out/``.
 """
 
 from __future__ import annotations
 
+import glob
 import importlib.util
 import json
 import os
@@ -41,12 +44,18 @@ CACHE = Path(os.environ.get("TRIFLOW_EXT_CACHE", ROOT / "out"))
 PLATFORM = "linux-x64"
 OPERATORS = ("retopologize", "generate_lods", "transfer_topology")
 PANEL = "TRIFLOW_PT_main"
-BUNDLED = ("torch", "numba", "llvmlite", "igl", "mcubes", "scipy", "trimesh", "safetensors", "networkx",
-           "typing_extensions")
+BUNDLED = ("numba", "llvmlite", "igl", "scipy", "trimesh", "networkx")
+HEAVY = ("numba", "llvmlite", "scipy", "igl", "torch")
 BLENDER_SHIPS = ("numpy", "requests", "certifi", "charset_normalizer", "idna", "urllib3", "zstandard", "cython")
+#: (Python, bpy pin, what else the venv needs to look like that Blender: 4.2 ships numpy 1.26),
+#: the zip's tag and its Blender version range.
+BLENDERS = {
+    "4.2": ("3.11", "bpy==4.2.23", ["numpy==1.26.4"], "blender-4.2-5.0", ("4.2.0", "5.1.0")),
+    "5.3": ("3.13", "bpy==5.3.1", [], "blender-5.1", ("5.1.0", None)),
+}
 
 pytestmark = [
-    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="builds and installs the linux-x64 zip"),
+    pytest.mark.skipif(not sys.platform.startswith("linux"), reason="builds and installs the linux-x64 zips"),
     pytest.mark.skipif(importlib.util.find_spec("bpy") is None,
                        reason="needs the bpy module (Blender's builder ships with it): make setup"),
 ]
@@ -55,12 +64,6 @@ pytestmark = [
 def _manifest() -> dict:
     with open(ROOT / "blender_manifest.toml", "rb") as fh:
         return tomllib.load(fh)
-
-
-def _bpy_pin() -> str:
-    with open(ROOT / "pyproject.toml", "rb") as fh:
-        extras = tomllib.load(fh)["project"]["optional-dependencies"]
-    return next(r for r in extras["blender"] if r.startswith("bpy=="))
 
 
 def _blender_ext() -> Path:
@@ -75,6 +78,23 @@ def _tail(text: str, n: int = 6000) -> str:
     return text if len(text) <= n else "...\n" + text[-n:]
 
 
+def _python(version: str) -> str | None:
+    """A CPython ``version`` ("3.13") on this machine: this one, one on PATH, or pyenv's."""
+    if "{}.{}".format(*sys.version_info[:2]) == version:
+        return sys.executable
+    cands = [shutil.which(f"python{version}")]
+    cands += sorted(glob.glob(os.path.expanduser(f"~/.pyenv/versions/{version}*/bin/python{version}")))
+    for c in cands:
+        if c and subprocess.run([c, "-c", "import venv"], capture_output=True).returncode == 0:
+            return c
+    return None
+
+
+def _zip(out: Path, tag: str) -> Path:
+    m = _manifest()
+    return out / f"{m['id']}-{m['version']}-{tag}-{PLATFORM.replace('-', '_')}.zip"
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     out = tmp_path_factory.mktemp("extension")
@@ -82,26 +102,26 @@ def built(tmp_path_factory):
                         "--out", str(out), "--wheel-cache", str(CACHE / "wheels")],
                        capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, _tail(r.stdout + r.stderr)
-    m = _manifest()
-    z = out / f"{m['id']}-{m['version']}-{PLATFORM.replace('-', '_')}.zip"
-    assert z.is_file(), r.stdout
-    assert sorted(out.glob("*.zip")) == [z]           # only the platform that was asked for
-    yield z, r.stdout
-    shutil.rmtree(out, ignore_errors=True)            # ~300 MB; pytest keeps its last 3 runs
+    zips = {b: _zip(out, spec[3]) for b, spec in BLENDERS.items()}
+    assert sorted(out.glob("*.zip")) == sorted(zips.values()), r.stdout   # only the platform asked for
+    yield zips, r.stdout
+    shutil.rmtree(out, ignore_errors=True)
 
 
-@pytest.fixture(scope="module")
-def blender_python():
-    """A venv with bpy and nothing of ours (cached; rebuilt when its stamp is missing)."""
-    pin = _bpy_pin()
-    venv = CACHE / "extension-test" / "blender-venv"
+def _blender_python(blender: str) -> Path:
+    """A venv with that Blender's bpy and nothing of ours (cached; rebuilt without its stamp)."""
+    version, pin, extra, _, _ = BLENDERS[blender]
+    base = _python(version)
+    if base is None:
+        pytest.skip(f"no Python {version} on this machine for bpy {blender} (pyenv install {version})")
+    venv = CACHE / "extension-test" / pin.replace("==", "-")
     py = venv / "bin" / "python"
-    stamp = venv / f".ready-{pin.replace('==', '-')}"
+    stamp = venv / f".ready-{'-'.join([pin, *extra]).replace('==', '-')}"
     if not stamp.exists():
         shutil.rmtree(venv, ignore_errors=True)
         venv.parent.mkdir(parents=True, exist_ok=True)
-        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
-        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", pin],
+        subprocess.run([base, "-m", "venv", str(venv)], check=True, timeout=300)
+        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", pin, *extra],
                            capture_output=True, text=True, timeout=1800)
         assert r.returncode == 0, _tail(r.stdout + r.stderr)
         stamp.write_text(pin + "\n")
@@ -115,23 +135,28 @@ def blender_python():
     return py
 
 
-def test_zip_validates(built):
-    z, log = built
-    assert "Success parsing TOML" in log             # the build script validated it already
-    r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(z)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and "Success parsing TOML" in r.stdout, r.stdout + r.stderr
+def test_zips_validate(built):
+    zips, log = built
+    assert log.count("Success parsing TOML") >= 2     # the build script validated them already
+    for z in zips.values():
+        r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(z)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "Success parsing TOML" in r.stdout, r.stdout + r.stderr
+        assert z.stat().st_size <= 120 * 2 ** 20, f"{z.name}: {z.stat().st_size / 2 ** 20:.1f} MiB"
 
 
-def test_zip_contents(built):
-    z, _ = built
+@pytest.mark.parametrize("blender", sorted(BLENDERS))
+def test_zip_contents(built, blender):
+    version, _, _, _, (vmin, vmax) = BLENDERS[blender]
+    z = built[0][blender]
     with zipfile.ZipFile(z) as zf:
         names = zf.namelist()
         manifest = tomllib.loads(zf.read("blender_manifest.toml").decode("utf-8"))
+    assert manifest["blender_version_min"] == vmin and manifest.get("blender_version_max") == vmax
     name_set = set(names)
     for need in ("__init__.py", "__main__.py", "errors.py", "retopo.py", "tasks.py", "examples.py",
-                 "extraction/__init__.py", "extraction/pipeline.py", "model/__init__.py", "model/split.csv",
-                 "configs/flow.json", "configs/nvf_vae.json", "configs/sdf_ae.json",
+                 "extraction/__init__.py", "extraction/pipeline.py", "model/__init__.py", "model/runtime.py",
+                 "model/split.csv", "configs/flow.json", "configs/nvf_vae.json", "configs/sdf_ae.json",
                  *(f"weights/{n}.{ext}" for n in ("flow", "nvf_vae", "sdf_ae") for ext in ("safetensors", "json"))):
         assert need in name_set, need
     assert any(n.startswith("triflow_addon/") for n in names)
@@ -139,23 +164,22 @@ def test_zip_contents(built):
                      r"|(^|/)__pycache__/|\.pyc$|\.egg-info/|\.ckpt\.pt$|(^|/)\.")
     assert not [n for n in names if dev.search(n)]
 
-    # wheels: exactly the generated list, all for this platform, CPython 3.11, never numpy
+    # wheels: exactly the generated list, all for this platform and Python, never numpy or torch
     wheels = sorted(n for n in names if n.endswith(".whl"))
     assert all(n.startswith("wheels/") for n in wheels)
     generated = manifest["build"]["generated"]
     assert generated["platforms"] == [PLATFORM]
     assert sorted(w.removeprefix("./") for w in generated["wheels"]) == wheels
+    tag = "cp" + version.replace(".", "")
     dists = {}
     for w in wheels:
         parts = Path(w).name[:-4].split("-")
-        name, version, py, abi, plat = parts[0].lower(), parts[1], parts[-3], parts[-2], parts[-1]
-        dists[name] = version
+        name, ver, py, abi, plat = parts[0].lower(), parts[1], parts[-3], parts[-2], parts[-1]
+        dists[name] = ver
         assert plat == "any" or "linux" in plat, w
-        assert (py, abi) in {("cp311", "cp311"), ("py3", "none")} or abi == "abi3", w
-    assert set(dists) == {"torch", "numba", "llvmlite", "scipy", "libigl", "pymcubes", "trimesh", "safetensors",
-                          "networkx", "typing_extensions"}
+        assert (py, abi) in {(tag, tag), ("py3", "none")} or abi == "abi3", w
+    assert set(dists) == {"numba", "llvmlite", "scipy", "libigl", "trimesh", "networkx"}
     assert not set(dists) & set(BLENDER_SHIPS)
-    assert dists["torch"].endswith("+cpu")           # never PyPI's CUDA build
     assert manifest["permissions"] == {"files": "Import/export meshes, read model weights"}
     assert manifest["license"][0] == "SPDX:GPL-3.0-or-later"
 
@@ -164,7 +188,7 @@ CHILD = r'''
 import importlib, importlib.util, json, os, sys, time, traceback
 
 zip_path, result_path = sys.argv[1], sys.argv[2]
-OPS, PANEL, BUNDLED, MOD = json.loads(sys.argv[3])
+OPS, PANEL, BUNDLED, MOD, HEAVY = json.loads(sys.argv[3])
 R = {}
 
 
@@ -202,6 +226,8 @@ guard("install", lambda: sorted(bpy.ops.extensions.package_install_files(
     filepath=zip_path, repo="user_default", enable_on_install=True)))
 R["install_s"] = time.time() - t0
 R["enabled"] = MOD in bpy.context.preferences.addons
+R["heavy_after_enable"] = sorted(m for m in HEAVY if m in sys.modules)
+R["torch_findable"] = importlib.util.find_spec("torch") is not None
 guard("addon_check", lambda: list(addon_utils.check(MOD)))
 R["after_install"] = ops_now()
 R["package_file"] = getattr(sys.modules.get(MOD), "__file__", None)
@@ -219,23 +245,25 @@ dump()
 
 
 def smoke():
-    # the jobs behind the operators, on the bundled weights, through the installed package
-    pkg = importlib.import_module(MOD)
-    examples = importlib.import_module(MOD + ".examples")
-    meshfile = importlib.import_module(MOD + ".extraction.meshfile")
-    tasks = importlib.import_module(MOD + ".tasks")
+    # Suzanne through the operator, on the bundled weights, then the transfer job
     t = time.time()
+    bpy.ops.mesh.primitive_monkey_add()
+    src = bpy.context.active_object
+    mod = src.modifiers.new("sub", "SUBSURF")
+    mod.levels = 2
+    bpy.ops.object.modifier_apply(modifier=mod.name)
+    s = bpy.context.scene.triflow
+    s.faces, s.resolution = 800, 128
+    before = set(bpy.data.objects)
+    res = sorted(bpy.ops.triflow.retopologize())
+    made = [o for o in bpy.data.objects if o not in before]
+    out = {"operator": res, "made": [o.name for o in made],
+           "faces": [len(o.data.polygons) for o in made], "source_faces": len(src.data.polygons)}
+    examples = importlib.import_module(MOD + ".examples")
+    tasks = importlib.import_module(MOD + ".tasks")
     guide_V, guide_F = examples.beveled_cube()
     V, F = examples.sculpted(guide_V, guide_F, subdivisions=3, seed=0)
-    path = os.path.join(os.getcwd(), "dense.ply")
-    meshfile.write_mesh(path, V, F)
-    V, F = meshfile.read_mesh(path)
-    out = {"package": pkg.__file__}
-    r = tasks.run_task("retopo", {"faces": 300, "resolution": 64, "steps": 5, "device": "cpu"},
-                       {"V": V, "F": F})
-    out["retopo_faces"] = int(len(r["F"]))
-    r = tasks.run_task("transfer", {"resolution": 64},
-                       {"guide_V": guide_V, "guide_F": guide_F, "V": V, "F": F})
+    r = tasks.run_task("transfer", {"resolution": 64}, {"guide_V": guide_V, "guide_F": guide_F, "V": V, "F": F})
     out["transfer_faces"] = int(len(r["F"]))
     out["seconds"] = time.time() - t
     return out
@@ -252,8 +280,10 @@ print("CHILD DONE")
 '''
 
 
-def test_installs_enables_and_disables_in_clean_blender(built, blender_python, tmp_path):
-    z, _ = built
+@pytest.mark.parametrize("blender", sorted(BLENDERS))
+def test_installs_enables_and_disables_in_clean_blender(built, blender, tmp_path):
+    blender_python = _blender_python(blender)
+    z = built[0][blender]
     m = _manifest()
     mod = f"bl_ext.user_default.{m['id']}"
     user = tmp_path / "blender-user"
@@ -280,7 +310,7 @@ def test_installs_enables_and_disables_in_clean_blender(built, blender_python, t
     work = tmp_path / "cwd"
     work.mkdir()
     r = subprocess.run([str(blender_python), str(script), str(z), str(result),
-                        json.dumps([list(OPERATORS), PANEL, list(BUNDLED), mod])],
+                        json.dumps([list(OPERATORS), PANEL, list(BUNDLED), mod, list(HEAVY)])],
                        cwd=work, env=env, capture_output=True, text=True, timeout=1800)
     log = _tail(r.stdout + r.stderr)
     assert result.exists(), f"child Blender died (exit {r.returncode}):\n{log}"
@@ -298,6 +328,9 @@ def test_installs_enables_and_disables_in_clean_blender(built, blender_python, t
     assert R["package_file"] and R["package_file"].startswith(ext_root + os.sep), show
     assert R["enabled"], "the add-on did not enable (register() failed?)" + show
     assert R["after_install"] == {"ops": sorted(OPERATORS), "panel": True}, show
+    assert R["python"][:2] == [int(x) for x in BLENDERS[blender][0].split(".")], show
+    assert R["heavy_after_enable"] == [], show        # enabling loads no numba, scipy, igl or torch
+    assert not R["torch_findable"], show
 
     # the bundled wheels serve the heavy imports, Blender's numpy stays
     site = R["site"] + os.sep
@@ -310,7 +343,9 @@ def test_installs_enables_and_disables_in_clean_blender(built, blender_python, t
 
     # the pipeline runs inside Blender on the bundled weights and wheels
     smoke = R["smoke"]
-    assert "error" not in smoke and smoke["retopo_faces"] >= 4 and smoke["transfer_faces"] >= 4, show
+    assert "error" not in smoke and smoke["operator"] == ["FINISHED"], show
+    assert len(smoke["made"]) == 1 and 100 <= smoke["faces"][0] <= 800, show
+    assert smoke["transfer_faces"] >= 4, show
 
     # disable: the classes go away
     assert R["disable"] == ["FINISHED"] and not R["enabled_after_disable"], show
