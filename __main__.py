@@ -116,7 +116,9 @@ def main(argv=None) -> int:
                         "(with --max-faces N --faces N: the Blender panel's budget)")
     r.add_argument("--quad-ratio", type=float, default=0.95, help="target quad ratio in [0, 1]")
     r.add_argument("--resolution", type=int, default=256, help="extraction grid")
-    r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps"])
+    r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps", "torch-cpu"],
+                   help="cpu: the bundled numpy runtime; cuda, mps: torch (auto: a GPU torch has, else cpu); "
+                        "torch-cpu: torch on the CPU, the reference")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     r.add_argument("--temperature", type=float, default=None,
