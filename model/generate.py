@@ -23,7 +23,9 @@ networks' time. The training meshes are y-up, so for them the y mirror is upside
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +47,6 @@ DEVICES = ("auto", "cpu", "cuda", "mps", "torch-cpu")
 
 def _torch_gpus() -> list[str]:
     """The torch GPU devices usable here (none where torch is not installed)."""
-    import importlib.util
     if importlib.util.find_spec("torch") is None:
         return []
     import torch
@@ -71,17 +72,15 @@ def pick_device(name: str = "auto") -> str:
 
 
 def set_threads(n: int) -> None:
-    """Run the CPU work on ``n`` threads: numba's kernels and, where torch is installed,
-    torch's. The numpy runtime's BLAS reads ``OMP_NUM_THREADS`` once, when numpy loads:
-    the worker process gets it in its environment (:mod:`triflow.triflow_addon.jobs`)."""
-    import importlib.util
-
+    """Run the CPU work on ``n`` threads: numba's kernels and, where torch is loaded,
+    torch's (it is not imported for this). The numpy runtime's BLAS reads
+    ``OMP_NUM_THREADS`` once, when numpy loads: the worker process gets it in its
+    environment (``triflow_addon/operators.py``)."""
     import numba
     n = max(1, int(n))
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-        torch.set_num_threads(n)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
 
 
 class TorchNetworks:
