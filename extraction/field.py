@@ -107,6 +107,20 @@ def transfer_to_proxy(grid: NVFGrid, Vp: np.ndarray, proxy_frame: Frame):
 
     Returns ``X (n,3) float64`` target positions in proxy voxel units and
     ``ids (n,) int64`` (−1 where the grid carries none).
+
+    >>> import trimesh
+    >>> from triflow.extraction.nvf import mesh_nvf
+    >>> from triflow.extraction.proxy import proxy_mesh
+    >>> from triflow.extraction.sdf import voxel_sdf
+    >>> box = trimesh.creation.box((2, 2, 2))
+    >>> sdf = voxel_sdf(box.vertices, box.faces, 32)
+    >>> t, vid = mesh_nvf(sdf.frame.to_voxel(box.vertices), box.faces, sdf.centres())
+    >>> grid = NVFGrid(sdf.coords, t, sdf.frame, vid)
+    >>> X, ids = transfer_to_proxy(grid, proxy_mesh(sdf)[0], sdf.frame)
+    >>> sorted(set(ids.tolist()))                 # every proxy vertex points at a box corner
+    [0, 1, 2, 3, 4, 5, 6, 7]
+    >>> float(np.abs(smooth_targets(grid).targets - grid.targets).max()) < 1e-9   # one target per region: kept
+    True
     """
     P = grid.frame.to_voxel(proxy_frame.to_world(Vp))
     R = grid.frame.resolution

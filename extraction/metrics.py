@@ -294,6 +294,9 @@ def edge_stats(F):
       ``n_edges``.
 
     Both ratios are 0.0 when there are no edges.
+
+    >>> edge_stats([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])        # a tetrahedron
+    {'n_edges': 6, 'nonmanifold_edge_ratio': 0.0, 'boundary_edge_ratio': 0.0}
     """
     F = _check_faces(F)
     if len(F) == 0:

@@ -99,6 +99,17 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t:
 
     ``grid=None`` is the control without a field: every proxy vertex its own region,
     so the QEM is a plain decimation to ``max_faces`` (which it then needs).
+
+    The exact field of a box gives the box back:
+
+    >>> import trimesh
+    >>> from triflow.extraction.nvf import mesh_nvf
+    >>> box = trimesh.creation.box((2, 2, 2))
+    >>> sdf = voxel_sdf(box.vertices, box.faces, 32)
+    >>> t, vid = mesh_nvf(sdf.frame.to_voxel(box.vertices), box.faces, sdf.centres())
+    >>> ex = extract(sdf, NVFGrid(sdf.coords, t, sdf.frame, vid))
+    >>> len(ex.V), len(ex.F), bool(np.abs(ex.V - box.vertices[ex.region_ids]).max() < 0.05)
+    (8, 12, True)
     """
     if tau <= 0 or not np.isfinite(tau):
         raise TriflowError(f"tau must be a positive number of voxels, got {tau}")

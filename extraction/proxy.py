@@ -31,7 +31,15 @@ SLAB = 64  # z-layers of cells per dense slab (memory: R² × (SLAB+1) × 8 byte
 
 
 def proxy_mesh(sdf: SparseSDF) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes of ``sdf`` at level 0 → ``V (n,3) float64`` voxel units, ``F (m,3) int64``."""
+    """Marching cubes of ``sdf`` at level 0 → ``V (n,3) float64`` voxel units, ``F (m,3) int64``.
+
+    >>> import trimesh
+    >>> from triflow.extraction.sdf import voxel_sdf
+    >>> box = trimesh.creation.box((2, 2, 2))
+    >>> Vp, Fp = proxy_mesh(voxel_sdf(box.vertices, box.faces, 32))
+    >>> len(Fp), trimesh.Trimesh(Vp, Fp, process=False).is_watertight
+    (5804, True)
+    """
     c = sdf.coords.astype(np.int64)
     lo = c.min(axis=0)
     hi = c.max(axis=0)
@@ -79,7 +87,13 @@ for _e, (_a, _b) in enumerate(_EDGES):
 def marching_cubes(vol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Level 0 of a dense ``vol (nx,ny,nz) float64`` (no value exactly 0): ``V (n,3)`` in
     index units and ``F (m,3) int64`` wound inward where ``vol`` is negative inside,
-    vertex for vertex and face for face as ``mcubes.marching_cubes(vol, 0.0)``."""
+    vertex for vertex and face for face as ``mcubes.marching_cubes(vol, 0.0)``.
+
+    >>> x, y, z = np.mgrid[:8, :8, :8]
+    >>> V, F = marching_cubes(np.sqrt((x - 3.5) ** 2 + (y - 3.5) ** 2 + (z - 3.5) ** 2) - 2.2)
+    >>> V.shape, F.shape
+    ((96, 3), (188, 3))
+    """
     shape = np.array(vol.shape)
     if (shape < 2).any():
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)

@@ -68,7 +68,19 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
                     cap_finish: float | None = None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
-    ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified."""
+    ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
+
+    A subdivided box whose vertices are labelled by their octant, each octant's target its
+    corner, collapses to the box:
+
+    >>> import trimesh
+    >>> m = trimesh.creation.box((2, 2, 2)).subdivide().subdivide()
+    >>> label = ((m.vertices > 0) * [4, 2, 1]).sum(axis=1)
+    >>> corner = np.where(m.vertices > 0, 1.0, -1.0)
+    >>> Vq, Fq, lab, rep = constrained_qem(m.vertices, m.faces, label, corner, (np.abs(m.vertices) == 1).all(1))
+    >>> len(m.vertices), len(Vq), len(Fq), bool(np.allclose(np.abs(Vq), 1))
+    (98, 8, 12, True)
+    """
     V = np.array(V, np.float64, copy=True)
     F = np.array(F, np.int64, copy=True)
     label = np.array(label, np.int64, copy=True)

@@ -74,6 +74,12 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
 
     Returns a :class:`SparseSDF` with voxels whose centre lies within
     :func:`~.meshin.band_half_width` voxels of the surface.
+
+    >>> import trimesh
+    >>> box = trimesh.creation.box((2, 2, 2))
+    >>> sdf = voxel_sdf(box.vertices, box.faces, 32)
+    >>> sdf.coords.shape, bool((sdf.values < 0).any() and (sdf.values > 0).any())
+    ((9280, 3), True)
     """
     V, F = check_mesh(V, F)
     if frame is None:

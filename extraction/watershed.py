@@ -53,7 +53,26 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = 0.5,
               ids: np.ndarray | None = None) -> Regions:
-    """Cluster proxy vertices into regions, one per predicted target vertex."""
+    """Cluster proxy vertices into regions, one per predicted target vertex.
+
+    ``V (n,3)``, ``F (m,3)``: the proxy; ``X (n,3)``: each vertex's target (proxy voxel
+    units); ``tau``: the root threshold (voxels); ``ids (n,)``: the target's vertex id.
+    A box's proxy with the box's exact field splits into the box's 8 corners:
+
+    >>> import trimesh
+    >>> from triflow.extraction.field import NVFGrid, transfer_to_proxy
+    >>> from triflow.extraction.nvf import mesh_nvf
+    >>> from triflow.extraction.proxy import proxy_mesh
+    >>> from triflow.extraction.sdf import voxel_sdf
+    >>> box = trimesh.creation.box((2, 2, 2))
+    >>> sdf = voxel_sdf(box.vertices, box.faces, 32)
+    >>> t, vid = mesh_nvf(sdf.frame.to_voxel(box.vertices), box.faces, sdf.centres())
+    >>> Vp, Fp = proxy_mesh(sdf)
+    >>> X, ids = transfer_to_proxy(NVFGrid(sdf.coords, t, sdf.frame, vid), Vp, sdf.frame)
+    >>> r = watershed(Vp, Fp, X, 0.5, ids)
+    >>> r.count, r.unreached, sorted(set(r.ids.tolist()))
+    (8, 0, [0, 1, 2, 3, 4, 5, 6, 7])
+    """
     n = len(V)
     indptr, nbr = vertex_adjacency(F, n)
     t = X - V

@@ -23,7 +23,9 @@ from triflow.extraction.watershed import watershed as run_watershed
 @pytest.mark.parametrize("mod", [meshin, nvf, sdf, proxy, field, watershed, qem, cleanup,
                                  fit, pipeline, metrics])
 def test_docstring_examples(mod):
+    """Each stage's docstring example runs as written; a module without one fails."""
     res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert res.attempted > 0, f"{mod.__name__} has no docstring example"
     assert res.failed == 0
 
 
