@@ -49,7 +49,7 @@ evaluate: setup
 	$(PY) tools/readme_eval.py out/eval --block validation40 \
 	    --command "python -m triflow.evaluate --limit 40 --seed 0 --out out/eval"
 
-# the bundled evaluation set (eval_meshes/, 4 artist meshes); rewrites the README's table and sheet
+# the bundled evaluation set (eval_meshes/, 4 artist meshes); rewrites docs/evaluation.md's table and sheet
 eval: setup
 	$(PY) -m triflow.evaluate eval_meshes --out out/eval-bundled
 	$(PY) tools/readme_eval.py out/eval-bundled --block bundled --command "make eval" \
