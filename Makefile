@@ -32,31 +32,31 @@ demo: setup
 # the mesh pack (all meshes, ~23 MiB) and the three networks, each resumable
 out/meshes.npz: | setup
 	mkdir -p out
-	$(PY) -m triflow.model.data pack $(DATA) $@
+	$(PY) -m triflow.training.data pack $(DATA) $@
 
 train: setup out/meshes.npz
-	$(PY) -m triflow.model.train configs/sdf_ae.json
-	$(PY) -m triflow.model.train configs/nvf_vae.json
-	$(PY) -m triflow.model.train configs/flow.json
-	$(PY) -m triflow.model.train configs/flow_continue.json
-	$(PY) -m triflow.model.train configs/flow_decoded.json
-	$(PY) -m triflow.model.train configs/flow_root.json
-	$(PY) -m triflow.model.train configs/flow_root_more.json
+	$(PY) -m triflow.training.train training/configs/sdf_ae.json
+	$(PY) -m triflow.training.train training/configs/nvf_vae.json
+	$(PY) -m triflow.training.train training/configs/flow.json
+	$(PY) -m triflow.training.train training/configs/flow_continue.json
+	$(PY) -m triflow.training.train training/configs/flow_decoded.json
+	$(PY) -m triflow.training.train training/configs/flow_root.json
+	$(PY) -m triflow.training.train training/configs/flow_root_more.json
 	cp out/flow-root-more/flow.safetensors out/flow-root-more/flow.json weights/
 
 evaluate: setup
-	$(PY) -m triflow.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
+	$(PY) -m triflow.evaluation.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval
 	$(PY) tools/readme_eval.py out/eval --block validation40 \
-	    --command "python -m triflow.evaluate --limit 40 --seed 0 --out out/eval"
+	    --command "python -m triflow.evaluation.evaluate --limit 40 --seed 0 --out out/eval"
 
 # the bundled evaluation set (eval_meshes/, 4 artist meshes); rewrites docs/evaluation.md's table and sheet
 eval: setup
-	$(PY) -m triflow.evaluate eval_meshes --out out/eval-bundled
+	$(PY) -m triflow.evaluation.evaluate eval_meshes --out out/eval-bundled
 	$(PY) tools/readme_eval.py out/eval-bundled --block bundled --command "make eval" \
 	    --sheet 0ad__skeletal_rhino
 
 bench: setup
-	$(PY) -m triflow.bench --out out/bench.md
+	$(PY) -m triflow.evaluation.bench --out out/bench.md
 
 clean:
 	rm -rf $(VENV) .numba_cache out
@@ -72,4 +72,4 @@ extension: setup
 # click-to-object time in Blender (bpy module) beside Decimate and QuadriFlow
 .PHONY: bench-blender
 bench-blender: setup
-	$(PY) -m triflow.triflow_addon.bench_blender --faces 500000 --target 5000 --out out/bench_blender.md
+	$(PY) -m triflow.triflow_addon.dev.bench_blender --faces 500000 --target 5000 --out out/bench_blender.md

@@ -20,10 +20,10 @@ from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_par
 from .extraction.sdf import thin_voxels, voxel_sdf
 
 
-#: default pull of the QEM towards the *sampled* targets. 0: the bundled model's targets
-#: are too rough to place vertices by (the 40 meshes of `make evaluate`, budget mode, with
-#: the surface fit: Chamfer 0.0133 at 0 against 0.0141 at 0.1); they still shape the regions.
-#: (An exact field, as in :func:`~.extraction.pipeline.transfer_topology`, keeps 0.1.)
+#: default pull of the QEM towards the *sampled* targets. 0: the learned targets are too
+#: rough to place vertices by, the surface fit places them better (measured in
+#: docs/experiments.md); they still shape the regions. (An exact field, as in
+#: :func:`~.extraction.pipeline.transfer_topology`, keeps 0.1.)
 LAMBDA_T = 0.0
 
 #: under a face cap, how far (RMS, in voxels of the *model* grid) one region's vertex may

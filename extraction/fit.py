@@ -20,7 +20,7 @@ of the mesh-fitting energy of Hoppe et al. (1993), each one Gauss–Newton step:
   between a quad's diagonals over its size, about the fold angle between its two
   triangles in radians (weight ``w_flat``). Artist meshes are quads that are nearly flat
   (0.64 of their triangles pair within 5° on our validation split); a fit for distance
-  alone bends them (measured: 0.19 → 0.08 on one house).
+  alone bends them (measured in docs/experiments.md).
 
 Parameters were chosen on the 40 validation meshes of ``make evaluate`` (budget mode):
 10 rounds of 10 samples per face, pairs within 20°, ``w_detail`` 0.3, ``w_flat`` 100.

@@ -9,7 +9,7 @@ import numpy as np
 from triflow.extraction.meshfile import read_mesh
 from triflow.extraction.meshin import Frame, check_mesh
 from triflow.extraction.nvf import mesh_nvf
-from triflow.model import data
+from triflow.training import data
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "train"
 FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply",

@@ -7,11 +7,11 @@ is really measured."""
 import numpy as np
 import pytest
 
-from triflow import evaluate
+from triflow.evaluation import evaluate
 from triflow.examples import beveled_cube
 from triflow.extraction.meshfile import write_mesh
 from triflow.model.generate import load_models
-from triflow.render import read_png
+from triflow.evaluation.render import read_png
 
 
 def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):

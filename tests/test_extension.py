@@ -156,11 +156,12 @@ def test_zip_contents(built, blender):
     name_set = set(names)
     for need in ("__init__.py", "__main__.py", "errors.py", "retopo.py", "tasks.py", "examples.py",
                  "extraction/__init__.py", "extraction/pipeline.py", "model/__init__.py", "model/runtime.py",
-                 "model/split.csv", "configs/flow.json", "configs/nvf_vae.json", "configs/sdf_ae.json",
                  *(f"weights/{n}.{ext}" for n in ("flow", "nvf_vae", "sdf_ae") for ext in ("safetensors", "json"))):
         assert need in name_set, need
     assert any(n.startswith("triflow_addon/") for n in names)
-    dev = re.compile(r"^(tests/|tools/|out/|\.|build/|dist/|bench\.py$|evaluate\.py$|Makefile$|pyproject\.toml$)"
+    # no evaluation, training, benchmark or renderer module, no dev file
+    dev = re.compile(r"^(tests/|tools/|out/|docs/|evaluation/|training/|triflow_addon/dev/|eval_meshes/|\.|build/|dist/"
+                     r"|Makefile$|pyproject\.toml$)"
                      r"|(^|/)__pycache__/|\.pyc$|\.egg-info/|\.ckpt\.pt$|(^|/)\.")
     assert not [n for n in names if dev.search(n)]
 

@@ -219,7 +219,7 @@ def test_budget_mode_keeps_the_candidate_nearest_the_input(tiny):
 
 def _cylinder_and_box_field():
     import meshes
-    from triflow.evaluate import exact_field
+    from triflow.evaluation.evaluate import exact_field
     V, F = meshes.capped_cylinder()
     return (V, F, exact_field(*meshes.box_cage()))
 

@@ -6,7 +6,7 @@ import torch
 
 import meshes
 from triflow.model import weights
-from triflow.model.data import prepare_sample
+from triflow.training.data import prepare_sample
 from triflow.model.nets import NVFVAE, SDFAutoencoder
 from triflow.model.sparse import SparseVoxels
 

@@ -5,7 +5,7 @@ exception the evaluation records; Blender's scene is left as it was."""
 import numpy as np
 import pytest
 
-from triflow import peers
+from triflow.evaluation import peers
 from triflow.examples import beveled_cube, sculpted
 from triflow.extraction import metrics
 
@@ -29,7 +29,7 @@ def test_peer_reaches_about_the_budget(blob, name):
 
 def test_quadriflow_refusal_raises_and_leaves_the_scene(blob):
     import bpy
-    from triflow.triflow_addon import peers as blender
+    from triflow.triflow_addon.dev import peers as blender
     before = (len(bpy.data.objects), len(bpy.data.meshes))
     # two triangles sharing an edge with opposite windings: inconsistent normals
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], float)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from triflow.examples import beveled_cube
-from triflow.model import quality
-from triflow.model.data import prepare_sample
+from triflow.evaluation import quality
+from triflow.training.data import prepare_sample
 
 
 def test_cosines_by_hand():

@@ -6,7 +6,7 @@ import zlib
 import numpy as np
 
 import meshes
-from triflow.render import View, render, sheet, write_png
+from triflow.evaluation.render import View, render, sheet, write_png
 
 
 def _read_png(path):
@@ -40,7 +40,7 @@ def test_render_and_sheet_have_content(tmp_path):
 
 def test_read_png_reads_what_write_png_writes_and_refuses_others(tmp_path):
     import pytest
-    from triflow.render import read_png
+    from triflow.evaluation.render import read_png
     img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
     write_png(str(tmp_path / "a.png"), img)
     assert np.array_equal(read_png(str(tmp_path / "a.png")), img)

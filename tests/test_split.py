@@ -3,7 +3,7 @@
 import doctest
 from pathlib import Path
 
-from triflow.model import split
+from triflow.training import split
 
 ROOT = Path(__file__).resolve().parents[1]
 INDEX = ROOT.parent / "shared" / "data" / "train" / "index.csv"
@@ -11,7 +11,7 @@ INDEX = ROOT.parent / "shared" / "data" / "train" / "index.csv"
 
 def test_committed_split_is_reproducible_and_by_stem():
     rows = split.make_split(str(INDEX), seed=0, val_fraction=0.12)
-    committed = split.read_split(str(ROOT / "model" / "split.csv"))
+    committed = split.read_split(str(ROOT / "training" / "split.csv"))
     assert {f: s for f, _, s in rows} == committed
     val = [r for r in rows if r[2] == "validation"]
     assert len(val) >= 0.10 * len(rows)

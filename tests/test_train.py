@@ -10,9 +10,10 @@ import torch
 import torch.multiprocessing as mp
 
 from test_data import tiny_data
-from triflow.model import data, weights
+from triflow.model import weights
+from triflow.training import data
 from triflow.model.nets import pyramid
-from triflow.model.train import batch, decoded_loss, encode_latents, train
+from triflow.training.train import batch, decoded_loss, encode_latents, train
 
 FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply"]
 
@@ -157,7 +158,7 @@ def test_two_gloo_replicas_agree(tmp_path):
 def test_loss_curve_png_has_the_curve(tmp_path):
     import zlib
     import numpy as np
-    from triflow.model.plot import loss_curve
+    from triflow.training.plot import loss_curve
     loss_curve(np.exp(-np.linspace(0, 3, 200)) + 0.01, str(tmp_path / "c.png"), 200, 100)
     raw = (tmp_path / "c.png").read_bytes()
     idat = raw[raw.index(b"IDAT") + 4: raw.index(b"IEND") - 8]

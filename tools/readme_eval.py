@@ -22,7 +22,7 @@ DOC = os.path.join(ROOT, "docs", "evaluation.md")
 
 def block(name: str, docs: str, command: str, doc: str = DOC) -> str:
     """The block ``name`` of document ``doc`` from ``docs/NAME.{csv,txt,png}``."""
-    from triflow import evaluate
+    from triflow.evaluation import evaluate
     rows = evaluate.read_results(os.path.join(docs, f"{name}.csv"))
     with open(os.path.join(docs, f"{name}.txt")) as fh:
         header = fh.read().strip()
@@ -46,7 +46,7 @@ def replace_block(text: str, name: str, new: str) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="tools/readme_eval.py", description=__doc__.splitlines()[0])
-    p.add_argument("out", help="an `python -m triflow.evaluate --out` folder")
+    p.add_argument("out", help="an `python -m triflow.evaluation.evaluate --out` folder")
     p.add_argument("--block", required=True)
     p.add_argument("--command", required=True, help="the command that made OUT (shown in the document)")
     p.add_argument("--sheet", default=None, help="the input whose contact sheet is shown")

@@ -8,8 +8,8 @@ A stem goes to validation when the first 8 bytes of ``sha256(f"{seed}:{stem}")``
 read as a fraction, are below ``val_fraction``: stable under adding or removing other
 files, and the same on every machine.
 
-``python -m triflow.model.split INDEX.csv OUT.csv [--seed 0] [--val-fraction 0.12]``
-writes the file every evaluation reads (committed as ``model/split.csv``).
+``python -m triflow.training.split INDEX.csv OUT.csv [--seed 0] [--val-fraction 0.12]``
+writes the file every evaluation reads (committed as ``training/split.csv``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,14 @@ import hashlib
 import os
 import re
 
+import numpy as np
+
 _SUFFIX = re.compile(r"(?:[_\-]?\d+[a-z]?|_[a-z])+$")
+
+
+#: The committed split; the training data beside the repository (``../shared/data/train``).
+SPLIT_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "split.csv")
+DEFAULT_DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "train")
 
 
 def asset_stem(file: str) -> str:
@@ -63,8 +70,17 @@ def read_split(path: str) -> dict[str, str]:
         return {r["file"]: r["split"] for r in csv.DictReader(fh)}
 
 
+
+def validation_files(data_dir: str, limit: int | None = None, seed: int = 0) -> list[str]:
+    """Paths of the committed split's validation meshes (a seeded subset of ``limit``)."""
+    files = sorted(f for f, s in read_split(SPLIT_FILE).items() if s == "validation")
+    if limit and limit < len(files):
+        rng = np.random.default_rng(seed)
+        files = sorted(rng.choice(files, size=limit, replace=False).tolist())
+    return [os.path.join(data_dir, f) for f in files]
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m triflow.model.split", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m triflow.training.split", description=__doc__.splitlines()[0])
     p.add_argument("index")
     p.add_argument("out")
     p.add_argument("--seed", type=int, default=0)

@@ -18,7 +18,7 @@ import bmesh
 import bpy
 import numpy as np
 
-from . import bridge
+from .. import bridge
 
 
 def _object(V, F):

@@ -25,8 +25,8 @@ voxels at 512³, scaled with the surface). The appendix's quad-ratio ≥ 50 % fi
 *not* applied: these are artist meshes (many all-triangle), and the quad ratio is a
 condition the user sets.
 
-``python -m triflow.model.data pack DATA_DIR OUT.npz`` and
-``python -m triflow.model.data prepare PACK.npz --resolution 64 --cache DIR``.
+``python -m triflow.training.data pack DATA_DIR OUT.npz`` and
+``python -m triflow.training.data prepare PACK.npz --resolution 64 --cache DIR``.
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ from ..extraction.meshfile import read_mesh
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf, offset_to_shell
 from ..extraction.sdf import voxel_sdf
+from .split import SPLIT_FILE
 
 SAMPLE_KEYS = ("coords", "sdf", "nvf", "vertex")
-SPLIT_FILE = os.path.join(os.path.dirname(__file__), "split.csv")
 
 
 def prepare_sample(V, F, resolution: int = 64) -> dict:
@@ -263,7 +263,7 @@ def augment(sample: dict, rng: np.random.Generator, anchors: int = 8, max_shift:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m triflow.model.data", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m triflow.training.data", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("pack", help="mesh pack of a data directory (its index.csv)")
     a.add_argument("data_dir")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..render import write_png as _png
+from ..evaluation.render import write_png as _png
 
 
 def _line(img, x0, y0, x1, y1, color):

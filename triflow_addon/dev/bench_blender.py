@@ -13,8 +13,8 @@ import time
 import bpy
 import numpy as np
 
-from ..examples import beveled_cube, midpoint_sculpt
-from . import bridge
+from ...examples import beveled_cube, midpoint_sculpt
+from .. import bridge
 
 
 def _dense(faces: int):
@@ -43,7 +43,7 @@ def _tris(ob):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m triflow.triflow_addon.bench_blender")
+    p = argparse.ArgumentParser(prog="python -m triflow.triflow_addon.dev.bench_blender")
     p.add_argument("--faces", type=int, default=500_000, help="input triangles (about)")
     p.add_argument("--target", type=int, default=5000)
     p.add_argument("--resolution", type=int, default=256)

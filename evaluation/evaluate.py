@@ -1,4 +1,4 @@
-"""``python -m triflow.evaluate``: TriFlow beside its peers, in numbers and pictures.
+"""``python -m triflow.evaluation.evaluate``: TriFlow beside its peers, in numbers and pictures.
 
 Data form: mesh files in (artist meshes, or dense meshes with ``--faces``); out, in
 ``--out``: ``results.csv`` (one row per input and method, rewritten after every input),
@@ -44,26 +44,13 @@ import time
 
 import numpy as np
 
-from .errors import TriflowError
-from .extraction import metrics
-from .extraction.meshfile import read_mesh
-from .extraction.meshin import check_mesh
+from ..errors import TriflowError
+from ..extraction import metrics
+from ..extraction.meshfile import read_mesh
+from ..extraction.meshin import check_mesh
+from ..training.split import DEFAULT_DATA, validation_files  # noqa: F401  (the split's, re-used)
 from .peers import PEERS, available_peers  # noqa: F401  (PEERS: the module doc's peers)
-from .retopo import TOLERANCE, tolerance_arg
-
-DEFAULT_DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "data", "train")
-
-
-def validation_files(data_dir: str, limit: int | None = None, seed: int = 0) -> list[str]:
-    """Paths of the committed split's validation meshes (a seeded subset of ``limit``)."""
-    from .model.split import read_split
-    from .model.data import SPLIT_FILE
-    files = sorted(f for f, s in read_split(SPLIT_FILE).items() if s == "validation")
-    if limit and limit < len(files):
-        rng = np.random.default_rng(seed)
-        files = sorted(rng.choice(files, size=limit, replace=False).tolist())
-    return [os.path.join(data_dir, f) for f in files]
-
+from ..retopo import TOLERANCE, tolerance_arg
 
 class measured:
     """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``.
@@ -116,8 +103,8 @@ _WARM: set = set()
 def warm_up(models, peers: dict) -> None:
     """Run every method once on a tiny mesh (per process), so no method's first
     measured call pays imports, library set-up or numba's cache loading."""
-    from .examples import beveled_cube
-    from .retopo import retopo
+    from ..examples import beveled_cube
+    from ..retopo import retopo
     V, F = beveled_cube()
     if "triflow" not in _WARM:
         retopo(V, F, 40, resolution=64, steps=2, models=models)
@@ -162,8 +149,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     NVF at the model grid in place of the network's, through the same extraction — what a
     perfect network at that grid would reach. ``control`` adds the :data:`NO_FIELD` row:
     the budget met by the same proxy, QEM and surface fit without any field."""
-    from .extraction.pipeline import densify, extract
-    from .retopo import retopo
+    from ..extraction.pipeline import densify, extract
+    from ..retopo import retopo
     if ceiling and faces is not None:
         raise TriflowError("the ceiling needs the artist mesh: reference mode only")
     Vref, Fref = check_mesh(*read_mesh(path))
@@ -245,8 +232,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
 def exact_field(V, F):
     """``nvf(sdf) → NVFGrid`` for :func:`.retopo.retopo`: the exact NVF of the mesh
     ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres."""
-    from .extraction.field import NVFGrid
-    from .extraction.nvf import mesh_nvf
+    from ..extraction.field import NVFGrid
+    from ..extraction.nvf import mesh_nvf
 
     def nvf(sdf):
         X, _ = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
@@ -414,10 +401,10 @@ def valence_table(summ: list[dict]) -> str:
 def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str, notes=()) -> str:
     lines = ["# TriFlow evaluation", "", header, ""]
     if net:
-        from .model.quality import markdown as skill
+        from .quality import markdown as skill
         lines += ["## Networks (validation samples at the model grid)", "",
                   skill(net, f"{net['samples']} filtered validation samples; direction cosines "
-                             "of the NVF (definitions: `model/quality.py`)"), ""]
+                             "of the NVF (definitions: `evaluation/quality.py`)"), ""]
     lines += ["## End to end (every method: the same dense input, the same triangle budget)", "",
               table(summ), "Vertex valences (all outputs pooled; a regular quad mesh has valence 4, a "
               "regular triangle mesh 6):", "", valence_table(summ)]
@@ -481,7 +468,7 @@ def read_results(path: str) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m triflow.evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m triflow.evaluation.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("inputs", nargs="*", help="mesh files or folders (default: the validation split)")
     p.add_argument("--faces", type=int, default=None,
                    help="the inputs are dense meshes and this is every method's budget")
@@ -525,7 +512,7 @@ def main(argv=None) -> int:
     missing = [f for f in a.inputs if not os.path.exists(f)]
     if missing:
         p.error(f"no such file or folder: {missing[0]}")
-    from .model.generate import load_models
+    from ..model.generate import load_models
     models = load_models(a.weights, a.device)
     if a.inputs:
         files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
@@ -541,7 +528,7 @@ def main(argv=None) -> int:
     done = {r["input"] for r in done_rows}
     net = None
     if not a.no_networks and not a.inputs:
-        from .model.quality import network_quality, validation_samples
+        from .quality import network_quality, validation_samples
         net = network_quality(models, validation_samples(models, a.data, a.cache, a.limit, a.seed),
                               a.steps, a.seed, a.temperature)
         print(f"networks: {net}", file=sys.stderr)
@@ -566,7 +553,7 @@ def main(argv=None) -> int:
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
     what = (f"{len(files)} inputs, every method asked for {a.faces} triangles" if a.faces else
-            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `model/split.csv`'}"
+            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `training/split.csv`'}"
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature

@@ -1,6 +1,6 @@
 """Benchmark of the extraction stages against peer libraries (not a test).
 
-Run ``python -m triflow.bench [--resolutions 256 512] [--faces 1000000] [--out FILE.md]``.
+Run ``python -m triflow.evaluation.bench [--resolutions 256 512] [--faces 1000000] [--out FILE.md]``.
 It prints a markdown table: for every resolution, each stage's wall time and peak
 memory beside a peer doing the comparable job in the same benchmark run (same input,
 same machine, each in its own fresh process), with the time ratio ours / peer.
@@ -575,7 +575,7 @@ def markdown(rows):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m triflow.bench", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m triflow.evaluation.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--resolutions", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--faces", type=int, default=1_000_000, help="input triangles (about)")
     ap.add_argument("--guide-faces", type=int, default=2000, help="guide triangles (about)")

@@ -35,7 +35,7 @@ at the start; a sample drawn for augmentation is distorted and encoded on the fl
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
 with ``rank``/``world``); gradients are averaged by ``DistributedDataParallel`` over
 gloo (CPU) or NCCL (CUDA), each process drawing its own samples from
-``seed, step, rank``. ``python -m triflow.model.train CONFIG.json``.
+``seed, step, rank``. ``python -m triflow.training.train CONFIG.json``.
 """
 
 from __future__ import annotations
@@ -50,11 +50,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import flow, flownet, nets  # noqa: F401  (registers the model classes)
+from ..model import flow, flownet, nets  # noqa: F401  (registers the model classes)
 from .data import augment, materialise
 from .plot import loss_curve
-from .sparse import SparseVoxels, gradient
-from .weights import REGISTRY, load, save
+from ..model.sparse import SparseVoxels, gradient
+from ..model.weights import REGISTRY, load, save
 
 SDF_SCALE = nets.SDF_SCALE   # SDF features are sdf / SDF_SCALE (the band half-width at 64–256³)
 
@@ -319,7 +319,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m triflow.model.train", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m triflow.training.train", description=__doc__.splitlines()[0])
     p.add_argument("config")
     p.add_argument("--steps", type=int, help="override the config's total step count")
     p.add_argument("--device", help="override the config's device (cpu, cuda)")

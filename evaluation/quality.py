@@ -1,4 +1,4 @@
-"""How much of the NVF the networks know beyond geometry (``python -m triflow.model.quality``).
+"""How much of the NVF the networks know beyond geometry (``python -m triflow.evaluation.quality``).
 
 Data form: prepared samples (``model.data``: band ``coords (n,3)``, ``sdf (n,)``, exact
 offsets ``nvf (n,3)`` = nearest vertex − voxel centre, the mesh in voxel units) at the
@@ -105,9 +105,9 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
                     temperature: float | None = None, views: int | None = None) -> dict:
     """``{"sdf_error_voxels", "samples", "<predictor>": {"all", "near", "tangential"}}``
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
-    from .generate import reorder, sample_offsets
-    from .sparse import SparseVoxels
-    from .train import SDF_SCALE, batch
+    from ..model.generate import reorder, sample_offsets
+    from ..model.sparse import SparseVoxels
+    from ..training.train import SDF_SCALE, batch
     tn = models.torch_networks()
     dev = tn.device
     per = {p: [] for p in PREDICTORS}
@@ -141,8 +141,8 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
 def validation_samples(models, data_dir: str, cache: str, limit: int | None = None, seed: int = 0):
     """The prepared samples (at the model grid) of the committed split's validation
     meshes that pass the training filters; a seeded subset of ``limit``."""
-    from ..evaluate import validation_files
-    from .data import keep, load_sample, prepare_file
+    from ..training.split import validation_files
+    from ..training.data import keep, load_sample, prepare_file
     samples = [load_sample(prepare_file(f, os.path.expanduser(cache), models.resolution))
                for f in validation_files(data_dir)]
     samples = [s for s in samples if keep(s) is None]
@@ -163,9 +163,9 @@ def markdown(res: dict, header: str) -> str:
 
 
 def main(argv=None) -> int:
-    from ..evaluate import DEFAULT_DATA
-    from .generate import load_models
-    p = argparse.ArgumentParser(prog="python -m triflow.model.quality", description=__doc__.splitlines()[0])
+    from ..training.split import DEFAULT_DATA
+    from ..model.generate import load_models
+    p = argparse.ArgumentParser(prog="python -m triflow.evaluation.quality", description=__doc__.splitlines()[0])
     p.add_argument("--weights", default=None, help="a weights folder (default: the bundled weights)")
     p.add_argument("--data", default=DEFAULT_DATA)
     p.add_argument("--cache", default="~/.cache/triflow/samples")

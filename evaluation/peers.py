@@ -98,14 +98,14 @@ def acvd(V, F, faces):
 
 def blender_decimate(V, F, faces):
     """Blender's Decimate modifier (collapse), through the bpy module."""
-    from .triflow_addon import peers
+    from ..triflow_addon.dev import peers
     return peers.decimate(V, F, faces)
 
 
 def blender_quadriflow(V, F, faces):
     """Blender's QuadriFlow remesh, ``faces // 2`` quads after a merge by distance; a
     refusal raises and is recorded as a failure."""
-    from .triflow_addon import peers
+    from ..triflow_addon.dev import peers
     return peers.quadriflow(V, F, faces)
 
 
