@@ -13,7 +13,7 @@ import sys
 import time
 
 from .errors import TriflowError
-from .retopo import TOLERANCE, tolerance_arg
+from .options import DEVICES, RetopoOptions, TransferOptions, tolerance_arg
 
 
 class _Progress:
@@ -40,14 +40,15 @@ def _cmd_retopo(a) -> int:
     from .extraction.meshfile import read_mesh, write_mesh
     from .retopo import retopo
 
+    o = RetopoOptions(faces=a.faces, max_faces=a.max_faces, match_faces=a.match_faces, quad_ratio=a.quad_ratio,
+                      resolution=a.resolution, seed=a.seed, device=a.device, weights=a.weights, steps=a.steps,
+                      temperature=a.temperature, views=a.views, tau=a.tau, lambda_t=a.lambda_t,
+                      tolerance=a.tolerance, up=a.up)
     V, F = read_mesh(a.input)
-    print(f"retopo: {a.input} ({len(F):,} tris) → {a.faces:,} faces, quad ratio {a.quad_ratio}, "
-          f"extraction at {a.resolution}³, seed {a.seed}, {a.steps or 'the weights’ own'} sampling steps",
+    print(f"retopo: {a.input} ({len(F):,} tris) → {o.faces:,} faces, quad ratio {o.quad_ratio}, "
+          f"extraction at {o.resolution}³, seed {o.seed}, {o.steps or 'the weights’ own'} sampling steps",
           file=sys.stderr)
-    r = retopo(V, F, a.faces, quad_ratio=a.quad_ratio, resolution=a.resolution,
-               max_faces=a.max_faces, match_faces=a.match_faces, steps=a.steps, seed=a.seed, device=a.device,
-               weights=a.weights, tau=a.tau, lambda_t=a.lambda_t, progress=_Progress(),
-               temperature=a.temperature, tolerance=a.tolerance, views=a.views, up=a.up)
+    r = retopo(V, F, o, progress=_Progress())
     for w in r.warnings:
         print(f"warning: {w}", file=sys.stderr)
     write_mesh(a.output, r.V, r.F, protect=(a.input,))
@@ -62,12 +63,13 @@ def _cmd_transfer(a) -> int:
     from .extraction.meshfile import read_mesh, write_mesh
     from .extraction.pipeline import transfer_topology
 
+    o = TransferOptions(resolution=a.resolution, tau=a.tau, lambda_t=a.lambda_t, max_faces=a.max_faces)
     gV, gF = read_mesh(a.guide)
     tV, tF = read_mesh(a.input)
     print(f"transfer: guide {a.guide} ({len(gF):,} tris) onto {a.input} ({len(tF):,} tris) "
-          f"at {a.resolution}³", file=sys.stderr)
-    r = transfer_topology(gV, gF, tV, tF, a.resolution, tau=a.tau, lambda_t=a.lambda_t,
-                          max_faces=a.max_faces, progress=_Progress())
+          f"at {o.resolution}³", file=sys.stderr)
+    r = transfer_topology(gV, gF, tV, tF, o.resolution, tau=o.tau, lambda_t=o.lambda_t,
+                          max_faces=o.max_faces, progress=_Progress())
     write_mesh(a.output, r.V, r.F, protect=(a.input, a.guide))
     ex = r.extraction
     kept = "guide faces and vertex order kept" if r.guide_faces_kept else "new faces"
@@ -106,6 +108,7 @@ def _cmd_example(a) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
+    R, T = RetopoOptions(), TransferOptions()         # the defaults, held there once
     r = sub.add_parser("retopo", help="retopologise a mesh with the learned model")
     r.add_argument("input")
     r.add_argument("output")
@@ -114,36 +117,36 @@ def main(argv=None) -> int:
     r.add_argument("--match-faces", action="store_true",
                    help="when the field implies fewer than 90%% of --faces, add vertices until it does "
                         "(with --max-faces N --faces N: the Blender panel's budget)")
-    r.add_argument("--quad-ratio", type=float, default=0.95, help="target quad ratio in [0, 1]")
-    r.add_argument("--resolution", type=int, default=256, help="extraction grid")
-    r.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda", "mps", "torch-cpu"],
+    r.add_argument("--quad-ratio", type=float, default=R.quad_ratio, help="target quad ratio in [0, 1]")
+    r.add_argument("--resolution", type=int, default=R.resolution, help="extraction grid")
+    r.add_argument("--device", default=R.device, choices=list(DEVICES),
                    help="cpu: the bundled numpy runtime; cuda, mps: torch (auto: a GPU torch has, else cpu); "
                         "torch-cpu: torch on the CPU, the reference")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=R.seed)
     r.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     r.add_argument("--temperature", type=float, default=None,
                    help="scale of the flow's starting noise in [0, 1] (default: the weights' own)")
     r.add_argument("--views", type=int, default=None,
                    help="mirrored views of the input averaged, 1-4 (default: the weights' own)")
-    r.add_argument("--up", default="y", choices=["y", "z"],
+    r.add_argument("--up", default=R.up, choices=["y", "z"],
                    help="the input's up axis (the model learned y-up meshes; z-up ones are turned for it)")
     r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
-    r.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
-    r.add_argument("--lambda-t", type=float, default=0.0,
-                   help="pull towards the sampled targets (default 0: the surface fit places vertices)")
-    r.add_argument("--tolerance", type=tolerance_arg, default=TOLERANCE,
+    r.add_argument("--tau", type=float, default=R.tau, help="root threshold in voxels")
+    r.add_argument("--lambda-t", type=float, default=R.lambda_t,
+                   help=f"pull towards the sampled targets (default {R.lambda_t:g}: the surface fit places vertices)")
+    r.add_argument("--tolerance", type=tolerance_arg, default=R.tolerance,
                    help="with --max-faces: how far (model-grid voxels, RMS) a region's one vertex may "
-                        f"stand from its surface before it keeps more (default {TOLERANCE}; 'none': "
+                        f"stand from its surface before it keeps more (default {R.tolerance}; 'none': "
                         "one vertex a region)")
     r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")
     t.add_argument("input", help="the new (dense) geometry")
     t.add_argument("output")
-    t.add_argument("--resolution", type=int, default=256)
-    t.add_argument("--max-faces", type=int, default=None, help="hard cap on triangles")
-    t.add_argument("--tau", type=float, default=0.5, help="root threshold in voxels")
-    t.add_argument("--lambda-t", type=float, default=0.1, help="pull towards targets")
+    t.add_argument("--resolution", type=int, default=T.resolution)
+    t.add_argument("--max-faces", type=int, default=T.max_faces, help="hard cap on triangles")
+    t.add_argument("--tau", type=float, default=T.tau, help="root threshold in voxels")
+    t.add_argument("--lambda-t", type=float, default=T.lambda_t, help="pull towards the guide's vertices")
     t.set_defaults(fn=_cmd_transfer)
     d = sub.add_parser("densify", help="marching-cubes proxy of a mesh's SDF")
     d.add_argument("input")

@@ -14,24 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import TriflowError
-from .extraction.meshin import Frame, check_mesh, check_resolution
+from .extraction.meshin import Frame, check_mesh
 from .extraction.fit import fit_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
-
-
-#: default pull of the QEM towards the *sampled* targets. 0: the learned targets are too
-#: rough to place vertices by, the surface fit places them better (measured in
-#: docs/experiments.md); they still shape the regions. (An exact field, as in
-#: :func:`~.extraction.pipeline.transfer_topology`, keeps 0.1.)
-LAMBDA_T = 0.0
-
-#: under a face cap, how far (RMS, in voxels of the *model* grid) one region's vertex may
-#: stand from the surface it replaces before the region keeps several vertices (the
-#: QEM's ``max_error``; the cap's collapses then choose among them by geometric cost).
-#: The field cannot tell vertices apart closer than ~2 model voxels, so its regions are
-#: trusted only to about half of one. ``None``: one vertex per region, as the paper.
-TOLERANCE = 0.5
+from .options import RetopoOptions, check_faces
 
 
 @dataclass
@@ -74,31 +61,6 @@ def parts_warning(ex: Extraction, resolution: int) -> list[str]:
     return out
 
 
-def check_conditions(faces, quad_ratio, steps) -> tuple[int, float, int | None]:
-    """The model's conditions as ``(int, float, int or None)`` or a :class:`TriflowError`;
-    ``steps`` ``None`` means the weights' own sampling steps."""
-    if isinstance(faces, bool) or not isinstance(faces, (int, np.integer)) or faces < 4:
-        raise TriflowError(f"faces must be an integer >= 4, got {faces!r}")
-    if not (isinstance(quad_ratio, (int, float, np.floating)) and 0.0 <= quad_ratio <= 1.0):
-        raise TriflowError(f"quad ratio must lie in [0, 1], got {quad_ratio!r}")
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer))
-                              or not 1 <= steps <= 1000):
-        raise TriflowError(f"steps must be an integer in [1, 1000], got {steps!r}")
-    return int(faces), float(quad_ratio), None if steps is None else int(steps)
-
-
-#: Up axes an input may have. The networks learned from y-up meshes (the game assets' own
-#: convention); a z-up input (Blender's world) is turned y-up for them and the result back.
-UP_AXES = ("y", "z")
-
-
-def check_up(up) -> str:
-    """``"y"`` or ``"z"``, else a :class:`TriflowError`."""
-    if not isinstance(up, str) or up not in UP_AXES:
-        raise TriflowError(f"up must be 'y' or 'z', got {up!r}")
-    return up
-
-
 def y_up(V: np.ndarray, up: str) -> np.ndarray:
     """``V (n,3)`` turned so that its up axis ``up`` becomes +y: z-up ``(x, y, z) → (x, z, −y)``,
     a rotation (faces keep their winding) that is exact in floating point."""
@@ -110,32 +72,25 @@ def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
     return V if up == "y" else np.stack([V[:, 0], -V[:, 2], V[:, 1]], 1)
 
 
-def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, steps: int | None = None,
-         seed: int = 0, device: str = "auto", models=None, weights: str | None = None,
-         tau: float = 0.5, lambda_t: float = LAMBDA_T, progress=None,
-         temperature: float | None = None, tolerance: float | None = TOLERANCE,
-         views: int | None = None, up: str = "y") -> list[Retopo]:
+def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None,
+         progress=None) -> list[Retopo]:
     """One mesh per triangle budget in ``budgets``: each sampled for its own face count
-    and capped at it (``max_faces``; ``tolerance``, ``up`` as in :func:`retopo`), all
-    reusing the two band SDFs, the SDF latent's input and the proxy."""
-    from .model.generate import check_temperature, check_views, load_models, predict_nvf
+    and capped at it (the options' ``faces``, ``max_faces`` and ``match_faces`` are the
+    budget's; the rest as in :func:`retopo`), all reusing the two band SDFs and the proxy."""
+    from .model.generate import load_models, predict_nvf
 
-    budgets = [check_conditions(b, quad_ratio, steps)[0] for b in budgets]
-    temperature = check_temperature(temperature)
-    views = check_views(views)
-    tolerance = check_tolerance(tolerance)
-    up = check_up(up)
+    o = options
+    budgets = [check_faces("faces", b) for b in budgets]
     if not budgets:
         raise TriflowError("give at least one LOD budget")
     V, F = check_mesh(V, F)
-    V = y_up(V, up)
-    resolution = check_resolution(resolution)
+    V = y_up(V, o.up)
     progress = progress or (lambda stage, fraction: None)
-    models = models or load_models(weights, device)
+    models = models or load_models(o.weights, o.device)
     used = V[np.unique(F)]
     progress("sdf", 0.0)
     sdf_m = voxel_sdf(V, F, frame=Frame.fit(used, models.resolution))
-    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, resolution))
+    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution))
     progress("sdf", 1.0)
     progress("proxy", 0.0)
     proxy = proxy_parts(sdf_e)
@@ -144,30 +99,15 @@ def lods(V, F, budgets, *, quad_ratio: float = 0.95, resolution: int = 256, step
     for k, b in enumerate(budgets):
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
-        gen = np.random.default_rng(int(seed))
-        grid = predict_nvf(models, sdf_m, b, quad_ratio, steps, gen, temperature, views)
-        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=tau, lambda_t=lambda_t, max_faces=b,
-                            progress=None, match=False, tolerance=tolerance)
+        grid = predict_nvf(models, sdf_m, b, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
+                           o.temperature, o.views)
+        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=o.tau, lambda_t=o.lambda_t, max_faces=b,
+                            progress=None, match=False, tolerance=o.tolerance)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
-        ex.V = from_y_up(ex.V, up)
+        ex.V = from_y_up(ex.V, o.up)
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
         progress(f"LOD{k}", 1.0)
     return out
-
-
-def check_tolerance(tolerance) -> float | None:
-    """``None`` or a number > 0 (model-grid voxels), else a :class:`TriflowError`."""
-    if tolerance is None:
-        return None
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.floating)) \
-            or not 0.0 < tolerance < np.inf:
-        raise TriflowError(f"tolerance must be a number of model-grid voxels > 0, got {tolerance!r}")
-    return float(tolerance)
-
-
-def tolerance_arg(text: str) -> float | None:
-    """A command line's ``--tolerance``: a number, or ``none``."""
-    return None if text.strip().lower() == "none" else float(text)
 
 
 def max_error(sdf_e, grid, max_faces, tolerance) -> float:
@@ -262,12 +202,8 @@ def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
     return ex, warn
 
 
-def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
-           max_faces: int | None = None, steps: int | None = None, seed: int = 0, device: str = "auto",
-           models=None, weights: str | None = None, tau: float = 0.5, lambda_t: float = LAMBDA_T,
-           progress=None, reuse: dict | None = None, match_faces: bool = False,
-           temperature: float | None = None, nvf=None,
-           tolerance: float | None = TOLERANCE, views: int | None = None, up: str = "y") -> Retopo:
+def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: dict | None = None,
+           nvf=None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
     ``steps`` is the flow's Euler steps, ``temperature`` scales its starting noise and
@@ -287,7 +223,7 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
 
     ``tolerance`` (voxels of the model grid; only under a cap): a region whose one vertex
     would stand farther (RMS) than this from the surface it replaces keeps several, and
-    the cap's collapses choose among them by geometric cost (:data:`TOLERANCE`; ``None``:
+    the cap's collapses choose among them by geometric cost (:data:`~.options.TOLERANCE`; ``None``:
     one vertex a region, as the paper).
 
     The cap is hard: where the collapses stop above it, the smallest whole parts are
@@ -304,43 +240,39 @@ def retopo(V, F, faces: int, *, quad_ratio: float = 0.95, resolution: int = 256,
     result turned back."""
     import hashlib
 
-    from .model.generate import check_temperature, check_views, load_models, predict_nvf
+    from .model.generate import load_models, predict_nvf
 
-    faces, quad_ratio, steps = check_conditions(faces, quad_ratio, steps)
-    temperature = check_temperature(temperature)
-    views = check_views(views)
-    tolerance = check_tolerance(tolerance)
-    up = check_up(up)
-    opts = dict(tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress,
-                match=match_faces, tolerance=tolerance)
+    o = options
+    opts = dict(tau=o.tau, lambda_t=o.lambda_t, max_faces=o.max_faces, progress=progress,
+                match=o.match_faces, tolerance=o.tolerance)
     V, F = check_mesh(V, F)
-    V = y_up(V, up)
-    resolution = check_resolution(resolution)
+    V = y_up(V, o.up)
     timings, warnings = {}, []
     stage = stager(timings, progress)
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
-           faces, quad_ratio, steps, int(seed), resolution, str(weights), str(device), temperature,
-           views, None if nvf is None else id(nvf))
+           o.faces, o.quad_ratio, o.steps, o.seed, o.resolution, str(o.weights), str(o.device), o.temperature,
+           o.views, None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
-        ex.V = from_y_up(ex.V, up)
+        ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, **opts)
+        ex.V = from_y_up(ex.V, o.up)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
-    models = models or stage("load", load_models, weights, device)
-    warnings += range_warning(models, faces)
+    models = models or stage("load", load_models, o.weights, o.device)
+    warnings += range_warning(models, o.faces)
     used = V[np.unique(F)]
     sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
-    gen = np.random.default_rng(int(seed))
-    grid = (stage("model", predict_nvf, models, sdf_m, faces, quad_ratio, steps, gen, temperature, views)
+    gen = np.random.default_rng(o.seed)
+    grid = (stage("model", predict_nvf, models, sdf_m, o.faces, o.quad_ratio, o.steps, gen, o.temperature,
+                  o.views)
             if nvf is None else stage("model", nvf, sdf_m))
-    sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, resolution))
+    sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)
-    ex, warn = _fit(V, F, sdf_e, grid, proxy, faces, **opts)
+    ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, **opts)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))
     timings.update(ex.timings)
-    ex.V = from_y_up(ex.V, up)
+    ex.V = from_y_up(ex.V, o.up)
     return Retopo(ex.V, ex.F, ex, warnings + warn, timings)

@@ -50,7 +50,7 @@ from ..extraction.meshfile import read_mesh
 from ..extraction.meshin import check_mesh
 from ..training.split import DEFAULT_DATA, validation_files  # noqa: F401  (the split's, re-used)
 from .peers import PEERS, available_peers  # noqa: F401  (PEERS: the module doc's peers)
-from ..retopo import TOLERANCE, tolerance_arg
+from ..options import TOLERANCE, RetopoOptions, tolerance_arg
 
 class measured:
     """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``.
@@ -107,7 +107,7 @@ def warm_up(models, peers: dict) -> None:
     from ..retopo import retopo
     V, F = beveled_cube()
     if "triflow" not in _WARM:
-        retopo(V, F, 40, resolution=64, steps=2, models=models)
+        retopo(V, F, RetopoOptions(faces=40, resolution=64, steps=2), models=models)
         _WARM.add("triflow")
     for name, fn in peers.items():
         if name not in _WARM:
@@ -167,6 +167,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         chosen = {k: v for k, v in chosen.items() if k in peers}
     warm_up(models, chosen)
     rows, reuse = [], {}
+    base = RetopoOptions(faces=budget, resolution=resolution, steps=steps, seed=seed, temperature=temperature,
+                         tolerance=tolerance)
 
     def run(method, fn, catch):
         """One method under :class:`measured` (its metrics computed outside the timing)."""
@@ -186,16 +188,13 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         rows.append(row)
 
     def triflow():
-        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models, reuse=reuse,
-                   temperature=temperature)
+        r = retopo(Vd, Fd, base, models=models, reuse=reuse)
         return r.V, r.F, {f"t_{k}": v for k, v in r.timings.items()}
 
     def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped at it
         if not reuse:
             raise TriflowError("no sampled field to match: the unconstrained run failed")
-        r = retopo(Vd, Fd, budget, resolution=resolution, steps=steps, seed=seed, models=models,
-                   reuse=reuse, max_faces=budget, match_faces=True, temperature=temperature,
-                   tolerance=tolerance)
+        r = retopo(Vd, Fd, base.replace(max_faces=budget, match_faces=True), models=models, reuse=reuse)
         return r.V, r.F, {}
 
     def no_field():  # the control: the same proxy and extraction with every vertex a region
@@ -215,8 +214,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         exact, reuse_x = exact_field(Vref, Fref), {}
 
         def ceiling_run(cap):
-            r = retopo(Vd, Fd, budget, resolution=resolution, models=models, reuse=reuse_x, nvf=exact,
-                       tolerance=tolerance, **cap)
+            r = retopo(Vd, Fd, base.replace(steps=None, seed=0, temperature=None, **cap), models=models,
+                       reuse=reuse_x, nvf=exact)
             return r.V, r.F, {}
         for method, cap in zip(EXACT, ({}, {"max_faces": budget, "match_faces": True})):
             run(method, lambda cap=cap: ceiling_run(cap), TriflowError)

@@ -14,6 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
+from ..options import TAU, TRANSFER_LAMBDA_T
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .fit import fit_surface
@@ -79,7 +80,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
     return Vp, Fp, dropped
 
 
-def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = 0.5, lambda_t: float = 0.1,
+def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = TAU, lambda_t: float = TRANSFER_LAMBDA_T,
             max_faces: int | None = None, min_faces: int | None = None, max_error: float = np.inf,
             smooth: bool = True, fit: bool = True, progress=None, proxy=None,
             cap_finish: float | None = None) -> Extraction:
@@ -171,7 +172,7 @@ class Transfer:
 
 
 def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 256, *,
-                      tau: float = 0.5, lambda_t: float = 0.1, max_faces: int | None = None,
+                      tau: float = TAU, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
                       progress=None) -> Transfer:
     """Re-fit the guide mesh's topology onto the target geometry.
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..errors import TriflowError
 from ..extraction.field import NVFGrid
+from ..options import DEVICES, MIRRORS, check_temperature, check_views  # noqa: F401  (re-exported)
 from . import flow, runtime
 from .weights import checked_files
 
@@ -39,10 +40,6 @@ from .weights import checked_files
 BUNDLED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
 NAMES = ("sdf_ae", "nvf_vae", "flow")
 CLASSES = {"sdf_ae": "SDFAutoencoder", "nvf_vae": "NVFVAE", "flow": "LatentFlow"}
-#: Axes mirrored by each view (module doc): none, x, y, x and y.
-MIRRORS = ((), (0,), (1,), (0, 1))
-#: Devices: ``cpu`` is the numpy runtime; the others run torch.
-DEVICES = ("auto", "cpu", "cuda", "mps", "torch-cpu")
 
 
 def _torch_gpus() -> list[str]:
@@ -162,26 +159,6 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
     return Models(nets, int(res["flow"]), (int(fr[0]), int(fr[1])), dev, configs,
                   float(f.get("temperature", 1.0)), int(f.get("sampling_steps", 25)),
                   check_views(f.get("views", 1)), directory)
-
-
-def check_temperature(temperature) -> float | None:
-    """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
-    if temperature is None:
-        return None
-    if isinstance(temperature, bool) or not isinstance(temperature, (int, float, np.floating)) \
-            or not 0.0 <= temperature <= 1.0:
-        raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
-    return float(temperature)
-
-
-def check_views(views) -> int | None:
-    """``None`` (the weights' own) or ``views`` as an int in 1…len(MIRRORS), else a
-    :class:`TriflowError`."""
-    if views is None:
-        return None
-    if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or not 1 <= views <= len(MIRRORS):
-        raise TriflowError(f"views must be an integer from 1 to {len(MIRRORS)}, got {views!r}")
-    return int(views)
 
 
 def sample_offsets(models: Models, coords: np.ndarray, sdf_values: np.ndarray, faces: int,

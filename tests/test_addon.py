@@ -110,8 +110,8 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
     scene.triflow.lod_budgets = "400,120"
     from triflow.model import generate
     from triflow.triflow_addon import props
-    assert props.params(scene.triflow)["views"] is None           # 0: the weights' own
-    assert props.params(scene.triflow)["up"] == "z"               # Blender's world, turned for the model
+    assert props.options(scene.triflow).views is None           # 0: the weights' own
+    assert props.options(scene.triflow).up == "z"               # Blender's world, turned for the model
     scene.triflow.views = 1                                       # the panel's views reach the sampler
     seen, real = [], generate.predict_nvf
     monkeypatch.setattr(generate, "predict_nvf", lambda *a, **k: (seen.append(a[7]), real(*a, **k))[1])
@@ -127,7 +127,7 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
         _valid(bpy.data.objects[n])
 
 
-def test_transfer_keeps_the_guides_uvs(scene):
+def test_transfer_keeps_the_guides_uvs(scene, monkeypatch):
     bpy.ops.mesh.primitive_cube_add(size=2.0)
     guide = bpy.context.active_object
     guide.name = "cage"
@@ -143,7 +143,14 @@ def test_transfer_keeps_the_guides_uvs(scene):
     target.modifiers.new("sub", "SUBSURF").levels = 3
     target.modifiers["sub"].subdivision_type = "SIMPLE"
     _select(target, guide, active=guide)
+    from triflow import tasks
+    from triflow.options import TransferOptions
+    seen, real = [], tasks.run_task
+    monkeypatch.setattr(tasks, "run_task",
+                        lambda kind, params, *a, **k: (seen.append(params), real(kind, params, *a, **k))[1])
+    scene.triflow.lambda_t = 0.0                       # retopo's pull; the transfer keeps its own, as the CLI
     assert bpy.ops.triflow.transfer_topology() == {"FINISHED"}
+    assert seen == [TransferOptions(resolution=scene.triflow.resolution).params()]
     out = bpy.data.objects["sculpt_retopo"]
     assert len(out.data.polygons) == 12 and out.data.uv_layers
     got = np.empty_like(uv)
@@ -235,9 +242,9 @@ def test_redo_with_a_new_lambda_reuses_the_field(scene, monkeypatch):
     assert any(len(p.vertices) == 4 for p in again.data.polygons) or len(again.data.polygons) != n1
     # the geometry tolerance off (0: one vertex a region) re-extracts the same field too
     from triflow.triflow_addon import props
-    assert props.params(bpy.context.scene.triflow)["tolerance"] == 0.5
+    assert props.options(bpy.context.scene.triflow).tolerance == 0.5
     bpy.context.scene.triflow.tolerance = 0.0
-    assert props.params(bpy.context.scene.triflow)["tolerance"] is None
+    assert props.options(bpy.context.scene.triflow).tolerance is None
     bpy.data.objects.remove(again)
     _select(bpy.data.objects["Suzanne"])
     assert bpy.ops.triflow.retopologize() == {"FINISHED"}

@@ -11,9 +11,10 @@ from triflow.extraction import metrics
 from triflow.extraction.meshin import Frame
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import flownet, nets, weights
-from triflow.model.generate import (check_temperature, check_views, load_models, pick_device, predict_nvf,
-                                    sample_offsets)
-from triflow.retopo import check_conditions, check_tolerance, check_up, lods, retopo, tolerance_arg
+from triflow.model.generate import load_models, pick_device, predict_nvf, sample_offsets
+from triflow.options import (RetopoOptions, TransferOptions, check_temperature, check_tolerance, check_views,
+                             tolerance_arg)
+from triflow.retopo import lods, retopo
 
 
 @pytest.fixture(scope="module")
@@ -104,41 +105,57 @@ def test_a_z_up_input_is_turned_for_the_model_and_back(tiny):
     Vy, F = sculpted(*beveled_cube(), subdivisions=2, seed=0)
     Vy = Vy * np.array([1.0, 1.6, 0.8])                       # no symmetry that hides a wrong turn
     Vz = np.stack([Vy[:, 0], -Vy[:, 2], Vy[:, 1]], 1)          # the same mesh, z up
-    ry = retopo(Vy, F, 44, resolution=64, steps=2, models=models, max_faces=120)
-    rz = retopo(Vz, F, 44, resolution=64, steps=2, models=models, max_faces=120, up="z")
+    ry = retopo(Vy, F, RetopoOptions(faces=44, resolution=64, steps=2, max_faces=120), models=models)
+    rz = retopo(Vz, F, RetopoOptions(faces=44, resolution=64, steps=2, max_faces=120, up="z"), models=models)
     assert np.array_equal(rz.F, ry.F)
     np.testing.assert_allclose(rz.V, np.stack([ry.V[:, 0], -ry.V[:, 2], ry.V[:, 1]], 1), atol=1e-12)
-    plain = retopo(Vz, F, 44, resolution=64, steps=2, models=models, max_faces=120)
+    plain = retopo(Vz, F, RetopoOptions(faces=44, resolution=64, steps=2, max_faces=120), models=models)
     assert len(plain.F) != len(rz.F) or not np.allclose(plain.V, rz.V)   # the turn changes what is sampled
-    (lz,) = lods(Vz, F, [120], resolution=64, steps=2, models=models, up="z")
-    (ly,) = lods(Vy, F, [120], resolution=64, steps=2, models=models)
+    (lz,) = lods(Vz, F, [120], RetopoOptions(resolution=64, steps=2, up="z"), models=models)
+    (ly,) = lods(Vy, F, [120], RetopoOptions(resolution=64, steps=2), models=models)
     assert np.array_equal(lz.F, ly.F) and np.allclose(lz.V, np.stack([ly.V[:, 0], -ly.V[:, 2], ly.V[:, 1]], 1))
     for bad in ("x", "Z", None, 1):
         with pytest.raises(TriflowError, match=r"up must be 'y' or 'z', got "):
-            check_up(bad)
+            RetopoOptions(up=bad)
 
 
 def test_retopo_end_to_end_is_manifold_and_capped(tiny):
     V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
     models = load_models(tiny, "cpu")
-    r = retopo(V, F, 44, resolution=64, steps=3, models=models, max_faces=200)
+    r = retopo(V, F, RetopoOptions(faces=44, resolution=64, steps=3, max_faces=200), models=models)
     assert 4 <= len(r.F) <= 200
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0.0
     assert metrics.winding_consistency(r.F) == 1.0
     assert set(r.timings) >= {"sdf (model)", "model", "sdf", "proxy", "watershed", "qem"}
-    r2 = retopo(V, F, 44, resolution=64, steps=3, models=models, max_faces=200)
+    r2 = retopo(V, F, RetopoOptions(faces=44, resolution=64, steps=3, max_faces=200), models=models)
     assert np.array_equal(r.F, r2.F)                      # same seed, same mesh
-    assert retopo(V, F, 10, resolution=64, steps=1, models=models).warnings   # outside 50–5000
+    assert retopo(V, F, RetopoOptions(faces=10, resolution=64, steps=1), models=models).warnings   # outside 50–5000
 
 
 def test_conditions_and_devices_are_checked(tiny):
-    with pytest.raises(TriflowError, match="faces must be an integer >= 4"):
-        check_conditions(2, 0.9, 10)
-    with pytest.raises(TriflowError, match="quad ratio must lie in"):
-        check_conditions(100, 1.5, 10)
-    with pytest.raises(TriflowError, match="steps must be"):
-        check_conditions(100, 0.5, 0)
-    assert check_conditions(100, 0.5, None) == (100, 0.5, None)
+    """Options are checked when built, with the exact reason; the defaults live there once."""
+    for bad, msg in (({"faces": 2}, "faces must be an integer >= 4, got 2"),
+                     ({"quad_ratio": 1.5}, r"quad ratio must lie in \[0, 1\], got 1.5"),
+                     ({"steps": 0}, r"steps must be an integer in \[1, 1000\], got 0"),
+                     ({"max_faces": 3}, "max_faces must be an integer >= 4, got 3"),
+                     ({"resolution": 16}, r"resolution must lie in \[32, 1024\], got 16"),
+                     ({"tau": 0}, "tau must be a positive number of voxels, got 0"),
+                     ({"lambda_t": -1.0}, "lambda_t must be >= 0, got -1.0"),
+                     ({"device": "tpu"}, "device must be auto, cpu, cuda, mps or torch-cpu, got 'tpu'"),
+                     ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+                     ({"views": 5}, "views must be an integer from 1 to 4, got 5"),
+                     ({"up": "x"}, "up must be 'y' or 'z', got 'x'"),
+                     ({"match_faces": "yes"}, "match_faces must be true or false, got 'yes'")):
+        with pytest.raises(TriflowError, match=msg):
+            RetopoOptions(**bad)
+    o = RetopoOptions.budget(300, resolution=128)
+    assert (o.faces, o.max_faces, o.match_faces, o.resolution, o.lambda_t) == (300, 300, True, 128, 0.0)
+    assert RetopoOptions.from_params(o.params()) == o and RetopoOptions.from_params({"faces": 50}).tau == 0.5
+    with pytest.raises(TriflowError, match="unknown option 'facez'"):
+        RetopoOptions.from_params({"facez": 50})
+    with pytest.raises(TriflowError, match="max_faces must be an integer >= 4"):
+        o.replace(max_faces=0)
+    assert TransferOptions().lambda_t == 0.1            # the guide's exact field is followed
     with pytest.raises(TriflowError, match=r"temperature must lie in \[0, 1\], got 1.5"):
         check_temperature(1.5)
     assert check_temperature(None) is None and check_temperature(0) == 0.0
@@ -183,8 +200,7 @@ def test_mps_matches_cpu(tiny):
 def test_thin_input_is_warned_about(tiny):
     import trimesh
     plate = trimesh.creation.box(extents=(1.0, 1.0, 0.02))   # ~1 voxel at 64³
-    r = retopo(np.asarray(plate.vertices, float), np.asarray(plate.faces, np.int64), 100,
-               resolution=64, steps=1, models=load_models(tiny, "cpu"))
+    r = retopo(np.asarray(plate.vertices, float), np.asarray(plate.faces, np.int64), RetopoOptions(faces=100, resolution=64, steps=1), models=load_models(tiny, "cpu"))
     assert any("thinner than ~2 voxels at 64³" in w for w in r.warnings)
 
 
@@ -192,13 +208,13 @@ def test_budget_mode_coarsens_a_shape_whose_handles_outnumber_the_budget(tiny):
     import meshes
     V, F = meshes.lattice()                  # genus 121: ≳ 480 triangles at 128³, holes ~8 voxels
     models = load_models(tiny, "cpu")
-    free = retopo(V, F, 60, resolution=128, steps=1, models=models)
+    free = retopo(V, F, RetopoOptions(faces=60, resolution=128, steps=1), models=models)
     assert len(free.F) > 4 * 60
-    r = retopo(V, F, 60, resolution=128, steps=1, models=models, max_faces=60, match_faces=True)
+    r = retopo(V, F, RetopoOptions(faces=60, resolution=128, steps=1, max_faces=60, match_faces=True), models=models)
     assert len(r.F) <= 60
     assert any("it was extracted at" in w and "where the smaller ones close" in w for w in r.warnings)
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
-    lod = lods(V, F, [60], resolution=128, steps=1, models=models)[0]     # a LOD's budget is a cap too
+    lod = lods(V, F, [60], RetopoOptions(resolution=128, steps=1), models=models)[0]     # a LOD's budget is a cap too
     assert len(lod.F) <= 60 and any("it was extracted at" in w for w in lod.warnings)
 
 
@@ -210,8 +226,7 @@ def test_budget_mode_keeps_the_candidate_nearest_the_input(tiny):
     # 0.0045 (the rule before this one).
     import meshes
     V, F = meshes.lattice()
-    r = retopo(V, F, 1400, resolution=128, steps=1, models=load_models(tiny, "cpu"), max_faces=1400,
-               match_faces=True)
+    r = retopo(V, F, RetopoOptions(faces=1400, resolution=128, steps=1, max_faces=1400, match_faces=True), models=load_models(tiny, "cpu"))
     assert len(r.F) <= 1400 and metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
     assert not any("extracted at 32³" in w for w in r.warnings)
     assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.0041
@@ -231,10 +246,9 @@ def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
     # tolerance; measured: 4 faces, Chamfer 0.105, against 200 faces, 0.0002)
     V, F, nvf = _cylinder_and_box_field()
     models = load_models(tiny, "cpu")
-    free = retopo(V, F, 200, resolution=96, models=models, nvf=nvf)
+    free = retopo(V, F, RetopoOptions(faces=200, resolution=96), models=models, nvf=nvf)
     assert len(free.F) <= 16
-    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200, match_faces=True,
-               tolerance=None)
+    r = retopo(V, F, RetopoOptions(faces=200, resolution=96, max_faces=200, match_faces=True, tolerance=None), models=models, nvf=nvf)
     assert 180 <= len(r.F) <= 200 and r.extraction.qem.reached == "min_faces"
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
     assert metrics.winding_consistency(r.F) == 1.0
@@ -248,12 +262,11 @@ def test_under_a_cap_regions_keep_vertices_beyond_the_tolerance(tiny):
     # measured: 48 faces, Chamfer 0.0057, against ≤ 16 faces, 0.105)
     V, F, nvf = _cylinder_and_box_field()
     models = load_models(tiny, "cpu")
-    r = retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200)
+    r = retopo(V, F, RetopoOptions(faces=200, resolution=96, max_faces=200), models=models, nvf=nvf)
     assert 16 < len(r.F) <= 200
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
     assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.01
-    assert len(retopo(V, F, 200, resolution=96, models=models, nvf=nvf, max_faces=200,
-                      tolerance=None).F) <= 16
+    assert len(retopo(V, F, RetopoOptions(faces=200, resolution=96, max_faces=200, tolerance=None), models=models, nvf=nvf).F) <= 16
 
 
 def test_a_geometry_decoder_samples_through_the_pipeline(tiny, tmp_path):

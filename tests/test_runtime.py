@@ -13,6 +13,7 @@ from triflow.extraction.proxy import marching_cubes
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import runtime
 from triflow.model.generate import BUNDLED, load_models, predict_nvf
+from triflow.options import RetopoOptions
 from triflow.retopo import retopo
 
 torch = pytest.importorskip("torch", reason="torch is the reference: pip install -e '.[model]'")
@@ -35,8 +36,8 @@ def test_bundled_weights_give_torchs_field_and_mesh(both):
     assert np.array_equal(a.coords, b.coords)
     err = np.abs(a.targets - b.targets).max()
     assert 0 < err < 1e-3, err                    # two computations, one field
-    ra = retopo(V, F, 300, max_faces=300, match_faces=True, resolution=128, models=np_models)
-    rb = retopo(V, F, 300, max_faces=300, match_faces=True, resolution=128, models=torch_models)
+    ra = retopo(V, F, RetopoOptions(faces=300, max_faces=300, match_faces=True, resolution=128), models=np_models)
+    rb = retopo(V, F, RetopoOptions(faces=300, max_faces=300, match_faces=True, resolution=128), models=torch_models)
     assert np.array_equal(ra.F, rb.F)
     np.testing.assert_allclose(ra.V, rb.V, atol=1e-6)
 

@@ -81,22 +81,23 @@ def _merged(objs):
 
 def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     """Retopologize the geometry of ``objs`` as one asset; returns the written paths."""
+    from ..options import RetopoOptions
     from ..tasks import run_task
     objs = [o for o in objs if o.type in bridge.GEOMETRY_TYPES]
     if not objs:
         raise TriflowError("no geometry in it")
     V, F = _merged(objs)
-    common = {"resolution": a.resolution, "steps": a.steps, "views": a.views, "seed": a.seed,
-              "device": a.device, "quad_ratio": a.quad_ratio, "weights": a.weights,
-              "up": "z"}                                      # Blender's world is z-up
+    o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
+                             device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
+                             up="z")                          # Blender's world is z-up
+    if a.max_faces:
+        o = o.replace(max_faces=a.max_faces)
     if a.lods:
         budgets = [int(x) for x in a.lods.split(",")]
-        res = run_task("lods", {**common, "budgets": budgets}, {"V": V, "F": F})
+        res = run_task("lods", {**o.params(), "budgets": budgets}, {"V": V, "F": F})
         meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"]) for k in range(len(budgets))]
-    else:
-        cap = a.max_faces or a.faces                          # like the operator: the budget is a cap
-        res = run_task("retopo", {**common, "faces": a.faces, "max_faces": cap, "match_faces": True},
-                       {"V": V, "F": F})
+    else:                                                     # like the operator: the budget is a cap
+        res = run_task("retopo", o.params(), {"V": V, "F": F})
         meshes = [(f"{stem}_retopo", res["V"], res["F"])]
     written = []
     for name, Vo, Fo in meshes:
@@ -115,18 +116,20 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
 
 def main(argv=None) -> int:
     argv = sys.argv[sys.argv.index("--") + 1:] if argv is None and "--" in sys.argv else (argv or [])
+    from ..options import RetopoOptions
+    R = RetopoOptions()                                   # the defaults, held there once
     p = argparse.ArgumentParser(prog="blender -b --python batch.py --", description=__doc__.splitlines()[0])
     p.add_argument("--input", nargs="*", default=None, help="mesh files or folders (default: the scene)")
     p.add_argument("--output", required=True)
     p.add_argument("--faces", type=int, default=6000)
     p.add_argument("--max-faces", type=int, default=None, help="hard cap (default: faces)")
     p.add_argument("--lods", default=None, help="comma-separated triangle caps")
-    p.add_argument("--quad-ratio", type=float, default=0.95)
-    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--quad-ratio", type=float, default=R.quad_ratio, help="target quad ratio in [0, 1]")
+    p.add_argument("--resolution", type=int, default=R.resolution, help="extraction grid")
     p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--views", type=int, default=None, help="mirrored views averaged, 1-4 (default: the weights' own)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=R.seed)
+    p.add_argument("--device", default=R.device)
     p.add_argument("--weights", default=None)
     p.add_argument("--shard", default=None, help="K/N: take every N-th asset from K")
     p.add_argument("--format", default=".glb", help="output format for scene objects")

@@ -32,14 +32,15 @@ class _Request:
 _REUSE: dict = {}
 
 
-def _common(context) -> dict:
-    p = props.params(context.scene.triflow)
+def _common(context):
+    """The panel's options with the preferences' weights folder and default device."""
+    o = props.options(context.scene.triflow)
     pr = prefs.get(context)
     if pr is not None and pr.weights:
-        p["weights"] = bpy.path.abspath(pr.weights)
-    if pr is not None and p["device"] == "auto":
-        p["device"] = pr.device.lower()
-    return p
+        o = o.replace(weights=bpy.path.abspath(pr.weights))
+    if pr is not None and o.device == "auto":
+        o = o.replace(device=pr.device.lower())
+    return o
 
 
 def _geometry_selection(context) -> list:
@@ -213,11 +214,10 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
                 obj = bridge.new_object(src, f"{src.name}_retopo", res["V"], res["F"])
                 _finish(context, obj, src, res["V"], res["F"], arrays, self)
                 return [obj]
-            p = _common(context)
-            p["max_faces"] = int(p["faces"])                        # the slider is a budget
-            p["match_faces"] = True                                 # and a target: 90–100 %
-            p["lambda_t"] = float(self.setting(context, "lambda_t"))
-            reqs.append(_Request("retopo", p, arrays, build, _REUSE.setdefault(src.name, {})))
+            o = _common(context)
+            o = o.replace(max_faces=o.faces, match_faces=True,             # the slider is a budget
+                          lambda_t=float(self.setting(context, "lambda_t")))
+            reqs.append(_Request("retopo", o.params(), arrays, build, _REUSE.setdefault(src.name, {})))
         return reqs
 
 
@@ -233,8 +233,7 @@ class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
         for src in _geometry_selection(context):
             V, F, mat = bridge.mesh_arrays(src, dg)
             arrays = {"V": V, "F": F, "mat": mat}
-            p = {**_common(context), "budgets": budgets}
-            p.pop("faces")
+            p = {**_common(context).params(), "budgets": budgets}
 
             def build(context, res, src=src, arrays=arrays):
                 coll = bpy.data.collections.new(f"{src.name}_LODs")
@@ -270,8 +269,10 @@ class TRIFLOW_OT_transfer_topology(_TriflowOperator, bpy.types.Operator):
             keep_ok = False                    # quads in the guide: its faces cannot come back as is
         else:
             keep_ok = not guide.modifiers
-        p = _common(context)
-        params = {k: p[k] for k in ("resolution", "tau", "lambda_t")}
+        # the guide's exact field is worth following: TransferOptions' own λt, as on the CLI
+        from ..options import TransferOptions
+        o = _common(context)
+        params = TransferOptions(resolution=o.resolution, tau=o.tau).params()
         reqs = []
         for src in targets:
             V, F, mat = bridge.mesh_arrays(src, dg)

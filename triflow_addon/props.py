@@ -57,13 +57,14 @@ class TriflowSettings(bpy.types.PropertyGroup):
     show_advanced: BoolProperty(name="Advanced", default=False)
 
 
-def params(s: TriflowSettings) -> dict:
-    return {"faces": int(s.faces), "quad_ratio": float(s.quad_ratio), "resolution": int(s.resolution),
-            "device": s.device.lower(), "seed": int(s.seed), "tau": float(s.tau),
-            "lambda_t": float(s.lambda_t), "steps": int(s.steps) or None,
-            "views": int(s.views) or None,
-            "up": "z",                                  # Blender's world is z-up
-            "tolerance": float(s.tolerance) or None}
+def options(s: TriflowSettings):
+    """The panel's :class:`~triflow.options.RetopoOptions` (0 in a field: the default)."""
+    from ..options import RetopoOptions
+    return RetopoOptions(faces=int(s.faces), quad_ratio=float(s.quad_ratio), resolution=int(s.resolution),
+                         device=s.device.lower(), seed=int(s.seed), tau=float(s.tau),
+                         lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
+                         up="z",                                  # Blender's world is z-up
+                         tolerance=float(s.tolerance) or None)
 
 
 def budgets(text: str) -> list[int]:

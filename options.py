@@ -1,0 +1,201 @@
+"""The options of a job, each default held once and checked once, at the boundary.
+
+Data form: frozen dataclasses. :class:`RetopoOptions` is what ``retopo`` and ``lods``
+take, and what the command line, the Blender panel, the batch script, the worker's job
+file and the evaluation build; :class:`TransferOptions` the same for topology transfer.
+:meth:`RetopoOptions.params` / :meth:`RetopoOptions.from_params` are the JSON form a job
+file carries. Building one raises a :class:`~triflow.errors.TriflowError` with the exact
+reason when a value is out of range; the pipeline below trusts what it is given.
+
+    >>> RetopoOptions.budget(300, resolution=128).max_faces
+    300
+    >>> RetopoOptions(faces=2)
+    Traceback (most recent call last):
+    ...
+    triflow.errors.TriflowError: faces must be an integer >= 4, got 2
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import TriflowError
+
+#: Axes mirrored by each of the sampler's views: none, x, y, x and y (model/generate.py).
+MIRRORS = ((), (0,), (1,), (0, 1))
+#: Up axes an input may have. The networks learned from y-up meshes (the game assets' own
+#: convention); a z-up input (Blender's world) is turned y-up for them and the result back.
+UP_AXES = ("y", "z")
+#: Devices: ``cpu`` is the bundled numpy runtime; the others run torch.
+DEVICES = ("auto", "cpu", "cuda", "mps", "torch-cpu")
+#: Under a face cap, how far (RMS, in voxels of the *model* grid) one region's vertex may
+#: stand from the surface it replaces before the region keeps several vertices (the
+#: QEM's ``max_error``; the cap's collapses then choose among them by geometric cost).
+#: The field cannot tell vertices apart closer than ~2 model voxels, so its regions are
+#: trusted only to about half of one. ``None``: one vertex per region, as the paper.
+TOLERANCE = 0.5
+#: Pull of the QEM towards the *sampled* targets. 0: the learned targets are too rough to
+#: place vertices by, the surface fit places them better (measured in docs/experiments.md);
+#: they still shape the regions.
+LAMBDA_T = 0.0
+#: ... and towards the *guide's* targets in a topology transfer: an exact field, whose
+#: targets are the guide's own vertices, is worth following.
+TRANSFER_LAMBDA_T = 0.1
+#: The root threshold of the watershed, in voxels of the extraction grid.
+TAU = 0.5
+
+
+def _is_int(x) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, np.integer))
+
+
+def _is_number(x) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, float, np.integer, np.floating))
+
+
+def check_faces(name: str, faces, optional: bool = False) -> int | None:
+    """``faces`` as an int ≥ 4 (``None`` too where ``optional``), else a :class:`TriflowError`."""
+    if faces is None and optional:
+        return None
+    if not _is_int(faces) or faces < 4:
+        raise TriflowError(f"{name} must be an integer >= 4, got {faces!r}")
+    return int(faces)
+
+
+def check_temperature(temperature) -> float | None:
+    """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
+    if temperature is None:
+        return None
+    if not _is_number(temperature) or not 0.0 <= temperature <= 1.0:
+        raise TriflowError(f"temperature must lie in [0, 1], got {temperature!r}")
+    return float(temperature)
+
+
+def check_views(views) -> int | None:
+    """``None`` (the weights' own) or ``views`` as an int in 1…len(MIRRORS), else a
+    :class:`TriflowError`."""
+    if views is None:
+        return None
+    if not _is_int(views) or not 1 <= views <= len(MIRRORS):
+        raise TriflowError(f"views must be an integer from 1 to {len(MIRRORS)}, got {views!r}")
+    return int(views)
+
+
+def check_tolerance(tolerance) -> float | None:
+    """``None`` or a number > 0 (model-grid voxels), else a :class:`TriflowError`."""
+    if tolerance is None:
+        return None
+    if not _is_number(tolerance) or not 0.0 < tolerance < np.inf:
+        raise TriflowError(f"tolerance must be a number of model-grid voxels > 0, got {tolerance!r}")
+    return float(tolerance)
+
+
+def tolerance_arg(text: str) -> float | None:
+    """A command line's ``--tolerance``: a number, or ``none``."""
+    return None if text.strip().lower() == "none" else float(text)
+
+
+def _check_common(o) -> None:
+    from .extraction.meshin import check_resolution
+    check_resolution(o.resolution)
+    if not _is_number(o.tau) or not 0.0 < o.tau < np.inf:
+        raise TriflowError(f"tau must be a positive number of voxels, got {o.tau!r}")
+    if not _is_number(o.lambda_t) or not 0.0 <= o.lambda_t < np.inf:
+        raise TriflowError(f"lambda_t must be >= 0, got {o.lambda_t!r}")
+    check_faces("max_faces", o.max_faces, optional=True)
+
+
+@dataclass(frozen=True)
+class RetopoOptions:
+    """Everything ``retopo`` and ``lods`` can be told, with its default.
+
+    ``faces`` conditions the model (for LODs, each budget does); ``max_faces`` is a hard
+    cap and ``match_faces`` adds vertices where the field implies fewer than 90 % of
+    ``faces`` (:meth:`budget`: both, the Blender panel's mode); ``steps``,
+    ``temperature`` and ``views`` (``None``: what the weights record) steer the sampler;
+    ``tau``, ``lambda_t`` and ``tolerance`` the extraction; ``up`` is the input's up axis."""
+
+    faces: int = 2000
+    max_faces: int | None = None
+    match_faces: bool = False
+    quad_ratio: float = 0.95
+    resolution: int = 256
+    seed: int = 0
+    device: str = "auto"
+    weights: str | None = None
+    steps: int | None = None
+    temperature: float | None = None
+    views: int | None = None
+    tau: float = TAU
+    lambda_t: float = LAMBDA_T
+    tolerance: float | None = TOLERANCE
+    up: str = "y"
+
+    def __post_init__(self):
+        check_faces("faces", self.faces)
+        if not _is_number(self.quad_ratio) or not 0.0 <= self.quad_ratio <= 1.0:
+            raise TriflowError(f"quad ratio must lie in [0, 1], got {self.quad_ratio!r}")
+        if self.steps is not None and (not _is_int(self.steps) or not 1 <= self.steps <= 1000):
+            raise TriflowError(f"steps must be an integer in [1, 1000], got {self.steps!r}")
+        if not _is_int(self.seed) or self.seed < 0:
+            raise TriflowError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.device, str) or self.device.lower() not in DEVICES:
+            raise TriflowError(f"device must be auto, cpu, cuda, mps or torch-cpu, got {self.device!r}")
+        if not isinstance(self.up, str) or self.up not in UP_AXES:
+            raise TriflowError(f"up must be 'y' or 'z', got {self.up!r}")
+        if not isinstance(self.match_faces, (bool, np.bool_)):
+            raise TriflowError(f"match_faces must be true or false, got {self.match_faces!r}")
+        check_temperature(self.temperature)
+        check_views(self.views)
+        check_tolerance(self.tolerance)
+        _check_common(self)
+
+    @classmethod
+    def budget(cls, faces: int, **options) -> "RetopoOptions":
+        """The panel's mode: ``faces`` is a target (matched to 90–100 %) and a hard cap."""
+        return cls(faces=faces, max_faces=faces, match_faces=True, **options)
+
+    def replace(self, **changes) -> "RetopoOptions":
+        """A copy with ``changes`` (checked like a new one)."""
+        return dataclasses.replace(self, **changes)
+
+    def params(self) -> dict:
+        """The JSON form (a job file's ``params``)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_params(cls, params: dict) -> "RetopoOptions":
+        """Options from their JSON form; an unknown key is an error."""
+        return _from_params(cls, params)
+
+
+@dataclass(frozen=True)
+class TransferOptions:
+    """What topology transfer can be told: the extraction grid, the root threshold, the
+    pull towards the guide's vertices and a hard cap."""
+
+    resolution: int = 256
+    tau: float = TAU
+    lambda_t: float = TRANSFER_LAMBDA_T
+    max_faces: int | None = None
+
+    def __post_init__(self):
+        _check_common(self)
+
+    def params(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_params(cls, params: dict) -> "TransferOptions":
+        return _from_params(cls, params)
+
+
+def _from_params(cls, params: dict):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(params) - names)
+    if unknown:
+        raise TriflowError(f"unknown option {unknown[0]!r} (known: {', '.join(sorted(names))})")
+    return cls(**params)
