@@ -49,6 +49,8 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from . import heap
+
 
 @dataclass
 class QEMReport:
@@ -89,7 +91,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
             else np.array(is_root, dtype=np.bool_, copy=True))
     cap = -1 if max_faces is None else int(max_faces)
     least = 0 if min_faces is None else int(min_faces)
-    stats = np.zeros(10, np.int64)
+    stats = np.zeros(PASSES_CAP + 1, np.int64)
     falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
                           least, float(max_error), int(max_passes), float(flip_cos),
                           np.nan if cap_finish is None else float(cap_finish), stats)
@@ -97,9 +99,10 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
-    faces_regions, faces_final, collapses, relaxed = (int(x) for x in stats[:4])
-    rejected = {"link": int(stats[4]), "tetrahedron": int(stats[5]), "fold": int(stats[6]),
-                "stale": int(stats[7])}
+    faces_regions, faces_final = int(stats[FACES_REGIONS]), int(stats[FACES])
+    collapses, relaxed = int(stats[COLLAPSES]), int(stats[RELAXED])
+    rejected = {"link": int(stats[REJ_LINK]), "tetrahedron": int(stats[REJ_TETRA]), "fold": int(stats[REJ_FOLD]),
+                "stale": int(stats[REJ_STALE])}
     if least and faces_regions <= least:
         reached = "min_faces"
     elif max_faces is None:
@@ -108,8 +111,408 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
         reached = ("field" if faces_regions <= max_faces
                    else "cap" if faces_final <= max_faces else "floor")
     rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed,
-                    rejected, (int(stats[8]), int(stats[9])))
+                    rejected, (int(stats[PASSES_REGIONS]), int(stats[PASSES_CAP])))
     return V[used], remap[Fo], label[used], rep
+
+
+# Slots of the run's counters (``stats``), read back into QEMReport by name.
+FACES_REGIONS, FACES, COLLAPSES, RELAXED, REJ_LINK, REJ_TETRA, REJ_FOLD, REJ_STALE, PASSES_REGIONS, \
+    PASSES_CAP = range(10)
+#: the edge heap's payloads: packed (u, v) and packed (version u, version v)
+_SHIFT = np.int64(1) << np.int64(32)
+
+
+@nb.njit(cache=True)
+def _face_refs(F, n):  # pragma: no cover - numba
+    """Vertex → faces references in a growable pool: ``vcount, vstart, refs, top`` and
+    ``valive`` (vertices some face uses)."""
+    m = F.shape[0]
+    vcount = np.zeros(n, np.int64)
+    for f in range(m):
+        for k in range(3):
+            vcount[F[f, k]] += 1
+    vstart = np.zeros(n, np.int64)
+    valive = np.zeros(n, np.bool_)
+    acc = 0
+    for v in range(n):
+        vstart[v] = acc
+        acc += vcount[v]
+        if vcount[v] > 0:
+            valive[v] = True
+    refs = np.empty(max(4 * acc, 1024), np.int64)
+    fill = np.zeros(n, np.int64)
+    for f in range(m):
+        for k in range(3):
+            v = F[f, k]
+            refs[vstart[v] + fill[v]] = f
+            fill[v] += 1
+    return vcount, vstart, refs, acc, valive
+
+
+@nb.njit(cache=True)
+def _push_edges(F, falive, V, Q, A, label, target, root, lam, relax, max_error, phase, version,
+                xbuf, qbuf, hc, ha, hb):  # pragma: no cover - numba
+    """A pass's heap: every allowed edge of the alive faces (each undirected edge once)."""
+    size = 0
+    for f in range(F.shape[0]):
+        if not falive[f]:
+            continue
+        for k in range(3):
+            u = F[f, k]
+            v = F[f, (k + 1) % 3]
+            if u > v:
+                continue
+            c, ok, _ = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, max_error, phase, xbuf, qbuf)
+            if ok:
+                hc, ha, hb, size = heap.push(hc, ha, hb, size, c, u * _SHIFT + v, version[u] * _SHIFT + version[v])
+    return hc, ha, hb, size
+
+
+@nb.njit(cache=True)
+def _link_test(u, v, F, fu, nfu, fv, nfv, mark_u, mark_v, stamp):  # pragma: no cover - numba
+    """0 when collapsing (u, v) keeps the mesh manifold; ``REJ_LINK`` when the link
+    condition fails (the edge's two faces and its two opposite vertices must be the only
+    shared ones), ``REJ_TETRA`` when it would flatten a tetrahedron into a doubled face."""
+    for i in range(nfu):
+        f = fu[i]
+        for k in range(3):
+            mark_u[F[f, k]] = stamp
+    common = 0
+    shared = 0
+    opp0 = -1
+    opp1 = -1
+    for i in range(nfv):
+        f = fv[i]
+        if F[f, 0] == u or F[f, 1] == u or F[f, 2] == u:
+            shared += 1
+            for k in range(3):
+                w = F[f, k]
+                if w != u and w != v:
+                    if opp0 < 0:
+                        opp0 = w
+                    else:
+                        opp1 = w
+    for i in range(nfv):
+        f = fv[i]
+        for k in range(3):
+            w = F[f, k]
+            if w != u and w != v and mark_u[w] == stamp and mark_v[w] != stamp:
+                mark_v[w] = stamp
+                common += 1
+    if shared != 2 or common != 2 or opp1 < 0 or opp0 == opp1:
+        return REJ_LINK
+    # faces (u, opp0, opp1) and (v, opp0, opp1) both present: one doubled face after it
+    if _has_face_with(F, fu, nfu, opp0, opp1) and _has_face_with(F, fv, nfv, opp0, opp1):
+        return REJ_TETRA
+    return 0
+
+
+@nb.njit(cache=True)
+def _has_face_with(F, fs, nfs, a, b):  # pragma: no cover - numba
+    """Whether one of the faces ``fs[:nfs]`` holds both vertices ``a`` and ``b``."""
+    found = False
+    for i in range(nfs):
+        f = fs[i]
+        h0 = F[f, 0] == a or F[f, 1] == a or F[f, 2] == a
+        h1 = F[f, 0] == b or F[f, 1] == b or F[f, 2] == b
+        if h0 and h1:
+            found = True
+    return found
+
+
+@nb.njit(cache=True)
+def _regions_unchanged(u, v, keep_label, label, rcount, F, fu, nfu, fv, nfv, nxt, ring, lab_mark,
+                       lstamp):  # pragma: no cover - numba
+    """For a cross-region collapse: whether the losing region stays non-empty and
+    connected around the removed vertex and no region adjacency changes. Returns
+    ``(ok, ring)`` (the ring buffer, grown if needed)."""
+    lose = v if keep_label == label[u] else u
+    nfl = nfv if lose == v else nfu
+    fl = fv if lose == v else fu
+    if rcount[label[lose]] <= 1:
+        return False, ring
+    if nfl > ring.shape[0]:
+        ring = np.empty(2 * nfl, np.int64)
+    rl = _ring_order(lose, fl, nfl, F, nxt, ring)
+    for i in range(nfl):
+        for k in range(3):
+            nxt[F[fl[i], k]] = -1
+    if rl < 0:
+        return False, ring
+    runs = 0
+    allin = True
+    for i in range(rl):
+        a_in = label[ring[i]] == label[lose]
+        b_in = label[ring[(i + rl - 1) % rl]] == label[lose]
+        if a_in and not b_in:
+            runs += 1
+        if not a_in:
+            allin = False
+    if runs > 1 and not allin:
+        return False, ring
+    # nor change which regions touch: every third region around the removed vertex must
+    # already touch the kept vertex, and keep a ring edge to the losing region
+    keepv = u if lose == v else v
+    nfk = nfu if keepv == u else nfv
+    fk = fu if keepv == u else fv
+    for i in range(nfk):
+        for k in range(3):
+            lab_mark[label[F[fk[i], k]]] = lstamp
+    lb = label[lose]
+    for i in range(rl):
+        lx = label[ring[i]]
+        if lx == keep_label or lx == lb:
+            continue
+        if lab_mark[lx] != lstamp:
+            return False, ring
+        if label[ring[(i + 1) % rl]] != lb and label[ring[(i + rl - 1) % rl]] != lb:
+            return False, ring
+    return True, ring
+
+
+@nb.njit(cache=True)
+def _folds(u, v, F, V, N, fu, nfu, fv, nfv, xnew, fold_on, fold_cos):  # pragma: no cover - numba
+    """Whether a face that survives the collapse (the new vertex at ``xnew``) vanishes or
+    faces against the surface it stands for (the area-weighted proxy normals its
+    vertices gathered); removing a degree-3 vertex leaves its ring's triangle, which
+    needs only the area test."""
+    deg3 = nfu == 3 or nfv == 3
+    for side in range(2):
+        ff = fu if side == 0 else fv
+        nff = nfu if side == 0 else nfv
+        me = u if side == 0 else v
+        other = v if side == 0 else u
+        for i in range(nff):
+            f = ff[i]
+            if F[f, 0] == other or F[f, 1] == other or F[f, 2] == other:
+                continue
+            a0 = F[f, 0]; a1 = F[f, 1]; a2 = F[f, 2]
+            p0x = xnew[0] if a0 == me else V[a0, 0]
+            p0y = xnew[1] if a0 == me else V[a0, 1]
+            p0z = xnew[2] if a0 == me else V[a0, 2]
+            p1x = xnew[0] if a1 == me else V[a1, 0]
+            p1y = xnew[1] if a1 == me else V[a1, 1]
+            p1z = xnew[2] if a1 == me else V[a1, 2]
+            p2x = xnew[0] if a2 == me else V[a2, 0]
+            p2y = xnew[1] if a2 == me else V[a2, 1]
+            p2z = xnew[2] if a2 == me else V[a2, 2]
+            ex1 = p1x - p0x; ey1 = p1y - p0y; ez1 = p1z - p0z
+            ex2 = p2x - p0x; ey2 = p2y - p0y; ez2 = p2z - p0z
+            nx = ey1 * ez2 - ez1 * ey2
+            ny = ez1 * ex2 - ex1 * ez2
+            nz = ex1 * ey2 - ey1 * ex2
+            rx = N[u, 0] + N[v, 0]; ry = N[u, 1] + N[v, 1]; rz = N[u, 2] + N[v, 2]
+            for kk in range(3):
+                w = F[f, kk]
+                if w != me:
+                    rx += N[w, 0]; ry += N[w, 1]; rz += N[w, 2]
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+            lr = np.sqrt(rx * rx + ry * ry + rz * rz)
+            dotr = nx * rx + ny * ry + nz * rz
+            if ln <= 2e-10 or (not deg3 and fold_on and dotr <= fold_cos * ln * lr):
+                return True
+    return False
+
+
+@nb.njit(cache=True)
+def _apply(u, v, keep_label, xnew, phase, V, Q, A, N, F, label, root, rcount, falive, valive, version,
+           vstart, vcount, refs, top, fu, nfu, fv, nfv, stats):  # pragma: no cover - numba
+    """Merge ``v`` into ``u`` at ``xnew``: quadrics, labels and region counts, the faces
+    (the edge's two die, ``v``'s others move to ``u``) and ``u``'s references (the pool
+    compacted when full). Returns ``refs, top`` and the faces removed."""
+    if label[u] != label[v]:
+        if phase == 0:
+            stats[RELAXED] += 1
+        rcount[label[u]] -= 1
+        rcount[label[v]] -= 1
+        rcount[keep_label] += 1
+    else:
+        rcount[label[v]] -= 1
+    label[u] = keep_label
+    root[u] = root[u] or root[v]
+    V[u] = xnew
+    Q[u] += Q[v]
+    A[u] += A[v]
+    N[u] += N[v]
+    valive[v] = False
+    version[u] += 1
+    need = nfu + nfv
+    if top + need > refs.shape[0]:
+        refs, top = _compact(refs, vstart, vcount, valive, falive, top + need)
+        nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
+    removed = 0
+    nnew = 0
+    s_new = top
+    for i in range(nfu):
+        f = fu[i]
+        if F[f, 0] == v or F[f, 1] == v or F[f, 2] == v:
+            falive[f] = False
+            removed += 1
+        else:
+            refs[top] = f
+            top += 1
+            nnew += 1
+    for i in range(nfv):
+        f = fv[i]
+        if not falive[f]:
+            continue
+        for k in range(3):
+            if F[f, k] == v:
+                F[f, k] = u
+        refs[top] = f
+        top += 1
+        nnew += 1
+    vstart[u] = s_new
+    vcount[u] = nnew
+    return refs, top, removed
+
+
+@nb.njit(cache=True)
+def _compact(refs, vstart, vcount, valive, falive, need):  # pragma: no cover - numba
+    """A new reference pool holding only alive vertices' alive faces, with room for ``need``."""
+    newrefs = np.empty(max(2 * refs.shape[0], need + 1024), np.int64)
+    t2 = 0
+    for w in range(vstart.shape[0]):
+        if not valive[w]:
+            continue
+        s0 = vstart[w]
+        vstart[w] = t2
+        c2 = 0
+        for j in range(s0, s0 + vcount[w]):
+            if falive[refs[j]]:
+                newrefs[t2] = refs[j]
+                t2 += 1
+                c2 += 1
+        vcount[w] = c2
+    return newrefs, t2
+
+
+@nb.njit(cache=True)
+def _repush(u, F, refs, vstart, vcount, pushed, mark, V, Q, A, label, target, root, lam, relax, max_error,
+            phase, version, xbuf, qbuf, hc, ha, hb, size):  # pragma: no cover - numba
+    """Push the edges around ``u`` again with fresh costs (each neighbour once)."""
+    for j in range(vstart[u], vstart[u] + vcount[u]):
+        f = refs[j]
+        for k in range(3):
+            w = F[f, k]
+            if w == u or pushed[w] == mark:
+                continue
+            pushed[w] = mark
+            c, ok, _ = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, max_error, phase, xbuf, qbuf)
+            if ok:
+                hc, ha, hb, size = heap.push(hc, ha, hb, size, c, u * _SHIFT + w, version[u] * _SHIFT + version[w])
+    return hc, ha, hb, size
+
+
+@nb.njit(cache=True)
+def _run(V, F, label, target, root, lam, relax, cap, least, max_error, max_passes, flip_cos, finish_cos,
+         stats):  # pragma: no cover - numba
+    """The region phase, then (under a cap) the cap phase; each runs passes of cheapest-
+    first collapses until one finds none (then its finishing passes, module doc). ``V``,
+    ``F``, ``label`` and ``root`` are updated in place; returns ``falive, valive``."""
+    n = V.shape[0]
+    Q, A, N = _plane_quadrics(V, F)
+    falive = np.ones(F.shape[0], np.bool_)
+    vcount, vstart, refs, top, valive = _face_refs(F, n)
+    rcount = np.zeros(target.shape[0], np.int64)
+    for v in range(n):
+        if valive[v]:
+            rcount[label[v]] += 1
+    version = np.zeros(n, np.int64)
+    mark_u = np.full(n, -1, np.int64)
+    mark_v = np.full(n, -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    pushed = np.full(n, -1, np.int64)
+    lab_mark = np.full(target.shape[0], -1, np.int64)
+    fu = np.empty(64, np.int64)
+    fv = np.empty(64, np.int64)
+    ring = np.empty(64, np.int64)
+    hc = np.empty(1024, np.float64)
+    ha = np.empty(1024, np.int64)
+    hb = np.empty(1024, np.int64)
+    xbuf = np.zeros(3)
+    qbuf = np.zeros(10)
+    xnew = np.zeros(3)
+    nfaces = F.shape[0]
+    stamp = 0
+    lstamp = 0
+    fold_on = True
+    fold_cos = flip_cos
+    finishing = False
+    for phase in range(2):
+        if phase == 1:
+            stats[FACES_REGIONS] = nfaces
+            if cap < 0 or nfaces <= cap:
+                break
+        for it in range(max_passes):
+            if phase == 0 and nfaces <= least:
+                break
+            stats[PASSES_REGIONS + phase] += 1
+            done_in_pass = 0
+            hc, ha, hb, hsize = _push_edges(F, falive, V, Q, A, label, target, root, lam, relax, max_error, phase,
+                                            version, xbuf, qbuf, hc, ha, hb)
+            while hsize > 0:
+                if (phase == 1 and nfaces <= cap) or (phase == 0 and nfaces <= least):
+                    break
+                c, uv, ss, hsize = heap.pop(hc, ha, hb, hsize)
+                u, v, su, sv = uv // _SHIFT, uv % _SHIFT, ss // _SHIFT, ss % _SHIFT
+                if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:
+                    stats[REJ_STALE] += 1
+                    continue
+                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, max_error,
+                                                      phase, xbuf, qbuf)
+                if not ok:
+                    continue
+                xnew[0] = xbuf[0]; xnew[1] = xbuf[1]; xnew[2] = xbuf[2]
+                if vcount[u] > fu.shape[0]:
+                    fu = np.empty(2 * vcount[u], np.int64)
+                if vcount[v] > fv.shape[0]:
+                    fv = np.empty(2 * vcount[v], np.int64)
+                nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
+                nfv = _faces_of(v, vstart, vcount, refs, falive, fv)
+                if nfu == 0 or nfv == 0:
+                    continue
+                stamp += 1
+                why = _link_test(u, v, F, fu, nfu, fv, nfv, mark_u, mark_v, stamp)
+                if why:
+                    stats[why] += 1
+                    continue
+                if label[u] != label[v] and phase == 0:
+                    lstamp += 1
+                    ok, ring = _regions_unchanged(u, v, keep_label, label, rcount, F, fu, nfu, fv, nfv, nxt, ring,
+                                                  lab_mark, lstamp)
+                    if not ok:
+                        continue
+                if _folds(u, v, F, V, N, fu, nfu, fv, nfv, xnew, fold_on, fold_cos):
+                    stats[REJ_FOLD] += 1
+                    continue
+                refs, top, removed = _apply(u, v, keep_label, xnew, phase, V, Q, A, N, F, label, root, rcount,
+                                            falive, valive, version, vstart, vcount, refs, top, fu, nfu, fv, nfv,
+                                            stats)
+                nfaces -= removed
+                stats[COLLAPSES] += 1
+                done_in_pass += 1
+                hc, ha, hb, hsize = _repush(u, F, refs, vstart, vcount, pushed, stats[COLLAPSES], V, Q, A, label,
+                                            target, root, lam, relax, max_error, phase, version, xbuf, qbuf,
+                                            hc, ha, hb, hsize)
+            if done_in_pass == 0:
+                if phase == 0 and fold_on:
+                    # finishing passes: the regions still holding several vertices
+                    # are collapsed with the area test alone (the field, not the
+                    # intermediate shape, decides where the faces go)
+                    fold_on = False
+                    continue
+                if phase == 1 and not finishing and nfaces > cap and not np.isnan(finish_cos):
+                    # the cap's finishing passes: a looser facing test
+                    finishing = True
+                    fold_cos = finish_cos
+                    continue
+                break
+        fold_on = True
+    if stats[FACES_REGIONS] == 0:
+        stats[FACES_REGIONS] = nfaces
+    stats[FACES] = nfaces
+    return falive, valive
 
 
 @nb.njit(cache=True)
@@ -220,361 +623,10 @@ def _ring_order(v, fv, nf, F, nxt, ring):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _run(V, F, label, target, root, lam, relax, cap, least, maxerr, max_passes, flip_cos, finish_cos, stats):  # pragma: no cover - numba
-    n = V.shape[0]
-    m = F.shape[0]
-    Q, A, N = _plane_quadrics(V, F)
-    falive = np.ones(m, np.bool_)
-    valive = np.zeros(n, np.bool_)
-    # vertex -> faces references in a growable pool
-    vcount = np.zeros(n, np.int64)
-    for f in range(m):
-        for k in range(3):
-            vcount[F[f, k]] += 1
-    vstart = np.zeros(n, np.int64)
-    acc = 0
-    for v in range(n):
-        vstart[v] = acc
-        acc += vcount[v]
-        if vcount[v] > 0:
-            valive[v] = True
-    pool = max(4 * acc, 1024)
-    refs = np.empty(pool, np.int64)
-    fill = np.zeros(n, np.int64)
-    for f in range(m):
-        for k in range(3):
-            v = F[f, k]
-            refs[vstart[v] + fill[v]] = f
-            fill[v] += 1
-    top = acc
-    nreg = target.shape[0]
-    rcount = np.zeros(nreg, np.int64)
-    for v in range(n):
-        if valive[v]:
-            rcount[label[v]] += 1
-    version = np.zeros(n, np.int64)
-    mark_u = np.full(n, -1, np.int64)
-    mark_v = np.full(n, -1, np.int64)
-    nxt = np.full(n, -1, np.int64)
-    stamp = 0
-    nfaces = m
-    collapses = 0
-    relaxed = 0
-    fu = np.empty(64, np.int64)
-    fvv = np.empty(64, np.int64)
-    ring = np.empty(64, np.int64)
-    # heap arrays
-    hsize = 0
-    hc = np.empty(1024, np.float64)
-    huv = np.empty(1024, np.int64)
-    hs = np.empty(1024, np.int64)
-    xbuf = np.zeros(3)
-    qbuf = np.zeros(10)
-    xnew = np.zeros(3)
-    pushed = np.full(n, -1, np.int64)
-    lab_mark = np.full(target.shape[0], -1, np.int64)
-    lstamp = 0
-    fold_on = True
-    fold_cos = flip_cos
-    finishing = False
-    for phase in range(2):
-        if phase == 1:
-            stats[0] = nfaces
-            if cap < 0 or nfaces <= cap:
-                break
-        for it in range(max_passes):
-            if phase == 0 and nfaces <= least:
-                break
-            stats[8 + phase] += 1
-            done_in_pass = 0
-            hsize = 0
-            # push candidate edges of alive faces (each undirected edge once: u < v)
-            for f in range(m):
-                if not falive[f]:
-                    continue
-                for k in range(3):
-                    u = F[f, k]
-                    v = F[f, (k + 1) % 3]
-                    if u > v:
-                        continue
-                    c, ok, kl = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
-                    if not ok:
-                        continue
-                    if hsize == hc.shape[0]:
-                        hc, huv, hs = _grow3(hc, huv, hs)
-                    hsize = _hpush(hc, huv, hs, hsize, c, u, v, version[u], version[v])
-            while hsize > 0:
-                if (phase == 1 and nfaces <= cap) or (phase == 0 and nfaces <= least):
-                    break
-                c, u, v, su, sv, hsize = _hpop(hc, huv, hs, hsize)
-                if not (valive[u] and valive[v]) or version[u] != su or version[v] != sv:
-                    stats[7] += 1
-                    continue
-                cost, ok, keep_label = _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
-                if not ok:
-                    continue
-                xnew[0] = xbuf[0]; xnew[1] = xbuf[1]; xnew[2] = xbuf[2]
-                # faces of u and v
-                nu = vcount[u]
-                nv_ = vcount[v]
-                if nu > fu.shape[0]:
-                    fu = np.empty(2 * nu, np.int64)
-                if nv_ > fvv.shape[0]:
-                    fvv = np.empty(2 * nv_, np.int64)
-                nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
-                nfv = _faces_of(v, vstart, vcount, refs, falive, fvv)
-                if nfu == 0 or nfv == 0:
-                    continue
-                # link condition
-                stamp += 1
-                for i in range(nfu):
-                    f = fu[i]
-                    for k in range(3):
-                        mark_u[F[f, k]] = stamp
-                common = 0
-                shared = 0
-                opp0 = -1
-                opp1 = -1
-                for i in range(nfv):
-                    f = fvv[i]
-                    has_u = F[f, 0] == u or F[f, 1] == u or F[f, 2] == u
-                    if has_u:
-                        shared += 1
-                        for k in range(3):
-                            w = F[f, k]
-                            if w != u and w != v:
-                                if opp0 < 0:
-                                    opp0 = w
-                                else:
-                                    opp1 = w
-                for i in range(nfv):
-                    f = fvv[i]
-                    for k in range(3):
-                        w = F[f, k]
-                        if w != u and w != v and mark_u[w] == stamp and mark_v[w] != stamp:
-                            mark_v[w] = stamp
-                            common += 1
-                if shared != 2 or common != 2 or opp1 < 0 or opp0 == opp1:
-                    stats[4] += 1
-                    continue
-                # faces (u, opp0, opp1) and (v, opp0, opp1) both present: the collapse
-                # would make them one doubled face (a tetrahedron flattened)
-                bad_u = False
-                bad_v = False
-                for i in range(nfu):
-                    f = fu[i]
-                    h0 = F[f, 0] == opp0 or F[f, 1] == opp0 or F[f, 2] == opp0
-                    h1 = F[f, 0] == opp1 or F[f, 1] == opp1 or F[f, 2] == opp1
-                    if h0 and h1:
-                        bad_u = True
-                for i in range(nfv):
-                    f = fvv[i]
-                    h0 = F[f, 0] == opp0 or F[f, 1] == opp0 or F[f, 2] == opp0
-                    h1 = F[f, 0] == opp1 or F[f, 1] == opp1 or F[f, 2] == opp1
-                    if h0 and h1:
-                        bad_v = True
-                bad = bad_u and bad_v
-                if bad:
-                    stats[5] += 1
-                    continue
-                # cross-region collapse must keep the losing region connected
-                if label[u] != label[v] and phase == 0:
-                    lose = v if keep_label == label[u] else u
-                    nfl = nfv if lose == v else nfu
-                    fl = fvv if lose == v else fu
-                    if rcount[label[lose]] <= 1:
-                        continue
-                    if nfl > ring.shape[0]:
-                        ring = np.empty(2 * nfl, np.int64)
-                    rl = _ring_order(lose, fl, nfl, F, nxt, ring)
-                    for i in range(nfl):
-                        for k in range(3):
-                            nxt[F[fl[i], k]] = -1
-                    if rl < 0:
-                        continue
-                    runs = 0
-                    for i in range(rl):
-                        a_in = label[ring[i]] == label[lose]
-                        b_in = label[ring[(i + rl - 1) % rl]] == label[lose]
-                        if a_in and not b_in:
-                            runs += 1
-                    allin = True
-                    for i in range(rl):
-                        if label[ring[i]] != label[lose]:
-                            allin = False
-                    if runs > 1 and not allin:
-                        continue
-                    # nor change which regions touch: every third region around the
-                    # removed vertex must already touch the kept vertex, and keep a
-                    # ring edge to the losing region
-                    keepv = u if lose == v else v
-                    nfk = nfu if keepv == u else nfv
-                    fk = fu if keepv == u else fvv
-                    lstamp += 1
-                    for i in range(nfk):
-                        for k in range(3):
-                            lab_mark[label[F[fk[i], k]]] = lstamp
-                    lb = label[lose]
-                    changes = False
-                    for i in range(rl):
-                        lx = label[ring[i]]
-                        if lx == keep_label or lx == lb:
-                            continue
-                        if lab_mark[lx] != lstamp:
-                            changes = True
-                            break
-                        if label[ring[(i + 1) % rl]] != lb and label[ring[(i + rl - 1) % rl]] != lb:
-                            changes = True
-                            break
-                    if changes:
-                        continue
-                # normal flips / vanishing faces; removing a degree-3 vertex leaves the
-                # triangle of its ring, which needs only the area test
-                deg3 = nfu == 3 or nfv == 3
-                for side in range(2):
-                    ff = fu if side == 0 else fvv
-                    nff = nfu if side == 0 else nfv
-                    me = u if side == 0 else v
-                    other = v if side == 0 else u
-                    for i in range(nff):
-                        f = ff[i]
-                        if F[f, 0] == other or F[f, 1] == other or F[f, 2] == other:
-                            continue
-                        a0 = F[f, 0]; a1 = F[f, 1]; a2 = F[f, 2]
-                        p0x = xnew[0] if a0 == me else V[a0, 0]
-                        p0y = xnew[1] if a0 == me else V[a0, 1]
-                        p0z = xnew[2] if a0 == me else V[a0, 2]
-                        p1x = xnew[0] if a1 == me else V[a1, 0]
-                        p1y = xnew[1] if a1 == me else V[a1, 1]
-                        p1z = xnew[2] if a1 == me else V[a1, 2]
-                        p2x = xnew[0] if a2 == me else V[a2, 0]
-                        p2y = xnew[1] if a2 == me else V[a2, 1]
-                        p2z = xnew[2] if a2 == me else V[a2, 2]
-                        ex1 = p1x - p0x; ey1 = p1y - p0y; ez1 = p1z - p0z
-                        ex2 = p2x - p0x; ey2 = p2y - p0y; ez2 = p2z - p0z
-                        nx = ey1 * ez2 - ez1 * ey2
-                        ny = ez1 * ex2 - ex1 * ez2
-                        nz = ex1 * ey2 - ey1 * ex2
-                        # the surface this face stands for: the area-weighted normals
-                        # its vertices have gathered from the proxy
-                        rx = N[u, 0] + N[v, 0]; ry = N[u, 1] + N[v, 1]; rz = N[u, 2] + N[v, 2]
-                        for kk in range(3):
-                            w = F[f, kk]
-                            if w != me:
-                                rx += N[w, 0]; ry += N[w, 1]; rz += N[w, 2]
-                        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-                        lr = np.sqrt(rx * rx + ry * ry + rz * rz)
-                        dotr = nx * rx + ny * ry + nz * rz
-                        if ln <= 2e-10 or (not deg3 and fold_on and dotr <= fold_cos * ln * lr):
-                            bad = True
-                            break
-                    if bad:
-                        break
-                if bad:
-                    stats[6] += 1
-                    continue
-                # --- apply: v merges into u
-                if label[u] != label[v]:
-                    if phase == 0:
-                        relaxed += 1
-                    rcount[label[u]] -= 1
-                    rcount[label[v]] -= 1
-                    rcount[keep_label] += 1
-                else:
-                    rcount[label[v]] -= 1
-                label[u] = keep_label
-                root[u] = root[u] or root[v]
-                V[u] = xnew
-                Q[u] += Q[v]
-                A[u] += A[v]
-                N[u] += N[v]
-                valive[v] = False
-                version[u] += 1
-                nnew = 0
-                need = nfu + nfv
-                if top + need > refs.shape[0]:
-                    # compact the pool
-                    newrefs = np.empty(max(2 * refs.shape[0], top + need + 1024), np.int64)
-                    t2 = 0
-                    for w in range(n):
-                        if not valive[w]:
-                            continue
-                        s0 = vstart[w]
-                        vstart[w] = t2
-                        c2 = 0
-                        for j in range(s0, s0 + vcount[w]):
-                            if falive[refs[j]]:
-                                newrefs[t2] = refs[j]
-                                t2 += 1
-                                c2 += 1
-                        vcount[w] = c2
-                    refs = newrefs
-                    top = t2
-                    nfu = _faces_of(u, vstart, vcount, refs, falive, fu)
-                s_new = top
-                for i in range(nfu):
-                    f = fu[i]
-                    if F[f, 0] == v or F[f, 1] == v or F[f, 2] == v:
-                        falive[f] = False
-                        nfaces -= 1
-                    else:
-                        refs[top] = f
-                        top += 1
-                        nnew += 1
-                for i in range(nfv):
-                    f = fvv[i]
-                    if not falive[f]:
-                        continue
-                    for k in range(3):
-                        if F[f, k] == v:
-                            F[f, k] = u
-                    refs[top] = f
-                    top += 1
-                    nnew += 1
-                vstart[u] = s_new
-                vcount[u] = nnew
-                collapses += 1
-                done_in_pass += 1
-                # re-push edges around u with fresh costs (each neighbour once)
-                for j in range(vstart[u], vstart[u] + vcount[u]):
-                    f = refs[j]
-                    for k in range(3):
-                        w = F[f, k]
-                        if w == u or pushed[w] == collapses:
-                            continue
-                        pushed[w] = collapses
-                        c2, ok2, kl2 = _evaluate_cost(u, w, V, Q, A, label, target, root, lam, relax, maxerr, phase, xbuf, qbuf)
-                        if ok2:
-                            if hsize == hc.shape[0]:
-                                hc, huv, hs = _grow3(hc, huv, hs)
-                            hsize = _hpush(hc, huv, hs, hsize, c2, u, w, version[u], version[w])
-            if done_in_pass == 0:
-                if phase == 0 and fold_on:
-                    # finishing passes: the regions still holding several vertices
-                    # are collapsed with the area test alone (the field, not the
-                    # intermediate shape, decides where the faces go)
-                    fold_on = False
-                    continue
-                if phase == 1 and not finishing and nfaces > cap and not np.isnan(finish_cos):
-                    # the cap's finishing passes: a looser facing test
-                    finishing = True
-                    fold_cos = finish_cos
-                    continue
-                break
-        fold_on = True
-    if stats[0] == 0:
-        stats[0] = nfaces
-    stats[1] = nfaces
-    stats[2] = collapses
-    stats[3] = relaxed
-    return falive, valive
-
-
-@nb.njit(cache=True)
-def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase, xout, q):  # pragma: no cover
+def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, max_error, phase, xout, q):  # pragma: no cover
     """Cost and optimal position (into ``xout``) of collapsing edge (u, v); ``q`` is a
     (10,) scratch array. Returns (cost, allowed, label kept); a region-phase collapse
-    costlier than ``maxerr`` is not allowed."""
+    costlier than ``max_error`` is not allowed."""
     lu = label[u]
     lv = label[v]
     keep = lu
@@ -598,58 +650,7 @@ def _evaluate_cost(u, v, V, Q, A, label, target, root, lam, relax, maxerr, phase
     tie = 1e-3 * l2  # shorter edges first among equal errors (keeps degrees low)
     if phase == 0:
         c = _qeval3(q, xout[0], xout[1], xout[2]) + tie
-        return c, not c > maxerr, keep
+        return c, not c > max_error, keep
     for k in range(10):
         q[k] = Q[u, k] + Q[v, k]
     return _qeval3(q, xout[0], xout[1], xout[2]) + tie, True, keep
-
-
-# The edge heap: cost, packed (u, v) and packed (version u, version v), sifted with a
-# moving hole (one write per level instead of a swap).
-_SHIFT = np.int64(1) << np.int64(32)
-
-
-@nb.njit(cache=True)
-def _grow3(hc, huv, hs):  # pragma: no cover - numba
-    s = hc.shape[0]
-    a = np.empty(2 * s, np.float64); a[:s] = hc
-    b = np.empty(2 * s, np.int64); b[:s] = huv
-    c = np.empty(2 * s, np.int64); c[:s] = hs
-    return a, b, c
-
-
-@nb.njit(cache=True)
-def _hpush(hc, huv, hs, size, c, u, v, su, sv):  # pragma: no cover - numba
-    uv = u * _SHIFT + v
-    ss = su * _SHIFT + sv
-    i = size
-    while i > 0:
-        p = (i - 1) >> 1
-        if hc[p] <= c:
-            break
-        hc[i] = hc[p]; huv[i] = huv[p]; hs[i] = hs[p]
-        i = p
-    hc[i] = c; huv[i] = uv; hs[i] = ss
-    return size + 1
-
-
-@nb.njit(cache=True)
-def _hpop(hc, huv, hs, size):  # pragma: no cover - numba
-    c, uv, ss = hc[0], huv[0], hs[0]
-    size -= 1
-    lc, luv, ls = hc[size], huv[size], hs[size]
-    i = 0
-    while True:
-        l = 2 * i + 1
-        if l >= size:
-            break
-        m = l
-        if l + 1 < size and hc[l + 1] < hc[l]:
-            m = l + 1
-        if lc <= hc[m]:
-            break
-        hc[i] = hc[m]; huv[i] = huv[m]; hs[i] = hs[m]
-        i = m
-    if size > 0:
-        hc[i] = lc; huv[i] = luv; hs[i] = ls
-    return c, uv // _SHIFT, uv % _SHIFT, ss // _SHIFT, ss % _SHIFT, size

@@ -25,6 +25,8 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import heap
+
 
 @dataclass
 class Regions:
@@ -130,47 +132,6 @@ def _find(parent, a):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _heap_push(hc, hv, hr, size, c, v, r):  # pragma: no cover - numba
-    if size == hc.shape[0]:
-        hc2 = np.empty(2 * size, np.float64); hc2[:size] = hc; hc = hc2
-        hv2 = np.empty(2 * size, np.int64); hv2[:size] = hv; hv = hv2
-        hr2 = np.empty(2 * size, np.int64); hr2[:size] = hr; hr = hr2
-    i = size
-    hc[i] = c; hv[i] = v; hr[i] = r
-    while i > 0:
-        p = (i - 1) // 2
-        if hc[p] <= hc[i]:
-            break
-        hc[p], hc[i] = hc[i], hc[p]
-        hv[p], hv[i] = hv[i], hv[p]
-        hr[p], hr[i] = hr[i], hr[p]
-        i = p
-    return hc, hv, hr, size + 1
-
-
-@nb.njit(cache=True)
-def _heap_pop(hc, hv, hr, size):  # pragma: no cover - numba
-    c, v, r = hc[0], hv[0], hr[0]
-    size -= 1
-    hc[0] = hc[size]; hv[0] = hv[size]; hr[0] = hr[size]
-    i = 0
-    while True:
-        l = 2 * i + 1
-        if l >= size:
-            break
-        m = l
-        if l + 1 < size and hc[l + 1] < hc[l]:
-            m = l + 1
-        if hc[i] <= hc[m]:
-            break
-        hc[m], hc[i] = hc[i], hc[m]
-        hv[m], hv[i] = hv[i], hv[m]
-        hr[m], hr[i] = hr[i], hr[m]
-        i = m
-    return c, v, r, size
-
-
-@nb.njit(cache=True)
 def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numba
     n = X.shape[0]
     # 1) root clusters: the given root pairs (targets within tau, positions within
@@ -201,12 +162,12 @@ def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numb
     size = 0
     for v in range(n):
         if is_root[v]:
-            hc, hv, hr, size = _heap_push(hc, hv, hr, size, 0.0, v, region_of[_find(parent, v)])
+            hc, hv, hr, size = heap.push(hc, hv, hr, size, 0.0, v, region_of[_find(parent, v)])
     order = np.argsort(tlen)
     oi = 0
     while True:
         while size > 0:
-            c, u, r, size = _heap_pop(hc, hv, hr, size)
+            c, u, r, size = heap.pop(hc, hv, hr, size)
             if label[u] >= 0:
                 continue
             label[u] = r
@@ -215,7 +176,7 @@ def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numb
                 w = nbr[j]
                 if label[w] < 0:
                     cost = np.sqrt(((X[w] - xr) ** 2).sum())
-                    hc, hv, hr, size = _heap_push(hc, hv, hr, size, cost, w, r)
+                    hc, hv, hr, size = heap.push(hc, hv, hr, size, cost, w, r)
         # seed a region for the best unreached vertex, if any
         while oi < n and label[order[oi]] >= 0:
             oi += 1
@@ -223,6 +184,6 @@ def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numb
             break
         v = order[oi]
         reps[nreg] = v
-        hc, hv, hr, size = _heap_push(hc, hv, hr, size, 0.0, v, nreg)
+        hc, hv, hr, size = heap.push(hc, hv, hr, size, 0.0, v, nreg)
         nreg += 1
     return label, reps[:nreg].copy()

@@ -1,21 +1,10 @@
-"""Tiny meshes built in code for the tests: V (n,3) float64, F (m,3) int64."""
+"""Tiny meshes built in code for the tests: V (n,3) float64, F (m,3) int64 (the bevelled
+cube is the one of `examples.py`, which the demo and the benchmarks use)."""
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull
 
-
-def beveled_cube(size=1.0, bevel=0.25):
-    """Cube of edge ``size`` with every edge and corner chamfered by ``bevel``."""
-    h, b = size / 2, size / 2 - bevel
-    pts = []
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            for sz in (-1, 1):
-                pts += [(sx * b, sy * h, sz * h), (sx * h, sy * b, sz * h), (sx * h, sy * h, sz * b)]
-    P = np.array(pts, float)
-    hull = ConvexHull(P)
-    return _outward(P, hull.simplices)
+from triflow.examples import beveled_cube  # noqa: F401  (the demo's cage, shared)
 
 
 def capped_cylinder(radius=0.5, height=1.2, sections=16):
