@@ -156,7 +156,11 @@ class RetopoOptions:
     @classmethod
     def budget(cls, faces: int, **options) -> "RetopoOptions":
         """The panel's mode: ``faces`` is a target (matched to 90–100 %) and a hard cap."""
-        return cls(faces=faces, max_faces=faces, match_faces=True, **options)
+        return cls(faces=faces, **options).as_budget()
+
+    def as_budget(self) -> "RetopoOptions":
+        """These options in the panel's mode (:meth:`budget`) for their own ``faces``."""
+        return self.replace(max_faces=self.faces, match_faces=True)
 
     def replace(self, **changes) -> "RetopoOptions":
         """A copy with ``changes`` (checked like a new one)."""
@@ -191,6 +195,11 @@ class TransferOptions:
     @classmethod
     def from_params(cls, params: dict) -> "TransferOptions":
         return _from_params(cls, params)
+
+
+#: Every field's default, for the places that must state them before building an object
+#: (the Blender properties' defaults, argparse's).
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(RetopoOptions)}
 
 
 def _from_params(cls, params: dict):

@@ -85,6 +85,8 @@ import traceback
 
 import numpy as np
 
+from ..options import TAU, TRANSFER_LAMBDA_T
+
 GOALS = {"sdf": 0.5, "field": 1.0, "qem": 2.0}
 MIB = 1024.0 * 1024.0
 
@@ -235,7 +237,7 @@ def _qem_peer(Vp, Fp, count):
     return fast_simplification.simplify(Vp, Fp, target_reduction=1.0 - count / len(Fp))
 
 
-def run_chain(tV, tF, gV, gF, R, tau=0.5, lambda_t=0.1):
+def run_chain(tV, tF, gV, gF, R, tau=TAU, lambda_t=TRANSFER_LAMBDA_T):
     """Every stage, ours and peers, in order (the warm-up). Returns the QEM report."""
     import igl
     from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy

@@ -194,7 +194,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     def matched():   # the same field, as the Blender operator uses it: matched to the budget, capped at it
         if not reuse:
             raise TriflowError("no sampled field to match: the unconstrained run failed")
-        r = retopo(Vd, Fd, base.replace(max_faces=budget, match_faces=True), models=models, reuse=reuse)
+        r = retopo(Vd, Fd, base.as_budget(), models=models, reuse=reuse)
         return r.V, r.F, {}
 
     def no_field():  # the control: the same proxy and extraction with every vertex a region

@@ -25,6 +25,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..options import TAU
 from . import heap
 
 
@@ -53,7 +54,7 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(indptr), b.astype(np.int64)
 
 
-def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = 0.5,
+def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
               ids: np.ndarray | None = None) -> Regions:
     """Cluster proxy vertices into regions, one per predicted target vertex.
 

@@ -16,6 +16,7 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty
 
 from ..errors import TriflowError
+from ..options import DEFAULTS
 from . import bridge, prefs, props
 
 
@@ -188,7 +189,7 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
 
     # the redo panel offers only what re-uses the cached field (a re-extraction in a
     # second); a new face count, seed or resolution goes through the panel again
-    lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
+    lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True)
@@ -215,8 +216,7 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
                 _finish(context, obj, src, res["V"], res["F"], arrays, self)
                 return [obj]
             o = _common(context)
-            o = o.replace(max_faces=o.faces, match_faces=True,             # the slider is a budget
-                          lambda_t=float(self.setting(context, "lambda_t")))
+            o = o.replace(lambda_t=float(self.setting(context, "lambda_t"))).as_budget()   # the slider is a budget
             reqs.append(_Request("retopo", o.params(), arrays, build, _REUSE.setdefault(src.name, {})))
         return reqs
 

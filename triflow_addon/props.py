@@ -11,6 +11,8 @@ import math
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..options import DEFAULTS
+
 #: Devices the panel offers; none of them imports anything to be listed (the UI thread
 #: never loads torch). CPU is the bundled numpy runtime; a GPU needs a torch built with
 #: it, in Blender's Python or in the External Python of the preferences; a job asked for
@@ -24,19 +26,19 @@ DEVICE_ITEMS = [
 
 
 class TriflowSettings(bpy.types.PropertyGroup):
-    faces: IntProperty(name="Target Faces", default=2000, min=4, soft_max=50000,
+    faces: IntProperty(name="Target Faces", default=DEFAULTS["faces"], min=4, soft_max=50000,
                        description="Triangle count the model is asked for")
-    quad_ratio: FloatProperty(name="Quad Ratio", default=0.95, min=0.0, max=1.0)
-    resolution: IntProperty(name="Resolution", default=256, min=64, max=512,
+    quad_ratio: FloatProperty(name="Quad Ratio", default=DEFAULTS["quad_ratio"], min=0.0, max=1.0)
+    resolution: IntProperty(name="Resolution", default=DEFAULTS["resolution"], min=64, max=512,
                             description="Extraction grid (voxels per side)")
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
                          description="Where the networks run (Auto: the preferences' Default Device)")
-    seed: IntProperty(name="Seed", default=0, min=0)
-    tau: FloatProperty(name="τ (root threshold)", default=0.5, min=0.05, max=4.0,
+    seed: IntProperty(name="Seed", default=DEFAULTS["seed"], min=0)
+    tau: FloatProperty(name="τ (root threshold)", default=DEFAULTS["tau"], min=0.05, max=4.0,
                        description="Root threshold in voxels")
-    lambda_t: FloatProperty(name="λt (topology weight)", default=0.0, min=0.0, max=10.0,
+    lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
-    tolerance: FloatProperty(name="Geometry Tolerance", default=0.5, min=0.0, max=8.0,
+    tolerance: FloatProperty(name="Geometry Tolerance", default=DEFAULTS["tolerance"], min=0.0, max=8.0,
                              description="Under a face budget, how far (RMS, in voxels of the model's "
                                          "grid) a region's one vertex may stand from its surface before "
                                          "the region keeps more vertices (0: one vertex a region)")
