@@ -68,8 +68,7 @@ def _cmd_transfer(a) -> int:
     tV, tF = read_mesh(a.input)
     print(f"transfer: guide {a.guide} ({len(gF):,} tris) onto {a.input} ({len(tF):,} tris) "
           f"at {o.resolution}³", file=sys.stderr)
-    r = transfer_topology(gV, gF, tV, tF, o.resolution, tau=o.tau, lambda_t=o.lambda_t,
-                          max_faces=o.max_faces, progress=_Progress())
+    r = transfer_topology(gV, gF, tV, tF, o, progress=_Progress())
     write_mesh(a.output, r.V, r.F, protect=(a.input, a.guide))
     ex = r.extraction
     kept = "guide faces and vertex order kept" if r.guide_faces_kept else "new faces"

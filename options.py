@@ -2,7 +2,9 @@
 
 Data form: frozen dataclasses. :class:`RetopoOptions` is what ``retopo`` and ``lods``
 take, and what the command line, the Blender panel, the batch script, the worker's job
-file and the evaluation build; :class:`TransferOptions` the same for topology transfer.
+file and the evaluation build; :class:`TransferOptions` the same for topology transfer;
+:class:`ExtractOptions` what the extraction (``extraction.pipeline.extract``) is told,
+built by those two from theirs.
 :meth:`RetopoOptions.params` / :meth:`RetopoOptions.from_params` are the JSON form a job
 file carries. Building one raises a :class:`~triflow.errors.TriflowError` with the exact
 reason when a value is out of range; the pipeline below trusts what it is given.
@@ -98,9 +100,10 @@ def tolerance_arg(text: str) -> float | None:
     return None if text.strip().lower() == "none" else float(text)
 
 
-def _check_common(o) -> None:
-    from .extraction.meshin import check_resolution
-    check_resolution(o.resolution)
+def _check_common(o, resolution: bool = True) -> None:
+    if resolution:
+        from .extraction.meshin import check_resolution
+        check_resolution(o.resolution)
     if not _is_number(o.tau) or not 0.0 < o.tau < np.inf:
         raise TriflowError(f"tau must be a positive number of voxels, got {o.tau!r}")
     if not _is_number(o.lambda_t) or not 0.0 <= o.lambda_t < np.inf:
@@ -200,6 +203,37 @@ class TransferOptions:
 #: Every field's default, for the places that must state them before building an object
 #: (the Blender properties' defaults, argparse's).
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(RetopoOptions)}
+
+
+@dataclass(frozen=True)
+class ExtractOptions:
+    """What one extraction is told (``extraction.pipeline.extract``), in voxels of the
+    extraction grid: ``tau`` the root threshold; ``lambda_t`` the pull towards the
+    targets; ``max_faces`` a hard cap; ``min_faces`` where the region collapses stop;
+    ``max_error`` (voxel², mean square) the costliest region collapse allowed;
+    ``cap_finish`` the cap's finishing passes' facing cosine; ``smooth`` the bilateral
+    filter; ``fit`` the surface fit."""
+
+    tau: float = TAU
+    lambda_t: float = TRANSFER_LAMBDA_T
+    max_faces: int | None = None
+    min_faces: int | None = None
+    max_error: float = float("inf")
+    cap_finish: float | None = None
+    smooth: bool = True
+    fit: bool = True
+
+    def __post_init__(self):
+        _check_common(self, resolution=False)
+        if self.min_faces is not None and (not _is_int(self.min_faces) or self.min_faces < 0):
+            raise TriflowError(f"min_faces must be an integer >= 0, got {self.min_faces!r}")
+        if not _is_number(self.max_error) or not self.max_error > 0:
+            raise TriflowError(f"max_error must be a number > 0 (voxels²), got {self.max_error!r}")
+        if self.cap_finish is not None and (not _is_number(self.cap_finish) or not -1.0 <= self.cap_finish <= 1.0):
+            raise TriflowError(f"cap_finish must be a cosine in [-1, 1], got {self.cap_finish!r}")
+
+    def replace(self, **changes) -> "ExtractOptions":
+        return dataclasses.replace(self, **changes)
 
 
 def _from_params(cls, params: dict):

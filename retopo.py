@@ -18,7 +18,7 @@ from .extraction.meshin import Frame, check_mesh
 from .extraction.fit import fit_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
-from .options import RetopoOptions, check_faces
+from .options import ExtractOptions, RetopoOptions, check_faces
 
 
 @dataclass
@@ -101,8 +101,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
         t0 = time.perf_counter()
         grid = predict_nvf(models, sdf_m, b, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
                            o.temperature, o.views)
-        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, tau=o.tau, lambda_t=o.lambda_t, max_faces=b,
-                            progress=None, match=False, tolerance=o.tolerance)
+        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, o, max_faces=b, match=False, progress=None)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
         ex.V = from_y_up(ex.V, o.up)
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
@@ -118,19 +117,23 @@ def max_error(sdf_e, grid, max_faces, tolerance) -> float:
     return (tolerance * sdf_e.frame.resolution / grid.frame.resolution) ** 2
 
 
-def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, match, tolerance,
-             cap_finish=None):
-    kw = dict(lambda_t=lambda_t, max_faces=max_faces, progress=progress, proxy=proxy, fit=False,
-              max_error=max_error(sdf_e, grid, max_faces, tolerance), cap_finish=cap_finish)
-    ex = extract(sdf_e, grid, tau=tau, **kw)
-    best, t = ex, tau
+def _extract(sdf_e, grid, proxy, faces, o: RetopoOptions, *, max_faces, match, progress, cap_finish=None):
+    """The extraction of ``grid`` for ``faces`` under ``o``'s tau, lambda_t and tolerance
+    (its ``max_error`` on ``sdf_e``'s grid); with ``match``, also with larger root
+    thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
+    the one nearest ``faces`` kept."""
+    eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
+                        max_error=max_error(sdf_e, grid, max_faces, o.tolerance))
+    best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy)
+    t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
-        ex = extract(sdf_e, grid, tau=t, **kw)
+        ex = extract(sdf_e, grid, eo.replace(tau=t), progress=progress, proxy=proxy)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     if match and len(best.F) < 0.9 * faces:
-        ex = extract(sdf_e, grid, tau=tau, min_faces=min(faces, max_faces or faces), **kw)
+        ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), progress=progress,
+                     proxy=proxy)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best
@@ -142,8 +145,8 @@ def _extract(sdf_e, grid, proxy, faces, *, tau, lambda_t, max_faces, progress, m
 CAP_FINISH = -0.5
 
 
-def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
-    """:func:`_extract`, then each mesh fitted to the proxy at full resolution
+def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
+    """:func:`_extract` (``kw``: its ``max_faces``, ``match`` and ``progress``), then each mesh fitted to the proxy at full resolution
     (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``.
 
     When that leaves more faces than the cap ``max_faces`` (the cap's collapses stop at a
@@ -158,19 +161,19 @@ def _fit(V, F, sdf_e, grid, proxy, faces, **kw):
     from .extraction.metrics import chamfer_hausdorff
 
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
-    ex = _extract(sdf_e, grid, proxy, faces, **kw)
+    ex = _extract(sdf_e, grid, proxy, faces, o, **kw)
     cands = [(ex, resolution)]
     if max_faces is not None and len(ex.F) > max_faces:
         r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
         while True:
             if ex.qem.reached == "floor":
-                cands.append((_extract(sdf_r, grid, proxy_r, faces, cap_finish=CAP_FINISH, **kw), r))
+                cands.append((_extract(sdf_r, grid, proxy_r, faces, o, cap_finish=CAP_FINISH, **kw), r))
             if r <= 32:
                 break
             r = max(32, int(round(r / 2 ** 0.5)))
             sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
             proxy_r = proxy_parts(sdf_r)
-            ex = _extract(sdf_r, grid, proxy_r, faces, **kw)
+            ex = _extract(sdf_r, grid, proxy_r, faces, o, **kw)
             cands.append((ex, r))
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break
@@ -243,8 +246,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     from .model.generate import load_models, predict_nvf
 
     o = options
-    opts = dict(tau=o.tau, lambda_t=o.lambda_t, max_faces=o.max_faces, progress=progress,
-                match=o.match_faces, tolerance=o.tolerance)
+    opts = dict(max_faces=o.max_faces, match=o.match_faces, progress=progress)
     V, F = check_mesh(V, F)
     V = y_up(V, o.up)
     timings, warnings = {}, []
@@ -255,7 +257,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
            o.views, None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, **opts)
+        ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)
         ex.V = from_y_up(ex.V, o.up)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
     models = models or stage("load", load_models, o.weights, o.device)
@@ -269,7 +271,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)
-    ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, **opts)
+    ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))

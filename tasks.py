@@ -49,6 +49,5 @@ def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict |
         return out
     from .extraction.pipeline import transfer_topology
     o = TransferOptions.from_params(params)
-    t = transfer_topology(arrays["guide_V"], arrays["guide_F"], arrays["V"], arrays["F"], o.resolution,
-                          tau=o.tau, lambda_t=o.lambda_t, max_faces=o.max_faces, progress=progress)
+    t = transfer_topology(arrays["guide_V"], arrays["guide_F"], arrays["V"], arrays["F"], o, progress=progress)
     return {"V": t.V, "F": t.F, "guide_faces_kept": np.array([t.guide_faces_kept])}

@@ -50,7 +50,7 @@ from ..extraction.meshfile import read_mesh
 from ..extraction.meshin import check_mesh
 from ..training.split import DEFAULT_DATA, validation_files  # noqa: F401  (the split's, re-used)
 from .peers import PEERS, available_peers  # noqa: F401  (PEERS: the module doc's peers)
-from ..options import TOLERANCE, RetopoOptions, tolerance_arg
+from ..options import TOLERANCE, ExtractOptions, RetopoOptions, tolerance_arg
 
 class measured:
     """Wall time and peak memory of the ``with`` block: ``.seconds`` and ``.peak_mib``.
@@ -201,7 +201,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         if not reuse:
             raise TriflowError("no proxy: the unconstrained run failed")
         sdf_e, proxy = reuse["sdf_e"], reuse["proxy"]
-        ex = extract(sdf_e, None, max_faces=budget, proxy=proxy)
+        ex = extract(sdf_e, None, ExtractOptions(max_faces=budget), proxy=proxy)
         return ex.V, ex.F, {}
 
     run("triflow", triflow, TriflowError)

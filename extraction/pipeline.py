@@ -14,7 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
-from ..options import TAU, TRANSFER_LAMBDA_T
+from ..options import ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .fit import fit_surface
@@ -80,11 +80,10 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
     return Vp, Fp, dropped
 
 
-def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = TAU, lambda_t: float = TRANSFER_LAMBDA_T,
-            max_faces: int | None = None, min_faces: int | None = None, max_error: float = np.inf,
-            smooth: bool = True, fit: bool = True, progress=None, proxy=None,
-            cap_finish: float | None = None) -> Extraction:
-    """Mesh from a (predicted or exact) NVF grid and the input's band SDF.
+def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
+            progress=None, proxy=None) -> Extraction:
+    """Mesh from a (predicted or exact) NVF grid and the input's band SDF, as ``options``
+    say (:class:`~triflow.options.ExtractOptions`, checked when built).
 
     ``tau`` (root threshold) is in voxels of the proxy grid; ``lambda_t`` weighs the
     pull towards predicted targets; ``max_faces`` is a hard cap (when the collapses
@@ -112,38 +111,29 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, *, tau: float = TAU, lambda_t:
     >>> len(ex.V), len(ex.F), bool(np.abs(ex.V - box.vertices[ex.region_ids]).max() < 0.05)
     (8, 12, True)
     """
-    if tau <= 0 or not np.isfinite(tau):
-        raise TriflowError(f"tau must be a positive number of voxels, got {tau}")
-    if lambda_t < 0 or not np.isfinite(lambda_t):
-        raise TriflowError(f"lambda_t must be >= 0, got {lambda_t}")
-    if max_faces is not None and (int(max_faces) != max_faces or max_faces < 4):
-        raise TriflowError(f"max_faces must be an integer >= 4, got {max_faces}")
-    if min_faces is not None and (int(min_faces) != min_faces or min_faces < 0):
-        raise TriflowError(f"min_faces must be an integer >= 0, got {min_faces}")
-    if not max_error > 0:
-        raise TriflowError(f"max_error must be a number > 0 (voxels²), got {max_error}")
+    o = options
     timings = {}
     stage = stager(timings, progress)
     Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf)
     if grid is None:
-        if max_faces is None:
+        if o.max_faces is None:
             raise TriflowError("without a field the extraction needs max_faces")
         reg = Regions(label=np.arange(len(Vp)), target=Vp, root=np.arange(len(Vp)),
                       ids=np.full(len(Vp), -1, np.int64), unreached=0, is_root=np.zeros(len(Vp), bool))
     else:
-        if smooth:
+        if o.smooth:
             grid = stage("smoothing", smooth_targets, grid)
         X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
-        reg = stage("watershed", watershed, Vp, Fp, X, tau, ids)
+        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
-                             lambda_t=lambda_t, max_faces=max_faces, min_faces=min_faces,
-                             max_error=max_error, cap_finish=cap_finish)
+                             lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
+                             max_error=o.max_error, cap_finish=o.cap_finish)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
     dropped = 0
-    if max_faces is not None and len(Fc) > max_faces:
-        Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(max_faces))
+    if o.max_faces is not None and len(Fc) > o.max_faces:
+        Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
         src = src[kept]
-    if fit:
+    if o.fit:
         Vc = stage("fit", fit_surface, Vc, Fc, Vp, Fp).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
@@ -171,8 +161,7 @@ class Transfer:
     extraction: Extraction
 
 
-def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 256, *,
-                      tau: float = TAU, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
+def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOptions = TransferOptions(), *,
                       progress=None) -> Transfer:
     """Re-fit the guide mesh's topology onto the target geometry.
 
@@ -181,15 +170,14 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
     closest point of the target surface) and extracted on the target's proxy. Where
     every guide vertex maps to its own region and the extracted faces are the guide's,
     the result is the guide's own faces and vertex order with new positions (so UVs,
-    weights and shape keys survive).
+    weights and shape keys survive). ``options``: :class:`~triflow.options.TransferOptions`.
     """
     progress = progress or _silent
     gV, gF = check_mesh(guide_V, guide_F, name="guide mesh")
     tV, tF = check_mesh(target_V, target_F, name="target mesh")
-    resolution = check_resolution(resolution)
     progress("sdf", 0.0)
     t0 = time.perf_counter()
-    frame = Frame.fit(np.concatenate([tV[np.unique(tF)], gV[np.unique(gF)]]), resolution)
+    frame = Frame.fit(np.concatenate([tV[np.unique(tF)], gV[np.unique(gF)]]), options.resolution)
     sdf = voxel_sdf(tV, tF, frame=frame)
     t_sdf = time.perf_counter() - t0
     progress("sdf", 1.0)
@@ -206,7 +194,8 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, resolution: int = 25
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)
-    ex = extract(sdf, grid, tau=tau, lambda_t=lambda_t, max_faces=max_faces, progress=progress)
+    ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces),
+                 progress=progress)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, **ex.timings}
     return _match_guide(gV, gF, ex)
 

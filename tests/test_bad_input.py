@@ -7,6 +7,7 @@ import meshes
 from triflow import TriflowError
 from triflow.extraction.meshin import check_mesh
 from triflow.extraction.pipeline import densify, transfer_topology
+from triflow.options import TransferOptions
 from triflow.extraction.sdf import voxel_sdf
 
 V4, F4 = meshes.tetrahedron()
@@ -45,8 +46,8 @@ def test_bad_mesh_is_refused_cleanly(name):
     for call in (lambda: check_mesh(V, F),
                  lambda: voxel_sdf(V, F, 64),
                  lambda: densify(V, F, 64),
-                 lambda: transfer_topology(V, F, V4, F4, 64),
-                 lambda: transfer_topology(V4, F4, V, F, 64)):
+                 lambda: transfer_topology(V, F, V4, F4, TransferOptions(resolution=64)),
+                 lambda: transfer_topology(V4, F4, V, F, TransferOptions(resolution=64))):
         with pytest.raises(TriflowError, match=words):
             call()
     np.testing.assert_array_equal(V, V0)
@@ -98,8 +99,8 @@ def test_band_too_large_refused_up_front():
 def test_bad_extraction_parameters():
     V, F = meshes.beveled_cube()
     with pytest.raises(TriflowError, match="tau"):
-        transfer_topology(V, F, V, F, 64, tau=0)
+        transfer_topology(V, F, V, F, TransferOptions(resolution=64, tau=0))
     with pytest.raises(TriflowError, match="lambda_t"):
-        transfer_topology(V, F, V, F, 64, lambda_t=-1)
+        transfer_topology(V, F, V, F, TransferOptions(resolution=64, lambda_t=-1))
     with pytest.raises(TriflowError, match="max_faces"):
-        transfer_topology(V, F, V, F, 64, max_faces=2)
+        transfer_topology(V, F, V, F, TransferOptions(resolution=64, max_faces=2))

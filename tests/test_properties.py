@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 from triflow import TriflowError
 from triflow.extraction import metrics
 from triflow.extraction.pipeline import transfer_topology
+from triflow.options import TransferOptions
 
 
 @st.composite
@@ -27,7 +28,7 @@ def test_random_meshes_error_cleanly_or_give_manifold_meshes(mesh):
     V, F = mesh
     V0, F0 = V.copy(), F.copy()
     try:
-        r = transfer_topology(V, F, V, F, 64)
+        r = transfer_topology(V, F, V, F, TransferOptions(resolution=64))
     except TriflowError as exc:
         assert str(exc)
         return

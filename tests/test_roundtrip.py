@@ -12,6 +12,7 @@ import meshes
 from triflow.extraction import metrics
 from triflow.extraction.meshin import Frame
 from triflow.extraction.pipeline import transfer_topology
+from triflow.options import TransferOptions
 
 SHAPES = ["beveled_cube", "capped_cylinder", "torus", "l_bracket", "two_shells"]
 
@@ -30,7 +31,7 @@ def _check_common(r, gV, gF, voxel):
 def test_round_trip_exact(shape, R):
     gV, gF = getattr(meshes, shape)()
     gV0, gF0 = gV.copy(), gF.copy()
-    r = transfer_topology(gV, gF, gV, gF, R)
+    r = transfer_topology(gV, gF, gV, gF, TransferOptions(resolution=R))
     assert np.array_equal(gV, gV0) and np.array_equal(gF, gF0)  # inputs untouched
     voxel = Frame.fit(gV, R).voxel_size()
     extent = float(np.ptp(gV, axis=0).max())
@@ -57,7 +58,7 @@ def test_round_trip_displaced_guide(shape, R):
     dirs = rng.normal(size=gV.shape)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     moved = gV + dirs * (0.5 * voxel) * rng.uniform(0, 1, size=(len(gV), 1))
-    r = transfer_topology(moved, gF, gV, gF, R)   # target keeps the original geometry
+    r = transfer_topology(moved, gF, gV, gF, TransferOptions(resolution=R))   # target keeps the original geometry
     extent = float(np.ptp(gV, axis=0).max())
     d, _ = cKDTree(r.V).query(gV)
     assert np.mean(d <= 1.5 * voxel) >= 0.95
@@ -73,7 +74,7 @@ def test_transfer_onto_a_denser_sculpt_keeps_the_guide_at_256():
     cV, cF = beveled_cube()
     gV, gF = midpoint_sculpt(cV, cF, 2)
     tV, tF = midpoint_sculpt(cV, cF, 5)
-    r = transfer_topology(gV, gF, tV, tF, 256)
+    r = transfer_topology(gV, gF, tV, tF, TransferOptions(resolution=256))
     assert r.guide_faces_kept and np.array_equal(r.F, gF)
     voxel = Frame.fit(np.concatenate([tV, gV]), 256).voxel_size()
     assert np.max(np.linalg.norm(r.V - gV, axis=1)) <= voxel

@@ -9,6 +9,7 @@ import trimesh
 
 import meshes
 from triflow import options
+from triflow.options import ExtractOptions, TransferOptions
 from triflow.extraction import (cleanup, field, fit, heap, meshin, metrics, nvf, pipeline, proxy, qem,
                                 sdf, watershed)
 from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
@@ -219,9 +220,9 @@ def test_qem_min_faces_spends_a_budget_the_field_does_not_fill():
     c120 = metrics.chamfer_hausdorff(Vq, Fq, Vv, F)[0]
     assert c120 < 0.05 * c0                                 # measured: 0.0006 vs 0.037
     with pytest.raises(TriflowError, match=r"min_faces must be an integer >= 0, got -1"):
-        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), min_faces=-1)
+        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), ExtractOptions(min_faces=-1))
     with pytest.raises(TriflowError, match=r"max_error must be a number > 0 \(voxels²\), got nan"):
-        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), max_error=float("nan"))
+        pipeline.extract(s, NVFGrid(s.coords, s.centres(), s.frame), ExtractOptions(max_error=float("nan")))
     with pytest.raises(TriflowError, match="without a field the extraction needs max_faces"):
         pipeline.extract(s, None)
 
@@ -263,9 +264,9 @@ def test_the_caps_finishing_passes_go_below_the_facing_tests_floor():
 
 def test_qem_never_merges_regions_without_a_cap():
     V, F = meshes.l_bracket()
-    r = pipeline.transfer_topology(V, F, V, F, 96)
+    r = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=96))
     assert len(r.F) == len(F)
-    capped = pipeline.transfer_topology(V, F, V, F, 96, max_faces=12)
+    capped = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=96, max_faces=12))
     assert capped.extraction.qem.reached in ("cap", "floor")
     assert len(capped.F) <= max(12, capped.extraction.qem.faces)
     assert metrics.edge_stats(capped.F)["nonmanifold_edge_ratio"] == 0
@@ -294,7 +295,7 @@ def test_proxy_stays_manifold_where_values_sit_next_to_grid_points():
 
 def test_qem_report_counts_what_it_did():
     V, F = meshes.beveled_cube()
-    r = pipeline.transfer_topology(V, F, V, F, 64)
+    r = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64))
     rep = r.extraction.qem
     assert rep.reached == "field" and rep.cap is None
     assert rep.faces == len(r.F) == rep.faces_after_regions
@@ -338,16 +339,16 @@ def test_specks_below_two_voxels_leave_the_proxy_at_64():
     assert pipeline.proxy_parts(s, 0)[2] == 0 and len(pipeline.proxy_parts(s, 0)[1]) == len(Fp)
     with pytest.raises(TriflowError, match="min_part must be >= 0 voxels, got -1"):
         pipeline.proxy_parts(s, -1)
-    r = pipeline.transfer_topology(V, F, V, F, 64)
+    r = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64))
     assert r.extraction.specks == specks
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
 
 
 def test_a_cap_below_the_parts_floor_leaves_out_the_smallest_parts():
     V, F = _torus_and_cubes(0.3, 8)              # ≈ 6 voxels: resolved parts, 4+ faces each
-    free = pipeline.transfer_topology(V, F, V, F, 64)
+    free = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64))
     assert free.extraction.dropped_parts == 0 and len(cleanup.parts(free.V, free.F)[1]) == 9
-    r = pipeline.transfer_topology(V, F, V, F, 64, max_faces=40)
+    r = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64, max_faces=40))
     ex = r.extraction
     assert ex.qem.reached == "floor" and ex.qem.faces > 40
     assert len(r.F) <= 40 and ex.dropped_parts >= 1
