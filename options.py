@@ -67,6 +67,13 @@ def check_faces(name: str, faces, optional: bool = False) -> int | None:
     return int(faces)
 
 
+def check_device(device) -> str:
+    """``device`` lower-cased, one of :data:`DEVICES`, else a :class:`TriflowError`."""
+    if not isinstance(device, str) or device.lower() not in DEVICES:
+        raise TriflowError(f"device must be auto, cpu, cuda, mps or torch-cpu, got {device!r}")
+    return device.lower()
+
+
 def check_temperature(temperature) -> float | None:
     """``None`` (the weights' own) or a float in [0, 1], else a :class:`TriflowError`."""
     if temperature is None:
@@ -145,8 +152,7 @@ class RetopoOptions:
             raise TriflowError(f"steps must be an integer in [1, 1000], got {self.steps!r}")
         if not _is_int(self.seed) or self.seed < 0:
             raise TriflowError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if not isinstance(self.device, str) or self.device.lower() not in DEVICES:
-            raise TriflowError(f"device must be auto, cpu, cuda, mps or torch-cpu, got {self.device!r}")
+        check_device(self.device)
         if not isinstance(self.up, str) or self.up not in UP_AXES:
             raise TriflowError(f"up must be 'y' or 'z', got {self.up!r}")
         if not isinstance(self.match_faces, (bool, np.bool_)):

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import TriflowError
 from ..extraction.field import NVFGrid
-from ..options import DEVICES, MIRRORS, check_temperature, check_views  # noqa: F401  (re-exported)
+from ..options import DEVICES, MIRRORS, check_device, check_temperature, check_views  # noqa: F401  (re-exported)
 from . import flow, runtime
 from .weights import checked_files
 
@@ -54,9 +54,7 @@ def _torch_gpus() -> list[str]:
 def pick_device(name: str = "auto") -> str:
     """``auto`` → ``cuda``, else ``mps`` where a torch with one is installed, else ``cpu``
     (the numpy runtime); a named GPU must exist."""
-    name = (name or "auto").lower()
-    if name not in DEVICES:
-        raise TriflowError(f"device must be auto, cpu, cuda, mps or torch-cpu, got {name!r}")
+    name = check_device(name or "auto")
     if name in ("cpu", "torch-cpu"):
         return name
     gpus = _torch_gpus()
