@@ -146,7 +146,8 @@ CAP_FINISH = -0.5
 
 
 def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
-    """:func:`_extract` (``kw``: its ``max_faces``, ``match`` and ``progress``), then each mesh fitted to the proxy at full resolution
+    """:func:`_extract` (``kw``: its ``max_faces``, ``match`` and ``progress``), then each
+    mesh fitted to the proxy at full resolution
     (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``.
 
     When that leaves more faces than the cap ``max_faces`` (the cap's collapses stop at a

@@ -81,14 +81,17 @@ def set_threads(n: int) -> None:
 class TorchNetworks:
     """The three torch modules on a device, with the numpy runtime's three calls."""
 
-    def __init__(self, directory: str, device: str):
+    def __init__(self, directory: str, device: str, checked: dict | None = None):
+        """``checked``: ``{name: (config, safetensors path)}`` already checked
+        (:func:`.weights.checked_files`), so the files are not hashed twice."""
         import torch
 
         from . import flownet, nets  # noqa: F401  (registers the model classes)
-        from .weights import load
+        from .weights import build
         self.torch = torch
         self.device = torch.device("cpu" if device == "torch-cpu" else device)
-        self.sdf_ae, self.nvf_vae, self.flow = (load(directory, n, device=self.device)[0] for n in NAMES)
+        checked = checked or {n: checked_files(directory, n) for n in NAMES}
+        self.sdf_ae, self.nvf_vae, self.flow = (build(n, *checked[n], device=self.device) for n in NAMES)
         self.latent_channels = int(self.flow.latent_mean.shape[0])
 
     def array(self, a):
@@ -151,7 +154,8 @@ def load_models(directory: str | None = None, device: str = "auto") -> Models:
     levels = {n: len(configs[n]["args"].get("widths", (16, 32, 48))) - 1 for n in ("sdf_ae", "nvf_vae")}
     if levels["sdf_ae"] != levels["nvf_vae"]:
         raise TriflowError(f"the models in {directory} do not share a latent grid")
-    nets = runtime.load_networks(files, configs) if dev == "cpu" else TorchNetworks(directory, dev)
+    nets = (runtime.load_networks(files, configs) if dev == "cpu"
+            else TorchNetworks(directory, dev, {n: (configs[n], files[n]) for n in NAMES}))
     f = configs["flow"]
     fr = f.get("faces_range", [1, 10 ** 9])
     return Models(nets, int(res["flow"]), (int(fr[0]), int(fr[1])), dev, configs,

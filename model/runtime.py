@@ -145,9 +145,10 @@ def res_block(w, name, x, nmap):
     return x + h
 
 
-def _count(w, prefix):
+def _count(w, prefix, leaf="n1.weight"):
+    """How many numbered modules ``prefix.0``, ``prefix.1``, … hold a ``leaf`` tensor."""
     n = 0
-    while f"{prefix}.{n}.n1.weight" in w:
+    while f"{prefix}.{n}.{leaf}" in w:
         n += 1
     return n
 
@@ -253,7 +254,7 @@ class Networks:
         self.w, self.configs = weights, configs
         fa = configs["flow"]["args"]
         self.heads, self.window = int(fa.get("heads", 4)), int(fa.get("window", 8))
-        self.depth = _count_blocks(weights["flow"])
+        self.depth = _count(weights["flow"], "blocks", "ada.weight")
         self.levels = _count(weights["sdf_ae"], "enc.blocks") - 1
         self.geometry = "geo.inp.weight" in weights["nvf_vae"]
         self.latent_channels = int(weights["flow"]["latent_mean"].shape[0])
@@ -305,13 +306,6 @@ class Networks:
 def _embed(w, name, value):
     """A condition's embedding ``(1, width)``: Linear · SiLU · Linear of its Fourier features."""
     return linear(w, name + ".2", silu(linear(w, name + ".0", fourier(np.array([value], np.float32), 64))))
-
-
-def _count_blocks(w):
-    n = 0
-    while f"blocks.{n}.ada.weight" in w:
-        n += 1
-    return n
 
 
 def load_networks(files: dict[str, str], configs: dict[str, dict]) -> Networks:

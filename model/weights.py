@@ -79,9 +79,15 @@ def checked_files(directory: str, name: str) -> tuple[dict, str]:
 
 def load(directory: str, name: str, device="cpu"):
     """Rebuild and load a torch checkpoint after checking its sha256. Returns (model, config)."""
+    cfg, st = checked_files(directory, name)
+    return build(name, cfg, st, device), cfg
+
+
+def build(name: str, cfg: dict, st: str, device="cpu"):
+    """The torch model of checkpoint ``name`` from its config and safetensors file, both
+    already checked (:func:`checked_files`)."""
     from safetensors.torch import load_file
 
-    cfg, st = checked_files(directory, name)
     cls_name, args = cfg["class"], cfg["args"]
     cls = REGISTRY.get(cls_name)
     if cls is None:
@@ -99,4 +105,4 @@ def load(directory: str, name: str, device="cpu"):
     if missing or unexpected:
         raise TriflowError(f"model '{name}': weights do not fit {cls_name}({args}) "
                            f"(missing {list(missing)[:3]}, unexpected {list(unexpected)[:3]})")
-    return model.to(device).eval(), cfg
+    return model.to(device).eval()
