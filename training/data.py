@@ -15,7 +15,7 @@ Data forms.
   mesh in voxel units ``mesh_v (n,3) float32`` / ``mesh_f (m,3) int32`` (for
   augmentation), and labels ``faces``, ``quad_ratio``, ``resolution``, ``thickened``,
   ``short_edges`` (the fraction of edges shorter than the voxel diagonal). Samples are
-  cached one ``.npz`` per mesh outside the repository.
+  cached one ``.npz`` per mesh outside the repository (compressed from 128³ up).
 
 Whole objects are the samples (their parts are mostly tiny). Filters (appendix, scaled
 to this data): a sample is dropped when more than half of its edges are shorter than the
@@ -153,7 +153,8 @@ def _cached(name, cache_dir, resolution, get_mesh):
         s = prepare_sample(*get_mesh(), resolution)
         os.makedirs(cache_dir, exist_ok=True)
         tmp = out + f".{os.getpid()}.tmp.npz"
-        np.savez(tmp, **s)
+        # at 128³ and up a band holds 10⁵–10⁶ voxels: compressed, a 256³ sample is ~2.5 MiB (2.6× less)
+        (np.savez_compressed if resolution >= 128 else np.savez)(tmp, **s)
         os.replace(tmp, out)
     return out
 
@@ -178,16 +179,13 @@ def _prepare_one(args):
     return _cached(name, cache_dir, resolution, lambda: pack_mesh(pk, i))
 
 
-def materialise(pack_path: str, resolution: int, cache_dir: str, split: str | None = "train",
-                workers: int = 1, limit: int | None = None) -> tuple[list[dict], dict]:
-    """Prepared samples of the pack's ``split`` meshes (``None`` = all), filtered.
-
-    Returns ``(samples, report)`` with ``report = {"kept", "dropped": {reason: n},
-    "seconds"}``; samples each get ``name`` and ``split``."""
+def prepare_cache(pack_path: str, resolution: int, cache_dir: str, split: str | None = "train",
+                  workers: int = 1, limit: int | None = None) -> list[tuple[int, str, str]]:
+    """Prepare the pack's ``split`` meshes (``None`` = all) into ``cache_dir``, each
+    file once (a rerun resumes); returns ``[(pack index, name, cache path)]``."""
     pk = read_pack(pack_path)
     idx = [i for i in range(len(pk["names"])) if split is None or pk["split"][i] == split]
     idx = idx[:limit] if limit else idx
-    t0 = time.perf_counter()
     names = [str(pk["names"][i]) for i in idx]
     missing = [k for k, n in enumerate(names)
                if not os.path.exists(os.path.join(cache_dir, f"{n}.r{resolution}.npz"))]
@@ -196,15 +194,42 @@ def materialise(pack_path: str, resolution: int, cache_dir: str, split: str | No
         with mp.get_context("spawn").Pool(workers) as pool:
             pool.map(_prepare_one, [(pack_path, names[k], idx[k], cache_dir, resolution)
                                     for k in missing], chunksize=8)
-    paths = [_prepare_one((pk, n, i, cache_dir, resolution)) for n, i in zip(names, idx)]
+    return [(i, n, _prepare_one((pk, n, i, cache_dir, resolution))) for n, i in zip(names, idx)]
+
+
+def sample_labels(path: str) -> dict:
+    """The labels of a cached sample and its band size, without reading its arrays
+    (an ``.npz`` member is read only when asked for)."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in ("faces", "quad_ratio", "resolution", "thickened", "short_edges")}
+        out["coords"] = np.empty((_member_rows(z, "coords"), 3), np.int16)
+    return out
+
+
+def _member_rows(z, key: str) -> int:
+    """Rows of ``.npz`` member ``key`` from its header alone."""
+    with z.zip.open(key + ".npy") as fh:
+        version = np.lib.format.read_magic(fh)
+        shape, _, _ = np.lib.format._read_array_header(fh, version)
+    return int(shape[0])
+
+
+def materialise(pack_path: str, resolution: int, cache_dir: str, split: str | None = "train",
+                workers: int = 1, limit: int | None = None) -> tuple[list[dict], dict]:
+    """Prepared samples of the pack's ``split`` meshes (``None`` = all), filtered.
+
+    Returns ``(samples, report)`` with ``report = {"kept", "dropped": {reason: n},
+    "seconds"}``; samples each get ``name`` and ``split``."""
+    t0 = time.perf_counter()
+    pk = read_pack(pack_path)
     samples, dropped = [], {}
-    for i, p in zip(idx, paths):
+    for i, name, p in prepare_cache(pack_path, resolution, cache_dir, split, workers, limit):
         s = load_sample(p)
         why = keep(s)
         if why:
             dropped[why] = dropped.get(why, 0) + 1
             continue
-        s["name"], s["split"] = str(pk["names"][i]), str(pk["split"][i])
+        s["name"], s["split"] = name, str(pk["split"][i])
         samples.append(s)
     return samples, {"kept": len(samples), "dropped": dropped, "seconds": time.perf_counter() - t0}
 
@@ -283,11 +308,16 @@ def main(argv=None) -> int:
         for f, why in info["skipped"]:
             print(f"  skipped {f}: {why}")
     else:
-        samples, rep = materialise(ns.pack, ns.resolution, ns.cache, None if ns.split in (None, "all") else ns.split,
-                                   ns.workers)
-        size = sum(os.path.getsize(os.path.join(ns.cache, f)) for f in os.listdir(ns.cache)
-                   if f.endswith(f".r{ns.resolution}.npz"))
-        print(f"{rep['kept']} samples kept, dropped {rep['dropped']}, {rep['seconds']:.0f} s; "
+        t0 = time.perf_counter()
+        done = prepare_cache(ns.pack, ns.resolution, ns.cache, None if ns.split in (None, "all") else ns.split,
+                             ns.workers)
+        dropped, size = {}, 0
+        for _, _, path in done:          # the filters from each file's labels: no band in memory
+            why = keep(sample_labels(path))
+            dropped[why] = dropped.get(why, 0) + 1
+            size += os.path.getsize(path)
+        kept = dropped.pop(None, 0)
+        print(f"{kept} samples kept, dropped {dropped}, {time.perf_counter() - t0:.0f} s; "
               f"cache {size / 2**20:.0f} MiB in {ns.cache}")
     return 0
 
