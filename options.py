@@ -48,6 +48,12 @@ LAMBDA_T = 0.0
 TRANSFER_LAMBDA_T = 0.1
 #: The root threshold of the watershed, in voxels of the extraction grid.
 TAU = 0.5
+#: After the collapses, each vertex that alone stands for a region is placed at the
+#: minimiser of its merged quadric plus this times the squared distance (voxel²) to the
+#: region's target: the planes fix it across the surface, the target along it (where
+#: the planes leave it wherever the last collapse did). Chosen on the tuning subset
+#: (docs/experiments.md).
+SETTLE = 1.0
 
 
 def _is_int(x) -> bool:
@@ -218,7 +224,8 @@ class ExtractOptions:
     targets; ``max_faces`` a hard cap; ``min_faces`` where the region collapses stop;
     ``max_error`` (voxel², mean square) the costliest region collapse allowed;
     ``cap_finish`` the cap's finishing passes' facing cosine; ``smooth`` the bilateral
-    filter; ``fit`` the surface fit."""
+    filter; ``fit`` the surface fit; ``settle`` the final placement's pull to the targets
+    (:data:`SETTLE`; 0: where the collapses left each vertex)."""
 
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
@@ -228,6 +235,7 @@ class ExtractOptions:
     cap_finish: float | None = None
     smooth: bool = True
     fit: bool = True
+    settle: float = SETTLE
 
     def __post_init__(self):
         _check_common(self, resolution=False)
@@ -237,6 +245,8 @@ class ExtractOptions:
             raise TriflowError(f"max_error must be a number > 0 (voxels²), got {self.max_error!r}")
         if self.cap_finish is not None and (not _is_number(self.cap_finish) or not -1.0 <= self.cap_finish <= 1.0):
             raise TriflowError(f"cap_finish must be a cosine in [-1, 1], got {self.cap_finish!r}")
+        if not _is_number(self.settle) or not 0 <= self.settle < float("inf"):
+            raise TriflowError(f"settle must be a number >= 0 (per voxel²), got {self.settle!r}")
 
     def replace(self, **changes) -> "ExtractOptions":
         return dataclasses.replace(self, **changes)

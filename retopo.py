@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh
-from .extraction.fit import fit_surface
+from .extraction.fit import fit_surface, input_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .options import ExtractOptions, RetopoOptions, check_faces
@@ -147,8 +147,9 @@ CAP_FINISH = -0.5
 
 def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
     """:func:`_extract` (``kw``: its ``max_faces``, ``match`` and ``progress``), then each
-    mesh fitted to the proxy at full resolution
-    (:func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``.
+    mesh fitted to the input's own triangles (:func:`~.extraction.fit.input_surface`:
+    the proxy only where open parts were thickened; :func:`~.extraction.fit.fit_surface`).
+    → ``(Extraction, warnings)``.
 
     When that leaves more faces than the cap ``max_faces`` (the cap's collapses stop at a
     floor: one part's handles need them, a genus-g surface needs ≳ 4g triangles, or the
@@ -156,8 +157,8 @@ def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
     (each 1/√2 of the last, down to 32³, where small handles close; until one fits the
     cap whole, no part left out) the extraction, and where it stops at the floor also
     the one whose cap collapses finish with a looser facing test (:data:`CAP_FINISH`).
-    Of those within the cap, the one nearest the full-resolution proxy (sampled
-    two-sided mean distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
+    Of those within the cap, the one nearest that surface (sampled two-sided mean
+    distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
     when none is within it, the one with the fewest faces."""
     from .extraction.metrics import chamfer_hausdorff
 
@@ -178,11 +179,14 @@ def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
             cands.append((ex, r))
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break
-    Vp, Fp, spent = proxy[0], proxy[1], []
+    spent = []
+    t0 = time.perf_counter()
+    surface = input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.thickened)
+    spent.append(time.perf_counter() - t0)
 
     def fitted(e):
         t = {}
-        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, Vp, Fp).V
+        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface).V
         spent.append(t["fit"])
         return Ve
 
@@ -191,7 +195,7 @@ def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
         scored = []
         for e, q in within:
             Ve = fitted(e)
-            scored.append((chamfer_hausdorff(Ve, e.F, Vp, Fp)[0], len(scored), e, q, Ve))
+            scored.append((chamfer_hausdorff(Ve, e.F, surface.V, surface.F)[0], len(scored), e, q, Ve))
         _, _, ex, at, Vfit = min(scored)
     else:
         ex, at = min(cands, key=lambda c: len(c[0].F))
@@ -237,7 +241,8 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
 
     ``nvf``: a callable ``nvf(sdf) → NVFGrid`` on the band at the model grid, used in
     place of the model's sampled field (the evaluation's ceiling: the exact NVF of the
-    artist mesh); ``models`` then only gives that grid's resolution.
+    artist mesh); its ``resolution`` attribute, where it has one, is that grid's (else
+    ``models``' resolution).
 
     ``up``: the input's up axis, ``"y"`` (the training meshes') or ``"z"`` (Blender's
     world): a z-up input is turned y-up for the whole pipeline (:func:`y_up`) and the
@@ -264,12 +269,13 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     models = models or stage("load", load_models, o.weights, o.device)
     warnings += range_warning(models, o.faces)
     used = V[np.unique(F)]
-    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, models.resolution))
+    field_res = getattr(nvf, "resolution", None) or models.resolution
+    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, field_res))
     gen = np.random.default_rng(o.seed)
     grid = (stage("model", predict_nvf, models, sdf_m, o.faces, o.quad_ratio, o.steps, gen, o.temperature,
                   o.views)
             if nvf is None else stage("model", nvf, sdf_m))
-    sdf_e = stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution))
+    sdf_e = sdf_m if field_res == o.resolution else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)
     ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)

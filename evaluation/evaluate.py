@@ -24,7 +24,10 @@ Two parts.
    wall time and peak memory come from :class:`measured`. ``--ceiling`` adds two rows
    that take the artist mesh's exact NVF at the model grid in place of the network's
    (:func:`exact_field`): the most a perfect network at that grid could reach through
-   the same extraction.
+   the same extraction; and two more with the exact NVF at the extraction grid itself (the
+   extraction's own ceiling). In reference mode the artist mesh and the dense input are
+   rows too, and the summary gives each method's Chamfer ÷ Decimate's per input (median),
+   also over the *faithful* inputs (one closed part, densified within 0.00025).
 
 Inputs: without any, the committed split's validation meshes. In reference mode (the
 default, ``--reference``) each input is an artist mesh: it is densified (marching cubes
@@ -201,7 +204,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         if not reuse:
             raise TriflowError("no proxy: the unconstrained run failed")
         sdf_e, proxy = reuse["sdf_e"], reuse["proxy"]
-        ex = extract(sdf_e, None, ExtractOptions(max_faces=budget), proxy=proxy)
+        ex = extract(sdf_e, None, ExtractOptions(max_faces=budget), proxy=proxy, source=(sdf_e.frame.to_voxel(Vd), Fd))
         return ex.V, ex.F, {}
 
     run("triflow", triflow, TriflowError)
@@ -210,33 +213,81 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     rows[-1]["peak_mib"] = max(rows[-1]["peak_mib"], rows[0]["peak_mib"])
     if control:
         run(NO_FIELD, no_field, TriflowError)
-    if ceiling:                      # the artist mesh's own field, unconstrained and matched
-        exact, reuse_x = exact_field(Vref, Fref), {}
-
-        def ceiling_run(cap):
+    if ceiling:     # the artist mesh's own field at the model grid and at the extraction's, unconstrained and matched
+        def ceiling_run(exact, reuse_x, cap):
             r = retopo(Vd, Fd, base.replace(steps=None, seed=0, temperature=None, **cap), models=models,
                        reuse=reuse_x, nvf=exact)
             return r.V, r.F, {}
-        for method, cap in zip(EXACT, ({}, {"max_faces": budget, "match_faces": True})):
-            run(method, lambda cap=cap: ceiling_run(cap), TriflowError)
+        for names, at in ((EXACT, None), (exact_rows(resolution), resolution)):
+            exact, reuse_x = exact_field(Vref, Fref, at), {}
+            for method, cap in zip(names, ({}, {"max_faces": budget, "match_faces": True})):
+                run(method, lambda exact=exact, reuse_x=reuse_x, cap=cap: ceiling_run(exact, reuse_x, cap),
+                    TriflowError)
     for peer, fn in chosen.items():
         run(peer, lambda fn=fn: (*fn(Vd, Fd, budget), {}), Exception)
+    if faces is None:                # the floors: the artist mesh (the quad-ratio target) and the dense input
+        rows[:0] = [{"method": m, **mesh_metrics(*outputs[m], Vref, Fref, budget)} for m in REFERENCE_ROWS]
+    faithful = faces is None and one_closed_part(Vref, Fref) and rows[1]["chamfer"] < FAITHFUL_DENSE
     for r_ in rows:
-        r_.update(input=name, budget=budget, dense_faces=len(Fd))
+        r_.update(input=name, budget=budget, dense_faces=len(Fd), faithful=faithful)
     if sheet_dir:
         write_sheet(os.path.join(sheet_dir, f"{name}.png"), outputs, rows)
     return rows
 
 
-def exact_field(V, F):
+#: reference mode's rows of the meshes themselves: the artist mesh (Chamfer 0, the quad-ratio
+#: target) and the dense input every method gets (its Chamfer is an error every method shares)
+REFERENCE_ROWS = ("artist mesh", "dense input")
+#: an input is *faithful* when its artist mesh is one closed part and the dense input lies
+#: within this Chamfer of it (the densification loses nothing every method would share)
+FAITHFUL_DENSE = 0.00025
+#: the peer the per-mesh Chamfer ratio divides by, counted where it lands within this of the budget
+RATIO_PEER, RATIO_FACE_ERROR = "blender decimate", 0.02
+
+
+def one_closed_part(V, F) -> bool:
+    """Whether ``V (n,3)``, ``F (m,3)`` is one connected, closed, edge-manifold surface once
+    vertices at the same place are welded (artist meshes split them along UV seams)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    size = max(float(np.ptp(V[np.unique(F)], axis=0).max()), 1e-300)
+    _, weld = np.unique(np.round(V / size * 1e6).astype(np.int64), axis=0, return_inverse=True)
+    F = weld.reshape(-1)[F]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+    if len(F) == 0:
+        return False
+    es = metrics.edge_stats(F)
+    if es["boundary_edge_ratio"] or es["nonmanifold_edge_ratio"]:
+        return False
+    used, G = np.unique(F, return_inverse=True)
+    G = G.reshape(-1, 3)
+    e = np.concatenate([G[:, [0, 1]], G[:, [1, 2]]])
+    n = len(used)
+    return connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)))[0] == 1
+
+
+def chamfer_ratios(rows, method: str, faithful_only: bool = False) -> np.ndarray:
+    """Per input, ``method``'s Chamfer ÷ :data:`RATIO_PEER`'s, over the inputs where both
+    succeeded and the peer landed within :data:`RATIO_FACE_ERROR` of the budget."""
+    peer = {r.get("input"): r for r in rows if r["method"] == RATIO_PEER and "failed" not in r
+            and abs(float(r["face_error"])) <= RATIO_FACE_ERROR and float(r["chamfer"]) > 0}
+    return np.array([float(r["chamfer"]) / float(peer[r.get("input")]["chamfer"]) for r in rows
+                     if r["method"] == method and "failed" not in r and r.get("input") in peer
+                     and (bool(r.get("faithful")) or not faithful_only)], float)
+
+
+def exact_field(V, F, resolution: int | None = None):
     """``nvf(sdf) → NVFGrid`` for :func:`.retopo.retopo`: the exact NVF of the mesh
-    ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres."""
+    ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres, on the
+    model's grid or (``resolution``) on that one."""
     from ..extraction.field import NVFGrid
     from ..extraction.nvf import mesh_nvf
 
     def nvf(sdf):
         X, _ = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
         return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, None)
+    nvf.resolution = resolution
     return nvf
 
 
@@ -248,9 +299,18 @@ SHORT[MATCHED] = "triflow budget"
 #: the control row: TriFlow's extraction without a field (a plain QEM to the budget on the
 #: same proxy, then the surface fit) — what the field adds, end to end
 NO_FIELD = "qem, no field"
-#: the ceiling's rows (``--ceiling``): unconstrained and as the operator extracts
+#: the ceiling's rows (``--ceiling``): unconstrained and as the operator extracts, at the model
+#: grid; :func:`exact_rows` names those at the extraction grid
 EXACT = ("exact field", "exact field (budget)")
 SHORT[EXACT[1]] = "exact budget"
+
+
+def exact_rows(resolution: int) -> tuple[str, str]:
+    """The ceiling's rows at the extraction grid ``resolution``³ (the field the extraction
+    itself could be handed)."""
+    names = (f"exact field {resolution}", f"exact field {resolution} (budget)")
+    SHORT[names[0]], SHORT[names[1]] = f"exact {resolution}", f"exact {resolution} budget"
+    return names
 
 
 def write_sheet(path: str, outputs: dict, rows: list[dict], size: int = 256) -> None:
@@ -365,6 +425,9 @@ def summarise(rows) -> list[dict]:
         fe = np.array([float(r["face_error"]) for r in ok], float)
         s["face_error_mean_abs"] = float(np.abs(fe).mean()) if len(fe) else float("nan")
         s["valence"] = _valence_shares(ok)
+        for key, only in (("ratio", False), ("ratio_faithful", True)):
+            v = chamfer_ratios(rows, m, only)
+            s[key], s[key + "_n"] = (float(np.median(v)) if len(v) else float("nan")), len(v)
         out.append(s)
     return out
 
@@ -377,6 +440,9 @@ def table(summ: list[dict]) -> str:
     """The per-method table (mean / median per metric) as markdown."""
     head = ["method", "inputs", "failed", "0 non-manifold edges", "\\|face error\\| mean"]
     head += [f"{col} mean / median" for _, col, _, _ in METRICS]
+    ratios = any(s["ratio_n"] for s in summ)
+    if ratios:
+        head += ["Chamfer ÷ Decimate, median (inputs)", "the same, faithful inputs"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summ:
         ok = s["inputs"] - s["failed"]
@@ -384,6 +450,8 @@ def table(summ: list[dict]) -> str:
                  _fmt("{:.1%}", s["face_error_mean_abs"])]
         cells += [f"{_fmt(fmt, s[key + '_mean'])} / {_fmt(fmt, s[key + '_median'])}"
                   for key, _, fmt, _ in METRICS]
+        if ratios:
+            cells += [f"{_fmt('{:.2f}', s[k])} ({s[k + '_n']})" for k in ("ratio", "ratio_faithful")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -430,6 +498,18 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
         lines += [f"- *{EXACT[0]}*, *{EXACT[1]}*: the ceiling of the model grid — the artist mesh's own "
                   "NVF at the model's band voxels in place of the network's sampled field, through the "
                   "same extraction, unconstrained and as the operator does it."]
+    if any(s["method"].startswith("exact field ") for s in summ):
+        lines += ["- *exact field R*, *exact field R (budget)*: the ceiling of the extraction itself — the "
+                  "artist mesh's own NVF at the extraction grid's band voxels (R³), unconstrained and as the "
+                  "operator does it: what a perfect network at that grid would reach."]
+    if any(s["method"] in REFERENCE_ROWS for s in summ):
+        lines += [f"- *{REFERENCE_ROWS[0]}*, *{REFERENCE_ROWS[1]}*: the meshes themselves, measured like "
+                  "the outputs: the artist mesh is the quad-ratio target; the dense input's Chamfer is an "
+                  "error every method shares.",
+                  f"- *Chamfer ÷ Decimate*: per input, the method's Chamfer over Blender Decimate's on the "
+                  f"same input, median over the inputs where Decimate lands within {RATIO_FACE_ERROR:.0%} of "
+                  f"the budget (how many, in brackets); *faithful inputs*: those whose artist mesh is one "
+                  f"closed part and whose dense input lies within Chamfer {FAITHFUL_DENSE} of it."]
     if notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
@@ -567,8 +647,7 @@ def main(argv=None) -> int:
         names = list(dict.fromkeys(r["input"] for r in rows))
         found = [(n, os.path.join(sheet_dir, f"{n}.png")) for n in names
                  if os.path.exists(os.path.join(sheet_dir, f"{n}.png"))]
-        labels = (["input"] if a.faces else ["artist mesh", "dense input"]) + [
-            SHORT.get(m, m) for m in dict.fromkeys(r["method"] for r in rows)]
+        labels = (["input"] if a.faces else []) + [SHORT.get(m, m) for m in dict.fromkeys(r["method"] for r in rows)]
         write_grid(os.path.join(a.out, "summary.png"), found, labels)
     with open(os.path.join(a.out, "summary.md"), "w") as fh:
         fh.write(md)

@@ -40,7 +40,6 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
 from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples
@@ -88,12 +87,13 @@ def flatness(V, Q, scale):
 
 
 def quad_scale(V, Q) -> np.ndarray:
-    """``|b−a|·|c−d|·√area`` per quad: the triple product over it is ≈ the fold angle."""
+    """``4·area(abc)·area(abd) / |b−a|`` per quad ``Q (k,4)``: the triple product over it is
+    the sine of the fold between the quad's two triangles (6·volume = |ab|·h_c·h_d·sin θ)."""
     a, b, c, d = (V[Q[:, i]] for i in range(4))
-    area = 0.5 * (np.linalg.norm(np.cross(b - a, c - a), axis=1)
-                  + np.linalg.norm(np.cross(d - b, a - b), axis=1))
-    s = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - d, axis=1) * np.sqrt(area)
-    return np.maximum(s, 1e-12)
+    u = b - a
+    A1 = 0.5 * np.linalg.norm(np.cross(u, c - a), axis=1)
+    A2 = 0.5 * np.linalg.norm(np.cross(u, d - a), axis=1)
+    return np.maximum(4.0 * A1 * A2 / np.maximum(np.linalg.norm(u, axis=1), 1e-12), 1e-12)
 
 
 def _laplacian(F, n):
@@ -106,38 +106,78 @@ def _laplacian(F, n):
     return (sp.eye(n) - sp.diags(1.0 / np.maximum(deg, 1)) @ A).tocsr()
 
 
-class _NearSurface:
-    """Closest points on a fine surface ``Vs (p,3)``, ``Fs (q,3)`` (edges ≲ 1 voxel, as the
-    proxy's): each point goes to the tangent plane of its nearest surface vertex (a k-d
-    tree; ~10× faster than exact point–triangle queries on a 10⁵–10⁶-face proxy, and within
-    a fraction of a voxel of them there)."""
+class Surface:
+    """A reference surface ``Vs (p,3)``, ``Fs (q,3)`` (voxel units) for :func:`fit_surface`:
+    exact closest points on its triangles (libigl's AABB tree, built once), so any
+    mesh can be the reference — the input's own triangles however coarse, or the proxy."""
 
     def __init__(self, Vs, Fs):
-        self.V = Vs
-        N, area = _face_normals(Vs, Fs)
-        fn = N * area[:, None]                                  # area-weighted
-        vn = np.zeros_like(Vs)
-        for i in range(3):
-            np.add.at(vn, Fs[:, i], fn)
-        self.N = vn / np.maximum(np.linalg.norm(vn, axis=1), 1e-300)[:, None]
-        self.tree = cKDTree(Vs)
+        self.V = np.ascontiguousarray(Vs, np.float64)
+        self.F = np.ascontiguousarray(Fs, np.int64)
+        self.tree = igl.AABB()
+        self.tree.init(self.V, self.F)
+        self.N = _face_normals(self.V, self.F)[0]
 
     def project(self, P):
-        """``P (k,3)`` → ``(k,3)`` points on the surface near each."""
-        _, i = self.tree.query(P, workers=-1)
-        d = np.einsum("ij,ij->i", P - self.V[i], self.N[i])
-        return P - d[:, None] * self.N[i]
+        """``P (k,3)`` → ``(closest points (k,3), face ids (k,))`` on the surface."""
+        _, face, C = self.tree.squared_distance(self.V, self.F, np.ascontiguousarray(P, np.float64))
+        return C, face
+
+    def samples(self, k, rng):
+        """``k`` area-uniform points on the surface."""
+        fid, b = area_samples(self.V, self.F, k, rng)
+        return np.einsum("ki,kij->kj", b, self.V[self.F[fid]])
+
+    def flat_under(self, V, Q, tolerance):
+        """``(k,) bool``: the quads ``Q (k,4)`` of ``V`` under which this surface lies
+        within ``tolerance`` (voxels) of one plane: the closest surface points of the
+        corners, the edge midpoints and the two triangle centres, fitted by least squares."""
+        if len(Q) == 0:
+            return np.zeros(0, bool)
+        a, b, c, d = (V[Q[:, i]] for i in range(4))
+        pts = np.stack([a, b, c, d, (a + b) / 2, (b + c) / 2, (c + a) / 2, (a + d) / 2, (d + b) / 2,
+                        (a + b + c) / 3, (a + b + d) / 3], axis=1)
+        C = self.project(pts.reshape(-1, 3))[0].reshape(len(Q), -1, 3)
+        C = C - C.mean(axis=1, keepdims=True)
+        smallest = np.linalg.svd(C, compute_uv=False)[:, -1]      # √(Σ squared plane distances)
+        return smallest / np.sqrt(C.shape[1]) <= tolerance
 
 
-def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
-                w_detail: float = 0.3, w_flat: float = 100.0, max_dihedral: float = 20.0,
-                seed: int = 0) -> Fitted:
-    """Fit ``V (n,3)`` (faces ``F (m,3)``) to the surface ``Vs (p,3)``, ``Fs (q,3)``.
+#: input faces farther than this (voxels) from the proxy are not fitted to (inner faces, hidden parts)
+NEAR_PROXY = 1.0
+
+
+def input_surface(Vv, F, Vp, Fp, thickened: int = 0) -> Surface:
+    """The surface an extraction is fitted to: the input's own triangles ``Vv (n,3)``,
+    ``F (m,3)`` (voxel units), those whose centre lies within :data:`NEAR_PROXY` of the
+    proxy ``Vp``, ``Fp`` (faces inside the shape or hidden under its skin are not its
+    surface); the proxy itself where the input had open parts thickened into shells
+    (``thickened``: the result is a shell around them, not the sheet) or where fewer than
+    half of the input's area lies on the proxy."""
+    proxy = Surface(Vp, Fp)
+    Vv, F = np.ascontiguousarray(Vv, np.float64), np.asarray(F, np.int64)
+    if thickened or len(F) == 0:
+        return proxy
+    centre = Vv[F].mean(axis=1)
+    C, _ = proxy.project(centre)
+    near = np.linalg.norm(C - centre, axis=1) <= NEAR_PROXY
+    area = _face_normals(Vv, F)[1]
+    if not area[near].sum() >= 0.5 * area.sum():
+        return proxy
+    return Surface(Vv, F[near])
+
+
+def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: int = 10,
+                w_detail: float = 0.3, w_flat: float = 0.0, max_dihedral: float = 20.0,
+                flat_tolerance: float | None = 0.1, seed: int = 0) -> Fitted:
+    """Fit ``V (n,3)`` (faces ``F (m,3)``) to the :class:`Surface` ``surface``.
 
     ``rounds`` Gauss–Newton steps with ``samples_per_face · m`` samples each way;
     ``w_detail`` keeps the Laplacian coordinates (per vertex, against a mean squared
     distance in voxels²), ``w_flat`` keeps the pairs within ``max_dihedral`` degrees
-    flat (per radian of fold); ``seed`` fixes the samples. Unused vertices stay put.
+    flat (per radian of fold) — with ``flat_tolerance`` (voxels) only those under which
+    the surface itself is that flat (:meth:`Surface.flat_under`; ``None``: all of them);
+    ``seed`` fixes the samples. Unused vertices stay put.
 
     A coarse sphere inside a fine one (radius 20 voxels) moves out onto it, its faces'
     centres from 18.8 to 19.7 voxels from the middle:
@@ -145,32 +185,35 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
     >>> import numpy as np, trimesh
     >>> fine = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
     >>> coarse = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
-    >>> r = fit_surface(coarse.vertices, coarse.faces, fine.vertices, fine.faces)
+    >>> r = fit_surface(coarse.vertices, coarse.faces, Surface(fine.vertices, fine.faces))
     >>> mid = lambda V: np.linalg.norm(V[coarse.faces].mean(axis=1), axis=1).mean()
     >>> print(f"{mid(coarse.vertices):.1f} {mid(r.V):.1f}")
     18.8 19.7
     """
     V = np.array(V, dtype=np.float64, copy=True)
     F = np.asarray(F, np.int64)
-    Vs, Fs = np.ascontiguousarray(Vs, np.float64), np.ascontiguousarray(Fs, np.int64)
     if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 0:
         raise TriflowError(f"rounds must be an integer >= 0, got {rounds!r}")
     if not (samples_per_face >= 1 and w_detail >= 0 and w_flat >= 0):
         raise TriflowError("samples_per_face must be >= 1 and the weights >= 0")
     if not 0.0 < max_dihedral < 90.0:
         raise TriflowError(f"max_dihedral must lie in (0, 90) degrees, got {max_dihedral}")
-    if len(F) < 2 or len(Fs) == 0 or rounds == 0:
+    if flat_tolerance is not None and not flat_tolerance >= 0:
+        raise TriflowError(f"flat_tolerance must be >= 0 voxels or None, got {flat_tolerance}")
+    if len(F) < 2 or len(surface.F) == 0 or rounds == 0:
         return Fitted(V, np.zeros((0, 2), np.int64), 0)
     n = len(V)
     rng = np.random.default_rng(seed)
-    surface = _NearSurface(Vs, Fs)
-    k = int(min(samples_per_face * len(F), max(len(Vs), len(F))))
-    P = Vs[rng.choice(len(Vs), k, replace=len(Vs) < k)]      # proxy vertices: dense, uniform
+    k = int(samples_per_face * len(F))
+    P = surface.samples(k, rng)
     s_face, s_bary = area_samples(V, F, k, rng)
     L = _laplacian(F, n)
     detail = L @ V
-    pairs = match_quads(V, F, max_dihedral)
+    pairs = match_quads(V, F, max_dihedral) if w_flat > 0 else np.zeros((0, 2), np.int64)
     Q = quad_corners(F, pairs)
+    if flat_tolerance is not None and len(Q):
+        flat = surface.flat_under(V, Q, flat_tolerance)
+        pairs, Q = pairs[flat], Q[flat]
     scale = quad_scale(V, Q)
     rows_q = np.repeat(np.arange(len(Q)), 12)
     cols_q = (3 * Q[:, :, None] + np.arange(3)[None, None, :]).reshape(-1)
@@ -187,7 +230,7 @@ def fit_surface(V, F, Vs, Fs, *, rounds: int = 10, samples_per_face: int = 10,
         t = V[F[p_face]]
         p_bary = igl.barycentric_coordinates(P, *(np.ascontiguousarray(t[:, i]) for i in range(3)))
         S = np.einsum("ki,kij->kj", s_bary, V[F[s_face]])
-        S_to = surface.project(S)
+        S_to = surface.project(S)[0]
         rows = np.repeat(np.arange(2 * k), 3)
         B = sp.csr_matrix((np.r_[p_bary.ravel(), s_bary.ravel()],
                            (rows, np.r_[F[p_face].ravel(), F[s_face].ravel()])), shape=(2 * k, n))

@@ -17,7 +17,7 @@ from ..errors import TriflowError
 from ..options import ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
-from .fit import fit_surface
+from .fit import Surface, fit_surface, input_surface
 from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
@@ -81,7 +81,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
-            progress=None, proxy=None) -> Extraction:
+            progress=None, proxy=None, source=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF, as ``options``
     say (:class:`~triflow.options.ExtractOptions`, checked when built).
 
@@ -92,8 +92,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     (:func:`~.qem.constrained_qem`: a budget the field alone falls short of);
     ``max_error`` (voxel²) refuses region collapses whose mean squared distance to the
     merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
-    several); ``fit`` moves the vertices onto the proxy keeping near-flat quads flat
-    (:func:`~.fit.fit_surface`); ``proxy`` an already computed ``proxy_parts(sdf)``
+    several); ``fit`` moves the vertices onto the input's surface (:func:`~.fit.fit_surface`):
+    ``source``, the input mesh ``(V, F)`` in voxel units of ``sdf``'s grid, near the proxy
+    (:func:`~.fit.input_surface`), or without it the proxy; ``proxy`` an already computed ``proxy_parts(sdf)``
     (``(Vp, Fp, specks)``, reused across LODs); ``cap_finish`` the cap's finishing
     passes (:func:`~.qem.constrained_qem`).
 
@@ -127,14 +128,15 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                              lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
-                             max_error=o.max_error, cap_finish=o.cap_finish)
+                             max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
     Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
     dropped = 0
     if o.max_faces is not None and len(Fc) > o.max_faces:
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
         src = src[kept]
     if o.fit:
-        Vc = stage("fit", fit_surface, Vc, Fc, Vp, Fp).V
+        surface = Surface(Vp, Fp) if source is None else input_surface(*source, Vp, Fp, sdf.thickened)
+        Vc = stage("fit", fit_surface, Vc, Fc, surface).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
@@ -195,7 +197,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces),
-                 progress=progress)
+                 progress=progress, source=(tVv, tF))
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, **ex.timings}
     return _match_guide(gV, gF, ex)
 

@@ -68,7 +68,7 @@ class QEMReport:
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
-                    cap_finish: float | None = None):
+                    cap_finish: float | None = None, settle: float = 0.0):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -92,10 +92,12 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     cap = -1 if max_faces is None else int(max_faces)
     least = 0 if min_faces is None else int(min_faces)
     stats = np.zeros(PASSES_CAP + 1, np.int64)
-    falive, valive = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
-                          least, float(max_error), int(max_passes), float(flip_cos),
-                          np.nan if cap_finish is None else float(cap_finish), stats)
+    falive, valive, Q, A = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
+                                least, float(max_error), int(max_passes), float(flip_cos),
+                                np.nan if cap_finish is None else float(cap_finish), stats)
     Fo = F[falive]
+    if settle > 0:
+        V = settle_vertices(V, Fo, Q, A, label, target, root, settle)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -113,6 +115,45 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed,
                     rejected, (int(stats[PASSES_REGIONS]), int(stats[PASSES_CAP])))
     return V[used], remap[Fo], label[used], rep
+
+
+def settle_vertices(V, F, Q, A, label, target, root, weight: float):
+    """Each vertex that alone stands for a region with a target moved to the minimiser of
+    its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
+    times the squared distance to the target. The collapses place a vertex on an edge
+    of the shape they pass through; where the planes leave a direction free (along a
+    flat or gently curved patch, along a crease) that leaves it wherever the last
+    collapse did — this puts it at the target there, and keeps it on the planes across.
+    A move that would turn a face by more than 90° is undone. ``V`` is not modified."""
+    V = np.array(V, np.float64, copy=True)
+    used = np.unique(F)
+    lab = label[used]
+    alone = np.bincount(lab, minlength=len(target))[lab] == 1
+    v = used[alone & root[used]]
+    if len(v) == 0:
+        return V
+    q = Q[v] / np.maximum(A[v], 1e-300)[:, None]
+    M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + weight * np.eye(3)
+    rhs = weight * target[label[v]] - q[:, [3, 6, 8]]
+    x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    N0 = _normals(V, F)
+    moved = np.zeros(len(V), bool)
+    moved[v] = True
+    old = V[v].copy()
+    V[v] = x
+    for _ in range(4):                    # undo the moves around faces that would turn over
+        bad = np.einsum("ij,ij->i", _normals(V, F), N0) <= 0
+        back = np.unique(F[bad][moved[F[bad]]])
+        if len(back) == 0:
+            break
+        pos = np.searchsorted(v, back)
+        V[back] = old[pos]
+        moved[back] = False
+    return V
+
+
+def _normals(V, F):
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
 # Slots of the run's counters (``stats``), read back into QEMReport by name.
@@ -512,7 +553,7 @@ def _run(V, F, label, target, root, lam, relax, cap, least, max_error, max_passe
     if stats[FACES_REGIONS] == 0:
         stats[FACES_REGIONS] = nfaces
     stats[FACES] = nfaces
-    return falive, valive
+    return falive, valive, Q, A
 
 
 @nb.njit(cache=True)

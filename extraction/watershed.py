@@ -10,7 +10,7 @@ number of regions created for vertices no root reached.
 Roots are vertices with ``‖t_d‖∞ ≤ τ`` (eq. 6). Roots whose targets agree within
 ``τ`` and that are adjacent, or within 3 voxels of each other, seed one region (they
 point at the same vertex). A vertex that is a
-local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ 3τ`` and whose target is farther than
+local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ max(3τ, reach)`` and whose target is farther than
 ``τ`` from every root's target also becomes a root (a vertex the proxy passes
 just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Growth pops
 the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
@@ -54,8 +54,14 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(indptr), b.astype(np.int64)
 
 
+#: how far (‖t_d‖∞, voxels) a local minimum of ‖t_d‖ may stand from its target and still
+#: become a root: a sharp tip that marching cubes rounds twice (the dense input, then the
+#: proxy of it) leaves the proxy up to ~2 voxels short of its vertex
+REACH = 2.5
+
+
 def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
-              ids: np.ndarray | None = None) -> Regions:
+              ids: np.ndarray | None = None, reach: float = REACH) -> Regions:
     """Cluster proxy vertices into regions, one per predicted target vertex.
 
     ``V (n,3)``, ``F (m,3)``: the proxy; ``X (n,3)``: each vertex's target (proxy voxel
@@ -83,7 +89,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     tlen = np.linalg.norm(t, axis=1)
     is_root = tinf <= tau
     # extra roots: local minima of |t| just outside the τ box, pointing somewhere new
-    locmin = _local_minima(indptr, nbr, tlen) & (tinf <= 3 * tau) & ~is_root
+    locmin = _local_minima(indptr, nbr, tlen) & (tinf <= max(3 * tau, reach)) & ~is_root
     if locmin.any():
         cand = np.flatnonzero(locmin)
         if is_root.any():

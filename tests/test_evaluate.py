@@ -25,18 +25,22 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
     rows = evaluate.evaluate_file(str(src), load_models(device="cpu"), densify_res=64, resolution=64,
                                   steps=3, sheet_dir=str(tmp_path / "sheets"))
     methods = [r["method"] for r in rows]
-    assert methods[:3] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD]
+    assert methods[:5] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD]
+    by = {r["method"]: r for r in rows}
+    assert by["artist mesh"]["chamfer"] < 1e-9 and by["artist mesh"]["faces"] == 44
+    assert by["dense input"]["faces"] > 1000 and evaluate.one_closed_part(V, F)
+    assert by["triflow"]["faithful"] == (by["dense input"]["chamfer"] < evaluate.FAITHFUL_DENSE)
     assert {"meshoptimizer", "fast-simplification", "instant meshes", "acvd", "blender decimate",
             "blender quadriflow", "broken-peer"} <= set(methods)
     bad = next(r for r in rows if r["method"] == "broken-peer")
     assert bad["failed"] == "RuntimeError: this peer always fails"
     assert bad["seconds"] >= 0.0 and bad["peak_mib"] >= 0.0
-    ok = [r for r in rows if "failed" not in r]
+    ok = [r for r in rows if "failed" not in r and r["method"] not in evaluate.REFERENCE_ROWS]
     assert all(r["budget"] == 44 and 0.0 <= r["slivers"] <= 1.0 and r["peak_mib"] >= 0.0 for r in ok)
     dec = next(r for r in rows if r["method"] == "blender decimate")
     assert abs(dec["faces"] - 44) <= 2 and dec["manifold"]
     img = read_png(str(tmp_path / "sheets" / "cage.png"))
-    n = 2 + len(methods)                                          # artist mesh, dense input, methods
+    n = len(methods)                                              # artist mesh, dense input, the methods
     cols = evaluate.SHEET_COLUMNS
     assert img.shape == (-(-n // cols) * (256 + 30), cols * 256, 3)
     assert (img != 255).any(axis=2).mean() > 0.05                 # pictures, not a blank page
@@ -48,7 +52,7 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
     assert "| broken-peer | 1 | 1 |" in md and "## Definitions" in md and "*peak MiB*" in md
     # the grid: one header, one name strip and one half-size line per input
     evaluate.write_grid(str(tmp_path / "grid.png"), [("cage", str(tmp_path / "sheets" / "cage.png"))] * 2,
-                        ["artist mesh", "dense input"] + methods)
+                        methods)
     grid = read_png(str(tmp_path / "grid.png"))
     assert grid.shape == (16 + 2 * (14 + 128), n * 128, 3)
     assert (grid[30:158] != 255).any(axis=2).mean() > 0.05
@@ -144,11 +148,12 @@ def test_peers_can_be_chosen(tmp_path):
     models = load_models(device="cpu")
     only = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2,
                                   peers=["meshoptimizer"])
-    assert [r["method"] for r in only] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD, "meshoptimizer"]
+    assert [r["method"] for r in only] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD,
+                                           "meshoptimizer"]
     none = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[],
                                   control=False)
-    assert [r["method"] for r in none] == ["triflow", evaluate.MATCHED]
-    assert none[1]["faces"] <= 44                                  # the budget is a cap
+    assert [r["method"] for r in none] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED]
+    assert none[3]["faces"] <= 44                                  # the budget is a cap
     # the control: the same proxy decimated without a field meets the budget, manifold
     ctl = next(r for r in only if r["method"] == evaluate.NO_FIELD)
     assert 40 <= ctl["faces"] <= 44 and ctl["manifold"] and ctl["chamfer"] < 0.01
@@ -161,14 +166,16 @@ def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
     src = tmp_path / "cage.ply"
     write_mesh(str(src), V, F)
     models = load_models(device="cpu")
-    rows = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2, peers=[],
+    rows = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=48, steps=2, peers=[],
                                   ceiling=True)
-    assert [r["method"] for r in rows] == ["triflow", evaluate.MATCHED, evaluate.NO_FIELD, *evaluate.EXACT]
-    exact, matched = rows[3], rows[4]
-    assert exact["manifold"] and matched["manifold"] and matched["faces"] <= 44
-    # at 64³ (model grid and extraction) the cage's own field gives back the cage:
-    # measured Chamfer 0.0003 (the network's budget row: 0.005)
-    assert exact["faces"] == 44 and exact["chamfer"] < 0.002
+    assert [r["method"] for r in rows] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD,
+                                           *evaluate.EXACT, *evaluate.exact_rows(48)]
+    by = {r["method"]: r for r in rows}
+    for exact, matched in (evaluate.EXACT, evaluate.exact_rows(48)):
+        assert by[exact]["manifold"] and by[matched]["manifold"] and by[matched]["faces"] <= 44
+        # at 64³ (the model grid) and at the 48³ extraction grid the cage's own field gives
+        # back the cage: measured Chamfer 0.0003 (the network's budget row: 0.005)
+        assert by[exact]["faces"] == 44 and by[exact]["chamfer"] < 0.002
     md = evaluate.markdown(None, evaluate.summarise(rows), {}, "tiny")
     assert "| exact field (budget) | 1 | 0 |" in md and "the ceiling of the model grid" in md
     with pytest.raises(evaluate.TriflowError, match="reference mode only"):
@@ -176,3 +183,28 @@ def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([str(src), "--faces", "40", "--ceiling", "--out", str(tmp_path / "o")])
     assert "--ceiling needs the artist meshes" in capsys.readouterr().err
+
+
+def test_chamfer_ratios_and_the_faithful_subset():
+    """Per input, a method's Chamfer over Decimate's where Decimate lands within 2 % of the
+    budget; the faithful subset is the inputs so flagged; a mesh in two parts or open is
+    not one closed part."""
+    rows = []
+    for name, dec_err, dec_ch, ch, faithful in [("a", 0.0, 1.0, 0.5, True), ("b", 0.01, 2.0, 4.0, False),
+                                                ("c", 0.10, 1.0, 9.0, True)]:
+        rows += [{"input": name, "method": "blender decimate", "face_error": dec_err, "chamfer": dec_ch,
+                  "faithful": faithful},
+                 {"input": name, "method": "x", "face_error": 0.0, "chamfer": ch, "faithful": faithful}]
+    assert evaluate.chamfer_ratios(rows, "x").tolist() == [0.5, 2.0]          # c: Decimate missed the budget
+    assert evaluate.chamfer_ratios(rows, "x", faithful_only=True).tolist() == [0.5]
+    box = trimesh_box()
+    V, F = box
+    assert evaluate.one_closed_part(V, F)
+    assert not evaluate.one_closed_part(V, F[1:])                               # a hole
+    assert not evaluate.one_closed_part(np.concatenate([V, V + 5]), np.concatenate([F, F + len(V)]))
+
+
+def trimesh_box():
+    import trimesh
+    b = trimesh.creation.box((1, 1, 1))
+    return np.asarray(b.vertices), np.asarray(b.faces)

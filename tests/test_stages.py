@@ -385,12 +385,15 @@ def test_fit_moves_an_inscribed_polyhedron_onto_the_sphere():
     Vs, Fs = np.asarray(s.vertices), np.asarray(s.faces, np.int64)
     V0, F0 = np.asarray(c.vertices) + rng.normal(0, 0.05, (len(c.vertices), 3)), np.asarray(c.faces, np.int64)
     before = metrics.chamfer_hausdorff(V0, F0, Vs, Fs)[0]
-    r = fit.fit_surface(V0, F0, Vs, Fs)
+    r = fit.fit_surface(V0, F0, fit.Surface(Vs, Fs))
     after = metrics.chamfer_hausdorff(r.V, F0, Vs, Fs)[0]
-    assert after < 0.5 * before                      # measured: 0.42×
-    # the flat pairs (within 20° here) cost distance on a sphere; without them it fits closer
-    loose = fit.fit_surface(V0, F0, Vs, Fs, w_flat=0.0)
-    assert metrics.chamfer_hausdorff(loose.V, F0, Vs, Fs)[0] < 0.3 * before    # measured: 0.21×
+    assert after < 0.3 * before                      # measured: 0.21×
+    # pairs within 20° made flat cost distance on a sphere (measured: 0.42×); asked to keep
+    # only the pairs the sphere itself is flat under (within 0.1 voxel), there are none
+    flat = fit.fit_surface(V0, F0, fit.Surface(Vs, Fs), w_flat=100.0, flat_tolerance=None)
+    assert metrics.chamfer_hausdorff(flat.V, F0, Vs, Fs)[0] > 1.5 * after and len(flat.pairs) > 10
+    where_flat = fit.fit_surface(V0, F0, fit.Surface(Vs, Fs), w_flat=100.0, flat_tolerance=0.1)
+    assert len(where_flat.pairs) == 0 and np.allclose(where_flat.V, r.V)
     assert r.rounds == 10
     n0, n1 = metrics._face_normals(V0, F0)[0], metrics._face_normals(r.V, F0)[0]
     assert np.einsum("ij,ij->i", n0, n1).min() > 0.9    # nothing folds or turns much
@@ -413,7 +416,7 @@ def test_fit_flattens_near_planar_quads_on_a_plane():
     a, b, c, d = j[:-1, :-1].ravel(), j[1:, :-1].ravel(), j[1:, 1:].ravel(), j[:-1, 1:].ravel()
     Fs = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     q0 = metrics.quad_ratio(V, F)
-    r = fit.fit_surface(V, F, Vs, Fs)
+    r = fit.fit_surface(V, F, fit.Surface(Vs, Fs), w_flat=100.0)    # the plane is flat under every pair
     assert q0 < 0.8         # measured: 0.71
     assert len(r.pairs) >= 30
     assert metrics.quad_ratio(r.V, F) == pytest.approx(1.0)
@@ -423,12 +426,12 @@ def test_fit_flattens_near_planar_quads_on_a_plane():
 def test_fit_checks_its_arguments():
     V, F = meshes.tetrahedron()
     with pytest.raises(TriflowError, match="rounds must be an integer >= 0, got -1"):
-        fit.fit_surface(V, F, V, F, rounds=-1)
+        fit.fit_surface(V, F, fit.Surface(V, F), rounds=-1)
     with pytest.raises(TriflowError, match=r"max_dihedral must lie in \(0, 90\) degrees, got 90"):
-        fit.fit_surface(V, F, V, F, max_dihedral=90)
+        fit.fit_surface(V, F, fit.Surface(V, F), max_dihedral=90)
     with pytest.raises(TriflowError, match="samples_per_face must be >= 1 and the weights >= 0"):
-        fit.fit_surface(V, F, V, F, w_flat=-1)
-    r = fit.fit_surface(V, F, V, F, rounds=0)
+        fit.fit_surface(V, F, fit.Surface(V, F), w_flat=-1)
+    r = fit.fit_surface(V, F, fit.Surface(V, F), rounds=0)
     assert r.rounds == 0 and np.array_equal(r.V, V)
 
 
@@ -448,7 +451,7 @@ def test_fit_stops_where_a_solve_or_a_closest_face_query_breaks(monkeypatch):
         return (x * np.nan if len(calls) == 2 else x), info
 
     monkeypatch.setattr(fit.spla, "cg", broken_second)
-    r = fit.fit_surface(V0, F0, Vs, Fs, rounds=5)
+    r = fit.fit_surface(V0, F0, fit.Surface(Vs, Fs), rounds=5)
     assert r.rounds == 1 and np.isfinite(r.V).all() and not np.allclose(r.V, V0)
     monkeypatch.setattr(fit.spla, "cg", cg)
 
@@ -458,5 +461,5 @@ def test_fit_stops_where_a_solve_or_a_closest_face_query_breaks(monkeypatch):
             return d, np.full_like(i, -1529046108), q
 
     monkeypatch.setattr(fit.igl, "AABB", NoFace)
-    r = fit.fit_surface(V0, F0, Vs, Fs, rounds=5)
+    r = fit.fit_surface(V0, F0, fit.Surface(Vs, Fs), rounds=5)
     assert r.rounds == 0 and np.array_equal(r.V, V0)

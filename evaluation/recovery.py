@@ -1,0 +1,182 @@
+"""``python -m triflow.evaluation.recovery``: which artist vertices the extraction of their own
+exact field keeps, and at which stage it loses the others.
+
+Data form: an artist mesh ``V (n,3) float64``, ``F (m,3) int64`` (world units). It is
+densified as the evaluation does (marching cubes of its SDF at ``densify``³), its exact
+NVF is computed on the dense mesh's band at the extraction grid, and the extraction's
+stages are run one by one (the same functions :func:`..extraction.pipeline.extract`
+composes), so each artist vertex can be followed through them.
+
+A vertex is **resolvable** when all its edges are at least :data:`MIN_EDGE` voxels long
+and it lies within :data:`NEAR` voxel of the dense input (so parts the densification
+itself loses do not count). It is **recovered** when an output vertex lies within
+:data:`NEAR` voxel of it. Each resolvable vertex that is not recovered is put down to
+the first stage that lost it (:data:`STAGES`):
+
+* ``no root``: no proxy vertex pointing at it became a root (no root within τ);
+* ``watershed``: it had roots, but no region stands for it (its roots were merged into
+  another vertex's region);
+* ``relaxed merge``: it had a region, which the region phase of the QEM collapsed into
+  a neighbour (a short cross-region edge);
+* ``cap``: its region survived the region phase, and the cap's collapses removed it;
+* ``clean-up``: its vertex was dropped by the clean-up or with a part left out;
+* ``placement``: its region kept a vertex, farther than :data:`NEAR` from it after the
+  QEM;
+* ``fit``: the QEM placed it within :data:`NEAR`, the surface fit moved it away.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..extraction.cleanup import clean_mesh, keep_largest_parts
+from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
+from ..extraction.fit import Surface, fit_surface
+from ..extraction.meshin import Frame, check_mesh
+from ..extraction.nvf import mesh_nvf
+from ..extraction.pipeline import densify, proxy_parts
+from ..extraction.qem import constrained_qem
+from ..extraction.sdf import voxel_sdf
+from ..extraction.watershed import watershed
+from ..options import SETTLE, TAU, TRANSFER_LAMBDA_T
+
+#: an artist vertex is resolvable when all its edges are at least this long (voxels)
+MIN_EDGE = 2.0
+#: ... and it lies this close to the dense input (voxels); recovered = an output vertex this close
+NEAR = 1.0
+STAGES = ("no root", "watershed", "relaxed merge", "cap", "clean-up", "placement", "fit")
+
+
+@dataclass
+class Recovery:
+    """Per artist vertex: ``resolvable (n,) bool``, ``recovered (n,) bool``, ``lost_at (n,)
+    object`` (a :data:`STAGES` name, "" when recovered or not resolvable); the output mesh
+    (voxel units) and the counts."""
+
+    resolvable: np.ndarray
+    recovered: np.ndarray
+    lost_at: np.ndarray
+    V: np.ndarray
+    F: np.ndarray
+    resolution: int
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def share(self) -> float:
+        """Recovered share of the resolvable vertices (1.0 when there are none)."""
+        n = int(self.resolvable.sum())
+        return float((self.recovered & self.resolvable).sum() / n) if n else 1.0
+
+
+def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
+    """``(n,) bool``: vertices of ``Vv (n,3)``, ``F`` (voxel units) whose every edge is at
+    least :data:`MIN_EDGE` long and that lie within :data:`NEAR` of the dense mesh."""
+    import igl
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    length = np.linalg.norm(Vv[e[:, 0]] - Vv[e[:, 1]], axis=1)
+    shortest = np.full(len(Vv), np.inf)
+    np.minimum.at(shortest, e[:, 0], length)
+    np.minimum.at(shortest, e[:, 1], length)
+    used = np.zeros(len(Vv), bool)
+    used[F.reshape(-1)] = True
+    d2, _, _ = igl.point_mesh_squared_distance(Vv, dense_Vv, dense_F)
+    return used & (shortest >= MIN_EDGE) & (np.sqrt(d2) <= NEAR)
+
+
+def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
+             lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None, fit: bool = True,
+             dense=None, settle: float = SETTLE) -> Recovery:
+    """Follow each vertex of the artist mesh ``V, F`` through the extraction of its exact
+    field at ``resolution``³ (module doc); ``max_faces`` a cap (``None``: the field alone);
+    ``dense`` an already densified ``(Vd, Fd)``."""
+    V, F = check_mesh(V, F)
+    Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
+    sdf = voxel_sdf(Vd, Fd, frame=Frame.fit(Vd[np.unique(Fd)], resolution))
+    Vv = sdf.frame.to_voxel(V)
+    resolvable = resolvable_vertices(Vv, F, sdf.frame.to_voxel(Vd), Fd)
+    targets, vid = mesh_nvf(Vv, F, sdf.centres())
+    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
+    Vp, Fp, _ = proxy_parts(sdf)
+    X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
+    reg = watershed(Vp, Fp, X, tau, ids)
+    n = len(V)
+    had_root = np.zeros(n, bool)
+    had_root[ids[reg.is_root & (ids >= 0)]] = True
+    had_region = np.zeros(n, bool)
+    had_region[reg.ids[reg.ids >= 0]] = True
+    qem = dict(lambda_t=lambda_t, max_faces=None, settle=settle)
+    _, _, lab0, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
+    after_regions = _regions_of(reg.ids, lab0, n)
+    Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **(qem | {"max_faces": max_faces}))
+    after_cap = _regions_of(reg.ids, lab, n)
+    Vc, Fc, src = clean_mesh(Vq, Fq)
+    if max_faces is not None and len(Fc) > max_faces:
+        Vc, Fc, kept, _ = keep_largest_parts(Vc, Fc, int(max_faces))
+        src = src[kept]
+    after_clean = _regions_of(reg.ids, lab[src], n)
+    placed = _near(Vv, Vc)
+    Vo = fit_surface(Vc, Fc, Surface(Vp, Fp)).V if fit else Vc
+    recovered = _near(Vv, Vo)
+    lost_at = np.full(n, "", object)
+    todo = resolvable & ~recovered
+    for stage, kept in zip(STAGES, (had_root, had_region, after_regions, after_cap, after_clean, placed)):
+        lost_at[todo & ~kept] = stage
+        todo &= kept
+    lost_at[todo] = "fit"
+    counts = {"resolvable": int(resolvable.sum()), "recovered": int((recovered & resolvable).sum())}
+    counts.update({s: int(np.count_nonzero(lost_at == s)) for s in STAGES})
+    return Recovery(resolvable, recovered, lost_at, Vo, Fc, resolution, counts)
+
+
+def _regions_of(region_ids, labels, n) -> np.ndarray:
+    """``(n,) bool``: the artist vertices whose region some output vertex belongs to."""
+    out = np.zeros(n, bool)
+    g = region_ids[np.unique(labels)]
+    out[g[g >= 0]] = True
+    return out
+
+
+def _near(P, V) -> np.ndarray:
+    if len(V) == 0:
+        return np.zeros(len(P), bool)
+    d, _ = cKDTree(V).query(P)
+    return d <= NEAR
+
+
+def main(argv=None) -> int:
+    from ..extraction.meshfile import read_mesh
+    from ..training.split import DEFAULT_DATA, validation_files
+    p = argparse.ArgumentParser(prog="python -m triflow.evaluation.recovery", description=__doc__.splitlines()[0])
+    p.add_argument("inputs", nargs="*", help="artist meshes (default: the validation split)")
+    p.add_argument("--data", default=DEFAULT_DATA)
+    p.add_argument("--limit", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--budget", action="store_true", help="cap at the artist mesh's triangle count")
+    a = p.parse_args(argv)
+    files = a.inputs or validation_files(a.data, a.limit, a.seed)
+    shares, total = [], {}
+    print(f"{'input':<48} {'resolvable':>10} {'recovered':>9}  lost at", flush=True)
+    for path in files:
+        V, F = check_mesh(*read_mesh(path))
+        r = diagnose(V, F, resolution=a.resolution, max_faces=len(F) if a.budget else None)
+        shares.append(r.share)
+        lost = ", ".join(f"{s} {r.counts[s]}" for s in STAGES if r.counts[s])
+        for k, v in r.counts.items():
+            total[k] = total.get(k, 0) + v
+        name = os.path.splitext(os.path.basename(path))[0]
+        print(f"{name[:48]:<48} {r.counts['resolvable']:>10} {r.share:>9.1%}  {lost}", flush=True)
+    if shares:
+        print(f"median {np.median(shares):.1%}, worst {min(shares):.1%} over {len(shares)} meshes; lost: "
+              + ", ".join(f"{s} {total[s]}" for s in STAGES), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Extraction fidelity (issue 22): the fit to the input's own triangles, the diagnosis of lost
+vertices, and topology transfer from a guide off the surface."""
+
+import os
+
+import igl
+import numpy as np
+import pytest
+import trimesh
+
+from triflow.evaluation import recovery
+from triflow.extraction import fit
+from triflow.extraction.meshfile import read_mesh
+from triflow.extraction.meshin import Frame, check_mesh
+from triflow.extraction.metrics import chamfer_hausdorff
+from triflow.extraction.pipeline import densify, proxy_parts, transfer_topology
+from triflow.extraction.proxy import proxy_mesh
+from triflow.extraction.sdf import voxel_sdf
+from triflow.options import TransferOptions
+
+RHINO = os.path.join(os.path.dirname(__file__), "..", "eval_meshes", "0ad__skeletal_rhino.ply")
+
+
+def _voxel_box(resolution=32):
+    box = trimesh.creation.box((2, 2, 2))
+    sdf = voxel_sdf(box.vertices, box.faces, resolution)
+    return sdf.frame.to_voxel(box.vertices), np.asarray(box.faces), sdf
+
+
+def test_surface_projects_exactly_onto_coarse_triangles():
+    V, F, _ = _voxel_box()
+    s = fit.Surface(V, F)
+    P = V.mean(axis=0) + np.array([[30.0, 0.3, -0.2], [0.1, -40.0, 0.4]])
+    C, face = s.project(P)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    assert np.allclose(C[0], [hi[0], P[0, 1], P[0, 2]]) and np.allclose(C[1], [P[1, 0], lo[1], P[1, 2]])
+    assert (face >= 0).all()
+    pts = s.samples(500, np.random.default_rng(0))
+    assert np.abs(igl.signed_distance(pts, V, F)[0]).max() < 1e-9
+
+
+def test_input_surface_keeps_the_skin_and_drops_hidden_faces():
+    outer = trimesh.creation.box((2, 2, 2))
+    inner = trimesh.creation.box((1, 1, 1))         # hidden inside: not the shape's surface
+    V = np.concatenate([outer.vertices, inner.vertices])
+    F = np.concatenate([outer.faces, inner.faces + len(outer.vertices)])
+    sdf = voxel_sdf(V, F, 32)
+    Vp, Fp = proxy_mesh(sdf)
+    s = fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp)
+    assert len(s.F) == len(outer.faces) and s.F.max() < len(outer.vertices)
+    assert fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp, thickened=1).F is not F
+    assert len(fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp, thickened=1).F) == len(Fp)
+
+
+def test_flat_under_tells_a_plane_from_a_bend():
+    V, F, _ = _voxel_box()
+    s = fit.Surface(V, F)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    z = hi[2]
+    c = (lo + hi) / 2
+    flat = np.array([[c[0] - 3, c[1] - 3, z], [c[0] + 3, c[1] + 3, z], [c[0] + 3, c[1] - 3, z],
+                     [c[0] - 3, c[1] + 3, z]])
+    x, y = hi[0], c[1]                                  # bent over the box's edge at x = hi
+    edge = np.array([[x - 3, y - 3, z], [x + 0.01, y + 3, z - 3], [x + 0.01, y - 3, z - 3], [x - 3, y + 3, z]])
+    Q = np.array([[0, 1, 2, 3]])
+    assert fit.Surface.flat_under(s, flat, Q, 0.05)[0]
+    assert not fit.Surface.flat_under(s, edge, Q, 0.25)[0]
+
+
+def test_flatness_residual_is_the_sine_of_the_fold():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        V = rng.normal(size=(4, 3))
+        a, b, c, d = V
+        n1, n2 = np.cross(b - a, c - a), np.cross(d - a, b - a)
+        fold = np.arccos(n1 @ n2 / np.linalg.norm(n1) / np.linalg.norm(n2))
+        Q = np.array([[0, 1, 2, 3]])
+        r, _ = fit.flatness(V, Q, fit.quad_scale(V, Q))
+        assert abs(abs(r[0]) - np.sin(fold)) < 1e-9
+
+
+def _wedge():
+    """A prism whose apex edge is 11° sharp (2 × 0.4 × 1), 6 vertices."""
+    sec = np.array([[0, 0], [2, 0], [2, 0.4]])
+    V = np.array([[x, y, z] for z in (0, 1) for x, y in sec], float)
+    F = np.array([[0, 2, 1], [3, 4, 5], [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 0, 3], [2, 3, 5]])
+    return V, F
+
+
+def test_fit_to_the_input_keeps_the_edge_the_proxy_rounds():
+    """At 32³ marching cubes cuts a sharp wedge's apex ~1.5 voxels short; a mesh fitted to
+    the wedge's own triangles keeps it, one fitted to the proxy does not."""
+    V, F = _wedge()
+    sdf = voxel_sdf(V, F, 32)
+    Vv = sdf.frame.to_voxel(V)
+    Vp, Fp = proxy_mesh(sdf)
+    start = Vv + np.random.default_rng(1).normal(scale=0.3, size=V.shape)
+    to_input = fit.fit_surface(start, F, fit.input_surface(Vv, F, Vp, Fp)).V
+    to_proxy = fit.fit_surface(start, F, fit.Surface(Vp, Fp)).V
+    assert np.linalg.norm(to_input - Vv, axis=1).max() < 0.5
+    assert np.linalg.norm(to_proxy - Vv, axis=1).max() > 1.0
+    assert chamfer_hausdorff(to_input, F, Vv, F)[0] < 0.5 * chamfer_hausdorff(to_proxy, F, Vv, F)[0]
+
+
+@pytest.fixture(scope="module")
+def rhino():
+    return check_mesh(*read_mesh(RHINO))
+
+
+def test_recovery_diagnosis_on_an_artist_mesh(rhino):
+    """The rhino (one closed part, 792 triangles) through its own exact field at 128³:
+    nearly every resolvable vertex comes back, and each lost one is named a stage."""
+    V, F = rhino
+    r = recovery.diagnose(V, F, resolution=128, densify_res=128)
+    assert r.counts["resolvable"] > 200
+    assert r.share >= 0.9, r.counts
+    lost = r.resolvable & ~r.recovered
+    assert set(r.lost_at[lost]) <= set(recovery.STAGES) and (r.lost_at[~lost] == "").all()
+    assert sum(r.counts[s] for s in recovery.STAGES) == lost.sum()
+
+
+def test_recovery_diagnosis_names_the_cap(rhino):
+    """Capped far below the artist's count, the vertices go in the cap's collapses."""
+    V, F = rhino
+    r = recovery.diagnose(V, F, resolution=128, densify_res=128, max_faces=len(F) // 4)
+    assert r.share < 0.5
+    assert r.counts["cap"] == max(r.counts[s] for s in recovery.STAGES)
+
+
+@pytest.mark.parametrize("offset", [1.5, -1.5])
+def test_transfer_from_a_guide_off_the_surface(rhino, offset):
+    """A guide pushed 1.5 voxels (at 256³) along its normals, or pulled as far in, still
+    gives its resolvable vertices back on the new surface: ≥ 95 % within 1 voxel, the
+    result's vertices within 0.5 voxel RMS of the surface (measured: 96.2 % / 96.5 %,
+    0.34 / 0.32 voxel)."""
+    V, F = rhino
+    Vd, Fd = densify(V, F, 256)
+    frame = Frame.fit(Vd[np.unique(Fd)], 256)
+    res = recovery.resolvable_vertices(frame.to_voxel(V), F, frame.to_voxel(Vd), Fd)
+    guide = V + offset * frame.voxel_size() * igl.per_vertex_normals(V, F)
+    r = transfer_topology(guide, F, Vd, Fd, TransferOptions(resolution=256))
+    fr = Frame.fit(np.concatenate([Vd[np.unique(Fd)], guide[np.unique(F)]]), 256)
+    from scipy.spatial import cKDTree
+    near, _ = cKDTree(fr.to_voxel(r.V)).query(fr.to_voxel(V)[res])
+    assert np.mean(near <= 1.0) >= 0.95
+    d2, _, _ = igl.point_mesh_squared_distance(fr.to_voxel(r.V), fr.to_voxel(Vd), Fd)
+    assert np.sqrt(d2.mean()) <= 0.5
+
+
+# ---------------------------------------------------------------- causes of lost vertices
+def test_settle_moves_a_vertex_along_the_free_directions_only():
+    """Settling: a vertex whose planes are one plane (a flat patch) goes to its target
+    along the plane and stays on it; one at a cube corner (three planes) stays near the
+    corner; a move that would turn a face over is undone."""
+    from triflow.extraction.qem import settle_vertices
+    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    plane = np.array([0, 0, 0, 0, 0, 0, 0, 1.0, 0, 0])              # z = 0, area 1
+    corner = np.array([1.0, 0, 0, 0, 1.0, 0, 0, 1.0, 0, 0]) / 3      # x = y = z = 0, area 1
+    Q = np.zeros((4, 10))
+    A = np.ones(4)
+    label, root = np.arange(4), np.array([True, False, False, False])
+    target = V.copy()
+    target[0] = [2.0, 3.0, 1.0]
+    Q[0] = plane
+    flat = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    assert np.allclose(flat[0], [2.0, 3.0, 0.5])       # along the plane: the target; across: halfway at weight 1
+    assert np.allclose(settle_vertices(V, F, Q, A, label, target, root, 100.0)[0], [2, 3, 1], atol=0.01)
+    Q[0] = corner
+    held = settle_vertices(V, F, Q, A, label, target, root, 0.1)
+    assert np.linalg.norm(held[0]) < 0.25 * np.linalg.norm(target[0])
+    target[0] = [20.0, 20.0, 20.0]                       # past the opposite face: it would turn over
+    Q[0] = plane
+    assert np.array_equal(settle_vertices(V, F, Q, A, label, target, root, 1.0), V)
+
+
+def test_a_tip_the_proxy_rounds_off_still_gets_its_root():
+    """A vertex whose proxy stops 2 voxels short of it (a sharp tip rounded by marching
+    cubes, twice) gets a root from the local minimum of |t| there; without the reach
+    its region is swallowed by the neighbouring one."""
+    from triflow.extraction.watershed import watershed
+    s = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    north, south = np.array([0, 0, 12.0]), np.array([0, 0, -10.0])
+    X = np.where(V[:, 2:] > 0, north, south)
+    ids = (V[:, 2] > 0).astype(np.int64)
+    assert sorted(watershed(V, F, X, 0.5, ids).ids.tolist()) == [0, 1]
+    assert watershed(V, F, X, 0.5, ids, reach=1.5).ids.tolist() == [0]
