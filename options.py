@@ -48,12 +48,22 @@ LAMBDA_T = 0.0
 TRANSFER_LAMBDA_T = 0.1
 #: The root threshold of the watershed, in voxels of the extraction grid.
 TAU = 0.5
-#: After the collapses, each vertex that alone stands for a region is placed at the
+#: After the collapses, each vertex that alone stands for a region may be placed at the
 #: minimiser of its merged quadric plus this times the squared distance (voxel²) to the
-#: region's target: the planes fix it across the surface, the target along it (where
-#: the planes leave it wherever the last collapse did). Chosen on the tuning subset
-#: (docs/experiments.md).
-SETTLE = 1.0
+#: region's target: the planes fix it across the surface, the target along it (where the
+#: planes leave it wherever the last collapse did). 0 for the *sampled* field (its targets
+#: pull vertices off the surface: the bundled set's budget Chamfer 0.0022 → 0.0026 at 1.0)…
+SETTLE = 0.0
+#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling: the rhino's vertices
+#: recovered within 1 voxel at 256³ 97.5 % → 99.2 %; docs/experiments.md).
+EXACT_SETTLE = 1.0
+#: How far (‖t‖∞, voxels) a local minimum of ‖t‖ on the proxy may stand from its target and
+#: still become a root (:func:`~triflow.extraction.watershed.watershed`): 3τ for the
+#: sampled field (further, its noise makes roots of its own)…
+REACH = 1.5
+#: ... 2.5 for an exact one: a sharp tip that marching cubes rounds twice (the dense input,
+#: then the proxy of it) leaves the proxy up to ~2 voxels short of its vertex.
+EXACT_REACH = 2.5
 
 
 def _is_int(x) -> bool:
@@ -121,6 +131,10 @@ def _check_common(o, resolution: bool = True) -> None:
         raise TriflowError(f"tau must be a positive number of voxels, got {o.tau!r}")
     if not _is_number(o.lambda_t) or not 0.0 <= o.lambda_t < np.inf:
         raise TriflowError(f"lambda_t must be >= 0, got {o.lambda_t!r}")
+    if not _is_number(o.settle) or not 0.0 <= o.settle < np.inf:
+        raise TriflowError(f"settle must be a number >= 0 (per voxel²), got {o.settle!r}")
+    if not _is_number(o.reach) or not 0.0 <= o.reach < np.inf:
+        raise TriflowError(f"reach must be a number of voxels >= 0, got {o.reach!r}")
     check_faces("max_faces", o.max_faces, optional=True)
 
 
@@ -132,7 +146,9 @@ class RetopoOptions:
     cap and ``match_faces`` adds vertices where the field implies fewer than 90 % of
     ``faces`` (:meth:`budget`: both, the Blender panel's mode); ``steps``,
     ``temperature`` and ``views`` (``None``: what the weights record) steer the sampler;
-    ``tau``, ``lambda_t`` and ``tolerance`` the extraction; ``up`` is the input's up axis."""
+    ``tau``, ``lambda_t``, ``tolerance``, ``settle`` and ``reach`` the extraction (how far
+    it trusts the field's targets: :data:`SETTLE`, :data:`REACH`; :meth:`exact` for an exact
+    field); ``up`` is the input's up axis."""
 
     faces: int = 2000
     max_faces: int | None = None
@@ -149,6 +165,8 @@ class RetopoOptions:
     lambda_t: float = LAMBDA_T
     tolerance: float | None = TOLERANCE
     up: str = "y"
+    settle: float = SETTLE
+    reach: float = REACH
 
     def __post_init__(self):
         check_faces("faces", self.faces)
@@ -173,6 +191,11 @@ class RetopoOptions:
         """The panel's mode: ``faces`` is a target (matched to 90–100 %) and a hard cap."""
         return cls(faces=faces, **options).as_budget()
 
+    def exact(self) -> "RetopoOptions":
+        """These options with the extraction trusting the targets as an exact field's
+        (a guide's, the evaluation's ceiling): as topology transfer does."""
+        return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, reach=EXACT_REACH)
+
     def as_budget(self) -> "RetopoOptions":
         """These options in the panel's mode (:meth:`budget`) for their own ``faces``."""
         return self.replace(max_faces=self.faces, match_faces=True)
@@ -194,12 +217,15 @@ class RetopoOptions:
 @dataclass(frozen=True)
 class TransferOptions:
     """What topology transfer can be told: the extraction grid, the root threshold, the
-    pull towards the guide's vertices and a hard cap."""
+    pull towards the guide's vertices, a hard cap, and how far the guide's exact targets
+    are trusted (``settle``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_REACH`)."""
 
     resolution: int = 256
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
     max_faces: int | None = None
+    settle: float = EXACT_SETTLE
+    reach: float = EXACT_REACH
 
     def __post_init__(self):
         _check_common(self)
@@ -225,7 +251,8 @@ class ExtractOptions:
     ``max_error`` (voxel², mean square) the costliest region collapse allowed;
     ``cap_finish`` the cap's finishing passes' facing cosine; ``smooth`` the bilateral
     filter; ``fit`` the surface fit; ``settle`` the final placement's pull to the targets
-    (:data:`SETTLE`; 0: where the collapses left each vertex)."""
+    (:data:`SETTLE`; 0: where the collapses left each vertex); ``reach`` the watershed's
+    farthest extra root (:data:`REACH`)."""
 
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
@@ -236,6 +263,7 @@ class ExtractOptions:
     smooth: bool = True
     fit: bool = True
     settle: float = SETTLE
+    reach: float = REACH
 
     def __post_init__(self):
         _check_common(self, resolution=False)
@@ -245,8 +273,6 @@ class ExtractOptions:
             raise TriflowError(f"max_error must be a number > 0 (voxels²), got {self.max_error!r}")
         if self.cap_finish is not None and (not _is_number(self.cap_finish) or not -1.0 <= self.cap_finish <= 1.0):
             raise TriflowError(f"cap_finish must be a cosine in [-1, 1], got {self.cap_finish!r}")
-        if not _is_number(self.settle) or not 0 <= self.settle < float("inf"):
-            raise TriflowError(f"settle must be a number >= 0 (per voxel²), got {self.settle!r}")
 
     def replace(self, **changes) -> "ExtractOptions":
         return dataclasses.replace(self, **changes)

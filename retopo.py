@@ -123,7 +123,7 @@ def _extract(sdf_e, grid, proxy, faces, o: RetopoOptions, *, max_faces, match, p
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
     the one nearest ``faces`` kept."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
-                        max_error=max_error(sdf_e, grid, max_faces, o.tolerance))
+                        max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, reach=o.reach)
     best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy)
     t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:

@@ -215,7 +215,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
         run(NO_FIELD, no_field, TriflowError)
     if ceiling:     # the artist mesh's own field at the model grid and at the extraction's, unconstrained and matched
         def ceiling_run(exact, reuse_x, cap):
-            r = retopo(Vd, Fd, base.replace(steps=None, seed=0, temperature=None, **cap), models=models,
+            r = retopo(Vd, Fd, base.replace(steps=None, seed=0, temperature=None, **cap).exact(), models=models,
                        reuse=reuse_x, nvf=exact)
             return r.V, r.F, {}
         for names, at in ((EXACT, None), (exact_rows(resolution), resolution)):
@@ -497,7 +497,8 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
     if any(s["method"] in EXACT for s in summ):
         lines += [f"- *{EXACT[0]}*, *{EXACT[1]}*: the ceiling of the model grid — the artist mesh's own "
                   "NVF at the model's band voxels in place of the network's sampled field, through the "
-                  "same extraction, unconstrained and as the operator does it."]
+                  "same extraction (trusting its targets as topology transfer does: `RetopoOptions.exact`), "
+                  "unconstrained and as the operator does it."]
     if any(s["method"].startswith("exact field ") for s in summ):
         lines += ["- *exact field R*, *exact field R (budget)*: the ceiling of the extraction itself — the "
                   "artist mesh's own NVF at the extraction grid's band voxels (R³), unconstrained and as the "

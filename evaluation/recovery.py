@@ -37,14 +37,14 @@ from scipy.spatial import cKDTree
 
 from ..extraction.cleanup import clean_mesh, keep_largest_parts
 from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
-from ..extraction.fit import Surface, fit_surface
+from ..extraction.fit import fit_surface, input_surface
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf
 from ..extraction.pipeline import densify, proxy_parts
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.watershed import watershed
-from ..options import SETTLE, TAU, TRANSFER_LAMBDA_T
+from ..options import EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
 
 #: an artist vertex is resolvable when all its edges are at least this long (voxels)
 MIN_EDGE = 2.0
@@ -91,9 +91,10 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
              lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None, fit: bool = True,
-             dense=None, settle: float = SETTLE) -> Recovery:
+             dense=None, settle: float = EXACT_SETTLE, reach: float = EXACT_REACH) -> Recovery:
     """Follow each vertex of the artist mesh ``V, F`` through the extraction of its exact
-    field at ``resolution``³ (module doc); ``max_faces`` a cap (``None``: the field alone);
+    field at ``resolution``³ (module doc), with topology transfer's trust in the targets
+    (``lambda_t``, ``settle``, ``reach``); ``max_faces`` a cap (``None``: the field alone);
     ``dense`` an already densified ``(Vd, Fd)``."""
     V, F = check_mesh(V, F)
     Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
@@ -104,7 +105,7 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
     Vp, Fp, _ = proxy_parts(sdf)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    reg = watershed(Vp, Fp, X, tau, ids)
+    reg = watershed(Vp, Fp, X, tau, ids, reach)
     n = len(V)
     had_root = np.zeros(n, bool)
     had_root[ids[reg.is_root & (ids >= 0)]] = True
@@ -121,7 +122,7 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
         src = src[kept]
     after_clean = _regions_of(reg.ids, lab[src], n)
     placed = _near(Vv, Vc)
-    Vo = fit_surface(Vc, Fc, Surface(Vp, Fp)).V if fit else Vc
+    Vo = fit_surface(Vc, Fc, input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.thickened)).V if fit else Vc
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     todo = resolvable & ~recovered

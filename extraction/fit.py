@@ -1,32 +1,36 @@
-"""Surface fit: move an extracted mesh's vertices onto the input surface, keeping quads flat.
+"""Surface fit: move an extracted mesh's vertices onto the input surface.
 
 Data form: voxel-unit ``V (n,3) float64``, ``F (m,3) int64`` (the extraction's triangle
-mesh; its faces never change) and the reference surface ``Vs (p,3)``, ``Fs (q,3)`` (the
-marching-cubes proxy of the input, same units); out, the moved ``V`` and the pairs
-``(k,2) int64`` of face ids kept flat as quads.
+mesh; its faces never change) and the reference :class:`Surface` (the input's own
+triangles, :func:`input_surface`, or the marching-cubes proxy; same units); out, the
+moved ``V`` and the pairs ``(k,2) int64`` of face ids kept flat as quads.
 
 The QEM places each vertex for the planes of *its own region* of the proxy; the faces
-between vertices then cut corners on curved parts. :func:`fit_surface` is a few rounds
-of the mesh-fitting energy of Hoppe et al. (1993), each one Gauss–Newton step:
+between vertices then cut corners on curved parts, and the proxy itself is the input
+re-sampled by marching cubes (rounded edges, tips cut short). :func:`fit_surface` is a
+few rounds of the mesh-fitting energy of Hoppe et al. (1993) against the input's own
+triangles, each one Gauss–Newton step:
 
-* distance, both ways: proxy samples to their closest points on the mesh, and mesh
-  samples (fixed barycentric points) to their closest proxy points (mean squared
-  voxels, correspondences found again every round),
+* distance, both ways: area-uniform samples of the reference to their closest points on
+  the mesh, and mesh samples (fixed barycentric points) to their exact closest points on
+  the reference (libigl's AABB tree; mean squared voxels, correspondences found again
+  every round),
 * detail: each vertex's offset from its neighbours' mean stays what it was (the
   Laplacian coordinates of the extraction, so the strips and feature lines the field
   laid out survive; weight ``w_detail``),
-* flatness: the triangle pairs that already form convex quads within ``max_dihedral``
-  degrees (20 by default; the matching of :func:`.metrics.quad_ratio`) are made planar: the distance
-  between a quad's diagonals over its size, about the fold angle between its two
-  triangles in radians (weight ``w_flat``). Artist meshes are quads that are nearly flat
-  (0.64 of their triangles pair within 5° on our validation split); a fit for distance
-  alone bends them (measured in docs/experiments.md).
+* flatness (off by default, ``w_flat``): the triangle pairs that form convex quads within
+  ``max_dihedral`` degrees are made planar (the residual is the sine of the fold between
+  the two triangles), only those under which the reference itself lies within
+  ``flat_tolerance`` voxels of a plane. Flattening every near-flat pair (the fit before
+  issue 22: weight 100, 20°) made smooth shapes faceted: on the rhino at 256³ it raised
+  the quad ratio from the artist's 0.28 to 0.62 and the Chamfer to the artist mesh 5×
+  (docs/experiments.md).
 
-Parameters were chosen on the 40 validation meshes of ``make evaluate`` (budget mode):
-10 rounds of 10 samples per face, pairs within 20°, ``w_detail`` 0.3, ``w_flat`` 100.
-Each round's linear system is solved by Jacobi-preconditioned conjugate gradients
-(≤ 300 iterations: a Gauss–Newton step need not be exact; as good as a direct solve
-there, and 2× faster).
+Parameters were chosen on a tuning subset of the validation split that shares no mesh
+with the judged one (``tools/tune_fit.py``): 10 rounds of 10 samples per face,
+``w_detail`` 0.3, no flatness. Each round's linear system is solved by
+Jacobi-preconditioned conjugate gradients (≤ 300 iterations: a Gauss–Newton step need
+not be exact; as good as a direct solve there, and 2× faster).
 
 A step that would fold a triangle (turn its normal by more than 90°) is halved until it
 does not; after six halvings the fit stops.

@@ -125,7 +125,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         if o.smooth:
             grid = stage("smoothing", smooth_targets, grid)
         X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
-        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids)
+        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach)
     Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                              lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
                              max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
@@ -196,7 +196,8 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)
-    ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces),
+    ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,
+                                           settle=options.settle, reach=options.reach),
                  progress=progress, source=(tVv, tF))
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, **ex.timings}
     return _match_guide(gV, gF, ex)

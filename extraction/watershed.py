@@ -25,7 +25,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..options import TAU
+from ..options import REACH, TAU
 from . import heap
 
 
@@ -54,18 +54,13 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(indptr), b.astype(np.int64)
 
 
-#: how far (‖t_d‖∞, voxels) a local minimum of ‖t_d‖ may stand from its target and still
-#: become a root: a sharp tip that marching cubes rounds twice (the dense input, then the
-#: proxy of it) leaves the proxy up to ~2 voxels short of its vertex
-REACH = 2.5
-
-
 def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
               ids: np.ndarray | None = None, reach: float = REACH) -> Regions:
     """Cluster proxy vertices into regions, one per predicted target vertex.
 
     ``V (n,3)``, ``F (m,3)``: the proxy; ``X (n,3)``: each vertex's target (proxy voxel
-    units); ``tau``: the root threshold (voxels); ``ids (n,)``: the target's vertex id.
+    units); ``tau``: the root threshold (voxels); ``ids (n,)``: the target's vertex id;
+    ``reach``: the farthest extra root (:data:`~triflow.options.REACH`).
     A box's proxy with the box's exact field splits into the box's 8 corners:
 
     >>> import trimesh

@@ -176,13 +176,14 @@ def test_settle_moves_a_vertex_along_the_free_directions_only():
 
 def test_a_tip_the_proxy_rounds_off_still_gets_its_root():
     """A vertex whose proxy stops 2 voxels short of it (a sharp tip rounded by marching
-    cubes, twice) gets a root from the local minimum of |t| there; without the reach
-    its region is swallowed by the neighbouring one."""
+    cubes, twice) gets a root from the local minimum of |t| there, with an exact field's
+    reach; with the sampled field's its region is swallowed by the neighbouring one."""
     from triflow.extraction.watershed import watershed
     s = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
     V, F = np.asarray(s.vertices), np.asarray(s.faces)
     north, south = np.array([0, 0, 12.0]), np.array([0, 0, -10.0])
     X = np.where(V[:, 2:] > 0, north, south)
     ids = (V[:, 2] > 0).astype(np.int64)
-    assert sorted(watershed(V, F, X, 0.5, ids).ids.tolist()) == [0, 1]
-    assert watershed(V, F, X, 0.5, ids, reach=1.5).ids.tolist() == [0]
+    from triflow.options import EXACT_REACH, REACH
+    assert sorted(watershed(V, F, X, 0.5, ids, EXACT_REACH).ids.tolist()) == [0, 1]
+    assert watershed(V, F, X, 0.5, ids, REACH).ids.tolist() == [0]      # the sampled field's reach: 3τ

@@ -30,21 +30,14 @@ from triflow.training.split import DEFAULT_DATA, validation_files
 
 VARIANTS = {
     "none": None,
-    "proxy-flat100": dict(surface="proxy"),
-    "input-flat0": dict(w_flat=0.0),
-    "input-flat0-a1": dict(w_flat=0.0, w_anchor=1.0),
-    "input-flat0-a3": dict(w_flat=0.0, w_anchor=3.0),
-    "input-flat100": dict(),
-    "input-flat10": dict(w_flat=10.0),
-    "input-flat10-s3": dict(w_flat=10.0, flat_slack=3.0),
-    "input-flat10-s3-a1": dict(w_flat=10.0, flat_slack=3.0, w_anchor=1.0),
-    "input-flat10-s3-t0.5": dict(w_flat=10.0, flat_slack=3.0, flat_tolerance=0.5),
-    "input-flat30-s3-a1": dict(w_flat=30.0, flat_slack=3.0, w_anchor=1.0),
-    "input-flat10-s4-a1": dict(w_flat=10.0, flat_slack=4.0, w_anchor=1.0),
-    "input-flat100-t0.1": dict(flat_tolerance=0.1),
-    "input-flat100-t0.25": dict(flat_tolerance=0.25),
-    "input-flat100-s3-t0.25": dict(flat_slack=3.0, flat_tolerance=0.25),
-    "input-flat100-s3-t0.1": dict(flat_slack=3.0, flat_tolerance=0.1),
+    "proxy-flat100": dict(surface="proxy", w_flat=100.0, flat_tolerance=None),   # the fit before issue 22
+    "input-flat0": dict(),                                                       # the default now
+    "input-flat100": dict(w_flat=100.0, flat_tolerance=None),
+    "input-flat100-t0.1": dict(w_flat=100.0, flat_tolerance=0.1),
+    "input-flat100-t0.25": dict(w_flat=100.0, flat_tolerance=0.25),
+    "input-flat10-t0.25": dict(w_flat=10.0, flat_tolerance=0.25),
+    "input-flat0-d0.1": dict(w_detail=0.1),
+    "input-flat0-d1": dict(w_detail=1.0),
 }
 
 
