@@ -39,7 +39,10 @@ or until no valid collapse is left (the topological floor); the report says whic
 ``cap_finish`` (a cosine): when those collapses stop above the cap,
 finishing passes whose facing test refuses only faces whose normal's cosine to their
 surface's is at most this (−0.5: turned more than 120°); the link, tetrahedron and area
-tests still hold, so the genus and the winding do not change.
+tests still hold, so the genus and the winding do not change. ``settle`` (per voxel²):
+afterwards, each vertex alone in a region with a target is placed at the minimiser of its
+merged quadric plus ``settle`` times the squared distance to the target
+(:func:`settle_vertices`).
 """
 
 from __future__ import annotations
@@ -141,7 +144,7 @@ def settle_vertices(V, F, Q, A, label, target, root, weight: float):
     moved[v] = True
     old = V[v].copy()
     V[v] = x
-    for _ in range(4):                    # undo the moves around faces that would turn over
+    for _ in range(len(v)):               # undo the moves around faces that would turn over
         bad = np.einsum("ij,ij->i", _normals(V, F), N0) <= 0
         back = np.unique(F[bad][moved[F[bad]]])
         if len(back) == 0:
