@@ -120,7 +120,6 @@ class Surface:
         self.F = np.ascontiguousarray(Fs, np.int64)
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
-        self.N = _face_normals(self.V, self.F)[0]
 
     def project(self, P):
         """``P (k,3)`` → ``(closest points (k,3), face ids (k,))`` on the surface."""

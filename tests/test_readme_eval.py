@@ -17,9 +17,9 @@ _spec.loader.exec_module(readme_eval)
 def test_evaluation_blocks_match_their_sources():
     text = open(os.path.join(ROOT, "docs", "evaluation.md")).read()
     blocks = dict(re.findall(r"<!-- (\w+):begin -->(.*?)<!-- \1:end -->", text, re.S))
-    assert {"bundled", "validation40"} <= set(blocks)
+    assert {"bundled", "validation40", "fidelity40"} <= set(blocks)
     docs = os.path.join(ROOT, "docs", "eval")
-    for name in ("bundled", "validation40"):
+    for name in ("bundled", "validation40", "fidelity40"):
         command = re.match(r"\n`([^`]+)`", blocks[name]).group(1)
         assert readme_eval.block(name, docs, command) == f"<!-- {name}:begin -->{blocks[name]}<!-- {name}:end -->"
     assert "![contact sheet](eval/bundled.png)" in blocks["bundled"]
