@@ -111,10 +111,11 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     had_root[ids[reg.is_root & (ids >= 0)]] = True
     had_region = np.zeros(n, bool)
     had_region[reg.ids[reg.ids >= 0]] = True
-    qem = dict(lambda_t=lambda_t, max_faces=None, settle=settle)
-    _, _, lab0, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
-    after_regions = _regions_of(reg.ids, lab0, n)
-    Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **(qem | {"max_faces": max_faces}))
+    qem = dict(lambda_t=lambda_t, settle=settle)
+    Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
+    after_regions = _regions_of(reg.ids, lab, n)
+    if max_faces is not None:        # the same run, on to the cap
+        Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, max_faces=max_faces, **qem)
     after_cap = _regions_of(reg.ids, lab, n)
     Vc, Fc, src = clean_mesh(Vq, Fq)
     if max_faces is not None and len(Fc) > max_faces:

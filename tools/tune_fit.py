@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 from triflow.evaluation import recovery
+from triflow.evaluation.evaluate import FAITHFUL_DENSE, one_closed_part
 from triflow.evaluation.peers import blender_decimate
 from triflow.extraction import metrics
 from triflow.extraction.fit import Surface, fit_surface
@@ -56,23 +57,13 @@ def cached(path, out_dir):
     from triflow.extraction.sdf import voxel_sdf
     from triflow.extraction.pipeline import proxy_parts
     Vp, Fp, _ = proxy_parts(voxel_sdf(Vd, Fd, frame=frame))
-    es = metrics.edge_stats(F)
-    one_closed = es["boundary_edge_ratio"] == 0 and es["nonmanifold_edge_ratio"] == 0 and _parts(F) == 1
+    one_closed = one_closed_part(V, F)
     d = dict(V=frame.to_voxel(V), F=F, Vd=frame.to_voxel(Vd), Fd=Fd, Vu=unc.V, Fu=unc.F, res=unc.resolvable,
              Vc=cap.V, Fc=cap.F, Vx=frame.to_voxel(Vx), Fx=Fx, Vp=Vp, Fp=Fp,
              dense_ch=metrics.chamfer_hausdorff(Vd, Fd, V, F)[0], one_closed=one_closed)
     os.makedirs(out_dir, exist_ok=True)
     np.savez(out, **d)
     return d
-
-
-def _parts(F):
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    n = F.max() + 1
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
-    return connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)))[0] - \
-        (n - len(np.unique(F)))
 
 
 def run_variant(d, kw):
@@ -107,7 +98,7 @@ def main(argv=None):
     for f in files:
         data.append(cached(f, a.out))
         print(f"cached {os.path.basename(f)}", file=sys.stderr, flush=True)
-    faithful = [bool(d["one_closed"]) and float(d["dense_ch"]) < 0.00025 for d in data]
+    faithful = [bool(d["one_closed"]) and float(d["dense_ch"]) < FAITHFUL_DENSE for d in data]
     print(f"{len(data)} meshes, {sum(faithful)} faithful")
     print(f"{'variant':<22} {'ratio med':>9} {'(faithful)':>10} {'chamfer':>8} {'quad':>6} {'artist':>6} "
           f"{'recovery':>8} {'worst':>6}")
