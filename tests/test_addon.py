@@ -125,6 +125,17 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
     assert _tris(bpy.data.objects["Suzanne_LOD1"]) <= 120
     for n in names:
         _valid(bpy.data.objects[n])
+    # a rerun replaces the LODs in their own collection: no Suzanne_LODs.001, no LOD0.001,
+    # the old meshes gone with their objects
+    old_mesh = bpy.data.objects["Suzanne_LOD0"].data.name
+    scene.triflow.lod_budgets = "300"
+    _select(ob)
+    assert bpy.ops.triflow.generate_lods() == {"FINISHED"}
+    assert [c.name for c in bpy.data.collections if c.name.startswith("Suzanne_LODs")] == ["Suzanne_LODs"]
+    assert sorted(o.name for o in coll.objects) == ["Suzanne_LOD0"] and _tris(coll.objects[0]) <= 300
+    assert "Suzanne_LOD1" not in bpy.data.objects
+    assert not any(m.name.startswith("Suzanne_LOD") and m.users == 0 for m in bpy.data.meshes)
+    assert old_mesh not in bpy.data.meshes or bpy.data.meshes[old_mesh].users > 0
 
 
 def test_transfer_keeps_the_guides_uvs(scene, monkeypatch):

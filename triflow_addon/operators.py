@@ -221,6 +221,24 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
         return reqs
 
 
+def _lod_collection(context, src):
+    """``<src>_LODs``, emptied for a rerun (its objects removed, and their meshes where
+    nothing else uses them), or made under ``src``'s first collection; so a rerun
+    replaces the LODs instead of adding ``<src>_LODs.001``."""
+    coll = bpy.data.collections.get(f"{src.name}_LODs")
+    if coll is None:
+        coll = bpy.data.collections.new(f"{src.name}_LODs")
+    for obj in list(coll.objects):
+        me = obj.data
+        bpy.data.objects.remove(obj)
+        if isinstance(me, bpy.types.Mesh) and me.users == 0:
+            bpy.data.meshes.remove(me)
+    if coll.users == 0:                          # new, or unlinked by the user: under the source again
+        parent = src.users_collection[0] if src.users_collection else context.scene.collection
+        parent.children.link(coll)
+    return coll
+
+
 class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
     """Generate <name>_LOD0..n, each sampled for its own budget and capped at it"""
     bl_idname = "triflow.generate_lods"
@@ -236,9 +254,7 @@ class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
             p = {**_common(context).params(), "budgets": budgets}
 
             def build(context, res, src=src, arrays=arrays):
-                coll = bpy.data.collections.new(f"{src.name}_LODs")
-                parent = src.users_collection[0] if src.users_collection else context.scene.collection
-                parent.children.link(coll)
+                coll = _lod_collection(context, src)
                 out = []
                 for k in range(len(budgets)):
                     obj = bridge.new_object(src, f"{src.name}_LOD{k}", res[f"V{k}"], res[f"F{k}"], coll)
