@@ -275,7 +275,9 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     grid = (stage("model", predict_nvf, models, sdf_m, o.faces, o.quad_ratio, o.steps, gen, o.temperature,
                   o.views)
             if nvf is None else stage("model", nvf, sdf_m))
-    sdf_e = sdf_m if field_res == o.resolution else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution))
+    # the field's grid may be the extraction's (an exact field at 256³): its band is the same band
+    sdf_e = (stage("sdf", lambda: sdf_m) if field_res == o.resolution
+             else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution)))
     warnings += thin_warning(sdf_e)
     proxy = stage("proxy", proxy_parts, sdf_e)
     ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)
