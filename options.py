@@ -51,11 +51,11 @@ TAU = 0.5
 #: After the collapses, each vertex that alone stands for a region may be placed at the
 #: minimiser of its merged quadric plus this times the squared distance (voxel²) to the
 #: region's target: the planes fix it across the surface, the target along it (where the
-#: planes leave it wherever the last collapse did). 0 for the *sampled* field (its targets
-#: pull vertices off the surface: the bundled set's budget Chamfer 0.0022 → 0.0026 at 1.0)…
+#: planes leave it wherever the last collapse did). 0 for the *sampled* field (its rough
+#: targets pull vertices off the surface)…
 SETTLE = 0.0
-#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling: the rhino's vertices
-#: recovered within 1 voxel at 256³ 97.5 % → 99.2 %; docs/experiments.md).
+#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling: more of its vertices come
+#: back, and closer; both measured in docs/experiments.md).
 EXACT_SETTLE = 1.0
 #: How far (‖t‖∞, voxels) a local minimum of ‖t‖ on the proxy may stand from its target and
 #: still become a root (:func:`~triflow.extraction.watershed.watershed`): 3τ for the

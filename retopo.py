@@ -93,7 +93,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution))
     progress("sdf", 1.0)
     progress("proxy", 0.0)
-    proxy = proxy_parts(sdf_e)
+    proxy, surface = proxy_and_surface(V, F, sdf_e)
     progress("proxy", 1.0)
     out = []
     for k, b in enumerate(budgets):
@@ -101,7 +101,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
         t0 = time.perf_counter()
         grid = predict_nvf(models, sdf_m, b, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
                            o.temperature, o.views)
-        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, b, o, max_faces=b, match=False, progress=None)
+        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, surface, b, o, max_faces=b, match=False, progress=None)
         warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
         ex.V = from_y_up(ex.V, o.up)
         out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
@@ -145,11 +145,19 @@ def _extract(sdf_e, grid, proxy, faces, o: RetopoOptions, *, max_faces, match, p
 CAP_FINISH = -0.5
 
 
-def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
+def proxy_and_surface(V, F, sdf_e):
+    """The proxy of ``sdf_e`` (:func:`~.extraction.pipeline.proxy_parts`) and the surface
+    the extractions are fitted to (:func:`~.extraction.fit.input_surface`: the input's own
+    triangles, the proxy only where open parts were thickened), made once per input and
+    band: every extraction of it (LODs, redo) re-uses both."""
+    proxy = proxy_parts(sdf_e)
+    return proxy, input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.thickened)
+
+
+def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     """:func:`_extract` (``kw``: its ``max_faces``, ``match`` and ``progress``), then each
-    mesh fitted to the input's own triangles (:func:`~.extraction.fit.input_surface`:
-    the proxy only where open parts were thickened; :func:`~.extraction.fit.fit_surface`).
-    → ``(Extraction, warnings)``.
+    mesh fitted to ``surface`` (:func:`proxy_and_surface`;
+    :func:`~.extraction.fit.fit_surface`). → ``(Extraction, warnings)``.
 
     When that leaves more faces than the cap ``max_faces`` (the cap's collapses stop at a
     floor: one part's handles need them, a genus-g surface needs ≳ 4g triangles, or the
@@ -180,9 +188,6 @@ def _fit(V, F, sdf_e, grid, proxy, faces, o: RetopoOptions, **kw):
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break
     spent = []
-    t0 = time.perf_counter()
-    surface = input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.thickened)
-    spent.append(time.perf_counter() - t0)
 
     def fitted(e):
         t = {}
@@ -218,8 +223,8 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     ``views`` is how many mirrored views of the band are averaged (1–4,
     :mod:`.model.generate`; default, ``None``: the weights' own, recorded with them).
 
-    ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band and
-    the proxy of the last call; a call with the same input and conditions only
+    ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band, the
+    proxy and the fit's surface of the last call; a call with the same input and conditions only
     re-extracts (a new λ_t or cap takes a second).
 
     ``match_faces``: when the field implies fewer than 90 % of ``faces``, re-extract the
@@ -263,7 +268,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
            o.views, None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)
+        ex, warn = _fit(V, F, sdf_e, grid, proxy, reuse["surface"], o.faces, o, **opts)
         ex.V = from_y_up(ex.V, o.up)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
     models = models or stage("load", load_models, o.weights, o.device)
@@ -279,11 +284,11 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     sdf_e = (stage("sdf", lambda: sdf_m) if field_res == o.resolution
              else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution)))
     warnings += thin_warning(sdf_e)
-    proxy = stage("proxy", proxy_parts, sdf_e)
-    ex, warn = _fit(V, F, sdf_e, grid, proxy, o.faces, o, **opts)
+    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e)
+    ex, warn = _fit(V, F, sdf_e, grid, proxy, surface, o.faces, o, **opts)
     if reuse is not None:
         reuse.clear()
-        reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, warnings=list(warnings))
+        reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, surface=surface, warnings=list(warnings))
     timings.update(ex.timings)
     ex.V = from_y_up(ex.V, o.up)
     return Retopo(ex.V, ex.F, ex, warnings + warn, timings)

@@ -203,8 +203,8 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
     def no_field():  # the control: the same proxy and extraction with every vertex a region
         if not reuse:
             raise TriflowError("no proxy: the unconstrained run failed")
-        sdf_e, proxy = reuse["sdf_e"], reuse["proxy"]
-        ex = extract(sdf_e, None, ExtractOptions(max_faces=budget), proxy=proxy, source=(sdf_e.frame.to_voxel(Vd), Fd))
+        ex = extract(reuse["sdf_e"], None, ExtractOptions(max_faces=budget), proxy=reuse["proxy"],
+                     surface=reuse["surface"])
         return ex.V, ex.F, {}
 
     run("triflow", triflow, TriflowError)

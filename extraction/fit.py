@@ -22,9 +22,8 @@ triangles, each one Gauss–Newton step:
   ``max_dihedral`` degrees are made planar (the residual is the sine of the fold between
   the two triangles), only those under which the reference itself lies within
   ``flat_tolerance`` voxels of a plane. Flattening every near-flat pair (the fit before
-  issue 22: weight 100, 20°) made smooth shapes faceted: on the rhino at 256³ it raised
-  the quad ratio from the artist's 0.28 to 0.62 and the Chamfer to the artist mesh 5×
-  (docs/experiments.md).
+  issue 22: weight 100, 20°) made smooth shapes faceted, raising the quad ratio past the
+  artist's own and the distance to the artist mesh several times (docs/experiments.md).
 
 Parameters were chosen on a tuning subset of the validation split that shares no mesh
 with the judged one (``tools/tune_fit.py``): 10 rounds of 10 samples per face,

@@ -81,7 +81,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
-            progress=None, proxy=None, source=None) -> Extraction:
+            progress=None, proxy=None, surface=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF, as ``options``
     say (:class:`~triflow.options.ExtractOptions`, checked when built).
 
@@ -92,9 +92,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     (:func:`~.qem.constrained_qem`: a budget the field alone falls short of);
     ``max_error`` (voxel²) refuses region collapses whose mean squared distance to the
     merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
-    several); ``fit`` moves the vertices onto the input's surface (:func:`~.fit.fit_surface`):
-    ``source``, the input mesh ``(V, F)`` in voxel units of ``sdf``'s grid, near the proxy
-    (:func:`~.fit.input_surface`), or without it the proxy; ``proxy`` an already computed ``proxy_parts(sdf)``
+    several); ``fit`` moves the vertices onto ``surface`` (:func:`~.fit.fit_surface`; a
+    :class:`~.fit.Surface` in voxel units of ``sdf``'s grid: the input's own triangles,
+    :func:`~.fit.input_surface`), without it onto the proxy; ``proxy`` an already computed ``proxy_parts(sdf)``
     (``(Vp, Fp, specks)``, reused across LODs); ``cap_finish`` the cap's finishing
     passes (:func:`~.qem.constrained_qem`).
 
@@ -135,8 +135,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
         src = src[kept]
     if o.fit:
-        surface = Surface(Vp, Fp) if source is None else input_surface(*source, Vp, Fp, sdf.thickened)
-        Vc = stage("fit", fit_surface, Vc, Fc, surface).V
+        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
@@ -196,10 +195,16 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
     grid = NVFGrid(sdf.coords, targets, frame, vid)
+    progress("proxy", 0.0)
+    t0 = time.perf_counter()
+    proxy = proxy_parts(sdf)
+    surface = input_surface(tVv, tF, proxy[0], proxy[1], sdf.thickened)
+    t_proxy = time.perf_counter() - t0
+    progress("proxy", 1.0)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,
                                            settle=options.settle, reach=options.reach),
-                 progress=progress, source=(tVv, tF))
-    ex.timings = {"sdf": t_sdf, "nvf": t_nvf, **ex.timings}
+                 progress=progress, proxy=proxy, surface=surface)
+    ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)
 
 
