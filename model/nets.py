@@ -131,9 +131,11 @@ class SDFAutoencoder(nn.Module):
         z, pyr = self.encode(x)
         return self.dec(z, pyr), z
 
-    def loss(self, x: SparseVoxels):
+    def loss(self, x: SparseVoxels, mask: torch.Tensor | None = None):
+        """L1 of the reconstruction, over the rows ``mask (N,) bool`` (a crop's core) or all."""
         y, _ = self(x)
-        return (y.feats - x.feats).abs().mean()
+        err = (y.feats - x.feats).abs()
+        return err.mean() if mask is None else err[mask].mean()
 
 
 @register
@@ -173,11 +175,15 @@ class NVFVAE(nn.Module):
         d = y[:, :3] / y[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
         return d, nn.functional.softplus(y[:, 3])
 
-    def loss(self, x: SparseVoxels, generator: torch.Generator):
+    def loss(self, x: SparseVoxels, generator: torch.Generator, mask: torch.Tensor | None = None):
+        """``(loss, reconstruction)``: L1 of direction and ``s`` over the rows ``mask (N,)
+        bool`` (a crop's core) or all, plus the KL term over every latent row."""
         mean, logvar, h, pyr = self.encode(x)
         eps = torch.randn(mean.shape, generator=generator, device=generator.device).to(mean)
         z = h.with_feats(mean + (0.5 * logvar).exp() * eps)
         d, s = self.decode(z, pyr, x.feats[:, 4])
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1.0 - logvar).sum(1).mean()
+        if mask is not None:
+            d, s, x = d[mask], s[mask], x.with_feats(x.feats[mask])
         rec = (d - x.feats[:, :3]).abs().mean() + (s - x.feats[:, 3]).abs().mean()
         return rec + self.kl_weight * kl, rec

@@ -284,6 +284,8 @@ def augment(sample: dict, rng: np.random.Generator, anchors: int = 8, max_shift:
     out["sdf"] = sd[ok].astype(np.float16)
     out["nvf"] = (tg - C[ok]).astype(np.float16)
     out["vertex"] = vid.astype(np.int32)
+    if "core" in sample:                          # a crop (crops.py): its core, on the kept voxels
+        out["core"] = sample["core"][ok]
     return out
 
 

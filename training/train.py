@@ -86,6 +86,26 @@ def batch(samples, indices, model_name: str, resolution: int, rng: np.random.Gen
     return x_sdf, x_nvf, {"faces": torch.tensor(faces), "quad": torch.tensor(quads)}
 
 
+def crop_batch(crops, model_name: str, resolution: int):
+    """The sparse batch of ``crops`` (:func:`.crops.crop`: global coordinates): as
+    :func:`batch`, plus the core mask ``(N,) bool`` on the same sorted rows."""
+    coords, sdfs, nvfs, cores = [], [], [], []
+    for b, s in enumerate(crops):
+        c = torch.from_numpy(s["coords"].astype(np.int64))
+        coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.long), c], 1))
+        sdfs.append(torch.from_numpy(s["sdf"].astype(np.float32)))
+        nvfs.append(torch.from_numpy(s["nvf"].astype(np.float32)))
+        cores.append(torch.from_numpy(s["core"].astype(np.float32)))
+    coords, sdf, nvf, core = torch.cat(coords), torch.cat(sdfs), torch.cat(nvfs), torch.cat(cores)
+    feats = nets.NVFVAE.features(nvf, sdf) if model_name != "SDFAutoencoder" else sdf_features(sdf)
+    x = SparseVoxels.create(coords, torch.cat([feats, core[:, None]], 1), resolution)   # rows sorted alike
+    mask = x.feats[:, -1] > 0.5
+    x = x.with_feats(x.feats[:, :-1])
+    if model_name == "SDFAutoencoder":
+        return x, None, mask
+    return x.with_feats(sdf_features(x.feats[:, 4])), x, mask
+
+
 class _LossModule(nn.Module):
     """DDP needs the loss inside ``forward``; this wraps each model's loss."""
 
@@ -96,12 +116,12 @@ class _LossModule(nn.Module):
         self.vae, self.decoded, self.near_weight, self.temperature = vae, decoded, near_weight, temperature
         self.root_weight = root_weight
 
-    def forward(self, x_sdf, x_nvf, labels, generator, frozen=None):
+    def forward(self, x_sdf, x_nvf, labels, generator, frozen=None, mask=None):
         m = self.model
         if isinstance(m, nets.SDFAutoencoder):
-            return m.loss(x_sdf)
+            return m.loss(x_sdf, mask)
         if isinstance(m, nets.NVFVAE):
-            return m.loss(x_nvf, generator)[0]
+            return m.loss(x_nvf, generator, mask)[0]
         z, c = frozen                                      # latents from encode_latents
         z0 = m.normalise(z.feats)
         b = z.coords[:, 0]
@@ -183,6 +203,19 @@ def latent_stats(cache, n: int = 32) -> tuple[list, list]:
     return z.mean(0).tolist(), z.std(0).clamp_min(1e-3).tolist()
 
 
+def _crop_set(cfg, name_cls: str, resolution: int):
+    """The :class:`~.crops.CropSet` of ``cfg["crop"]`` (``{"size", "margin"}``) over the
+    pack's ``split`` meshes, prepared in ``cfg["cache"]`` (by ``data prepare``)."""
+    from .crops import CropSet
+    from .data import read_pack
+    if name_cls == "LatentFlow":
+        raise ValueError("crops train the autoencoders; the flow on cached latent crops is not built yet")
+    pk = read_pack(cfg["pack"])
+    split = cfg.get("split", "train")
+    names = [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
+    return CropSet(cfg["cache"], resolution, int(cfg["crop"]["size"]), int(cfg["crop"]["margin"]), names)
+
+
 def _to(x: SparseVoxels | None, device) -> SparseVoxels | None:
     return None if x is None else SparseVoxels(x.coords.to(device), x.feats.to(device), x.resolution)
 
@@ -195,11 +228,15 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
                                              rank=rank, world_size=world)
     cfg = {**cfg, **{k: os.path.expanduser(cfg[k]) for k in ("pack", "cache") if k in cfg}}
     resolution = int(cfg["resolution"])
-    samples, report = materialise(cfg["pack"], resolution, cfg["cache"], cfg.get("split", "train"),
-                                  workers=cfg.get("workers", 1), limit=cfg.get("limit"))
-    if not samples:
-        raise ValueError(f"no training samples in {cfg['pack']} ({report})")
     name_cls = cfg["model"]
+    crops = _crop_set(cfg, name_cls, resolution) if cfg.get("crop") else None
+    if crops is not None:
+        samples, report = None, {"kept": len(crops.files), "dropped": crops.dropped()}
+    else:
+        samples, report = materialise(cfg["pack"], resolution, cfg["cache"], cfg.get("split", "train"),
+                                      workers=cfg.get("workers", 1), limit=cfg.get("limit"))
+    if not (samples or (crops is not None and crops.files)):
+        raise ValueError(f"no training samples in {cfg['pack']} ({report})")
     args = dict(cfg.get("args", {}))
     frozen = None
     out, name = cfg["out"], cfg["name"]
@@ -260,12 +297,19 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         seed = (cfg.get("seed", 0) * 1_000_003 + step) * 4099 + rank
         g = torch.Generator().manual_seed(seed)
         rng = np.random.default_rng(seed)
-        idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
-        if frozen is None:
+        mask = None
+        if crops is not None:
+            drawn = [crops.draw(rng) for _ in range(cfg.get("batch", 1))]
+            drawn = [augment(c, rng) if rng.random() < cfg.get("augment", 0.0) else c for c in drawn]
+            x_sdf, x_nvf, mask = crop_batch(drawn, name_cls, resolution)
+            x_sdf, x_nvf, mask, lat, labels = _to(x_sdf, device), _to(x_nvf, device), mask.to(device), None, {}
+        elif frozen is None:
+            idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
             x_sdf, x_nvf, labels = batch(samples, idx, name_cls, resolution, rng, cfg.get("augment", 0.0))
             x_sdf, x_nvf = _to(x_sdf, device), _to(x_nvf, device)
             lat = None
         else:
+            idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
             x_sdf = x_nvf = None
             labels = {"faces": torch.tensor([float(samples[i]["faces"]) for i in idx]),
                       "quad": torch.tensor([float(samples[i]["quad_ratio"]) for i in idx])}
@@ -285,7 +329,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
                 x_nvf = _to(batch(drawn, list(range(len(drawn))), name_cls, resolution)[1], device)
         if device.type != "cpu":
             g = torch.Generator(device).manual_seed(seed)
-        loss = wrapped(x_sdf, x_nvf, labels, g, lat)
+        loss = wrapped(x_sdf, x_nvf, labels, g, lat, mask)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -302,10 +346,13 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         os.makedirs(out, exist_ok=True)
         if losses:
             loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
-        faces = np.array([float(s["faces"]) for s in samples])
+        faces = np.array([float(s["faces"]) for s in samples] if samples is not None
+                         else [float(crops.faces[p]) for p in crops.files])
         save(model, out, name, args, resolution=resolution, steps=step, train_seconds=round(seconds, 1),
              data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
-             samples=len(samples), filtered=report["dropped"], augment=cfg.get("augment", 0.0),
+             samples=len(samples) if samples is not None else len(crops.files), filtered=report["dropped"],
+             augment=cfg.get("augment", 0.0),
+             **({"crop": cfg["crop"]} if crops is not None else {}),
              batch=cfg.get("batch", 1), world=world,
              **({"trained_from": origin} if origin else {}),
              **({"decoded": decoded, "near_weight": float(cfg.get("near_weight", 2.0))} if decoded else {}),
