@@ -32,8 +32,16 @@ class _Progress:
 
 def _thickened_note(ex) -> None:
     if ex.thickened:
-        print(f"note: {ex.thickened} open part(s) had no inside and were thickened into shells",
-              file=sys.stderr)
+        how = (f"cut back to one sheet ({ex.back_faces:,} back faces dropped)" if ex.back_faces
+               else "kept as shells")
+        print(f"note: {ex.thickened} open part(s) had no inside; the band thickened them into shells, "
+              f"{how}", file=sys.stderr)
+
+
+def _sheets_argument(p, default: bool) -> None:
+    p.add_argument("--sheets", choices=["one", "shell"], default="one" if default else "shell",
+                   help="open parts (leaves, cloth, cards): 'one' sheet with a boundary, wound as the "
+                        "input (default), or the closed 'shell' the band thickens them into")
 
 
 def _cmd_retopo(a) -> int:
@@ -43,7 +51,7 @@ def _cmd_retopo(a) -> int:
     o = RetopoOptions(faces=a.faces, max_faces=a.max_faces, match_faces=a.match_faces, quad_ratio=a.quad_ratio,
                       resolution=a.resolution, seed=a.seed, device=a.device, weights=a.weights, steps=a.steps,
                       temperature=a.temperature, views=a.views, tau=a.tau, lambda_t=a.lambda_t,
-                      tolerance=a.tolerance, up=a.up)
+                      tolerance=a.tolerance, up=a.up, one_sheet=a.sheets == "one")
     V, F = read_mesh(a.input)
     print(f"retopo: {a.input} ({len(F):,} tris) → {o.faces:,} faces, quad ratio {o.quad_ratio}, "
           f"extraction at {o.resolution}³, seed {o.seed}, {o.steps or 'the weights’ own'} sampling steps",
@@ -63,7 +71,8 @@ def _cmd_transfer(a) -> int:
     from .extraction.meshfile import read_mesh, write_mesh
     from .extraction.pipeline import transfer_topology
 
-    o = TransferOptions(resolution=a.resolution, tau=a.tau, lambda_t=a.lambda_t, max_faces=a.max_faces)
+    o = TransferOptions(resolution=a.resolution, tau=a.tau, lambda_t=a.lambda_t, max_faces=a.max_faces,
+                        one_sheet=a.sheets == "one")
     gV, gF = read_mesh(a.guide)
     tV, tF = read_mesh(a.input)
     print(f"transfer: guide {a.guide} ({len(gF):,} tris) onto {a.input} ({len(tF):,} tris) "
@@ -137,6 +146,7 @@ def main(argv=None) -> int:
                    help="with --max-faces: how far (model-grid voxels, RMS) a region's one vertex may "
                         f"stand from its surface before it keeps more (default {R.tolerance}; 'none': "
                         "one vertex a region)")
+    _sheets_argument(r, R.one_sheet)
     r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")
@@ -146,6 +156,7 @@ def main(argv=None) -> int:
     t.add_argument("--max-faces", type=int, default=T.max_faces, help="hard cap on triangles")
     t.add_argument("--tau", type=float, default=T.tau, help="root threshold in voxels")
     t.add_argument("--lambda-t", type=float, default=T.lambda_t, help="pull towards the guide's vertices")
+    _sheets_argument(t, T.one_sheet)
     t.set_defaults(fn=_cmd_transfer)
     d = sub.add_parser("densify", help="marching-cubes proxy of a mesh's SDF")
     d.add_argument("input")

@@ -138,6 +138,13 @@ def _check_common(o, resolution: bool = True) -> None:
     check_faces("max_faces", o.max_faces, optional=True)
 
 
+def check_flag(name: str, value) -> bool:
+    """``value`` as a bool, else a :class:`TriflowError` (a string or a number is not one)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TriflowError(f"{name} must be true or false, got {value!r}")
+    return bool(value)
+
+
 @dataclass(frozen=True)
 class RetopoOptions:
     """Everything ``retopo`` and ``lods`` can be told, with its default.
@@ -148,7 +155,9 @@ class RetopoOptions:
     ``temperature`` and ``views`` (``None``: what the weights record) steer the sampler;
     ``tau``, ``lambda_t``, ``tolerance``, ``settle`` and ``reach`` the extraction (how far
     it trusts the field's targets: :data:`SETTLE`, :data:`REACH`; :meth:`exact` for an exact
-    field); ``up`` is the input's up axis."""
+    field); ``up`` is the input's up axis; ``one_sheet``: open parts of the input (a leaf,
+    a cloth, a card), which the band thickens into shells, come back as one sheet with a
+    boundary, wound as the input (:mod:`~.extraction.sheets`), not as the closed shell."""
 
     faces: int = 2000
     max_faces: int | None = None
@@ -167,6 +176,7 @@ class RetopoOptions:
     up: str = "y"
     settle: float = SETTLE
     reach: float = REACH
+    one_sheet: bool = True
 
     def __post_init__(self):
         check_faces("faces", self.faces)
@@ -179,8 +189,8 @@ class RetopoOptions:
         check_device(self.device)
         if not isinstance(self.up, str) or self.up not in UP_AXES:
             raise TriflowError(f"up must be 'y' or 'z', got {self.up!r}")
-        if not isinstance(self.match_faces, (bool, np.bool_)):
-            raise TriflowError(f"match_faces must be true or false, got {self.match_faces!r}")
+        check_flag("match_faces", self.match_faces)
+        check_flag("one_sheet", self.one_sheet)
         check_temperature(self.temperature)
         check_views(self.views)
         check_tolerance(self.tolerance)
@@ -218,7 +228,8 @@ class RetopoOptions:
 class TransferOptions:
     """What topology transfer can be told: the extraction grid, the root threshold, the
     pull towards the guide's vertices, a hard cap, and how far the guide's exact targets
-    are trusted (``settle``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_REACH`)."""
+    are trusted (``settle``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_REACH`), and
+    whether open sheets come back as one sheet (``one_sheet``)."""
 
     resolution: int = 256
     tau: float = TAU
@@ -226,9 +237,11 @@ class TransferOptions:
     max_faces: int | None = None
     settle: float = EXACT_SETTLE
     reach: float = EXACT_REACH
+    one_sheet: bool = True
 
     def __post_init__(self):
         _check_common(self)
+        check_flag("one_sheet", self.one_sheet)
 
     def params(self) -> dict:
         return dataclasses.asdict(self)

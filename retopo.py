@@ -89,11 +89,11 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     models = models or load_models(o.weights, o.device)
     used = V[np.unique(F)]
     progress("sdf", 0.0)
-    sdf_m = voxel_sdf(V, F, frame=Frame.fit(used, models.resolution))
-    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution))
+    sdf_m = voxel_sdf(V, F, frame=Frame.fit(used, models.resolution), open_sheets=o.one_sheet)
+    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet)
     progress("sdf", 1.0)
     progress("proxy", 0.0)
-    proxy, surface = proxy_and_surface(V, F, sdf_e)
+    proxy, surface = proxy_and_surface(V, F, sdf_e, o.one_sheet)
     progress("proxy", 1.0)
     out = []
     for k, b in enumerate(budgets):
@@ -117,23 +117,25 @@ def max_error(sdf_e, grid, max_faces, tolerance) -> float:
     return (tolerance * sdf_e.frame.resolution / grid.frame.resolution) ** 2
 
 
-def _extract(sdf_e, grid, proxy, faces, o: RetopoOptions, *, max_faces, match, progress, cap_finish=None):
+def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces, match, progress,
+             cap_finish=None):
     """The extraction of ``grid`` for ``faces`` under ``o``'s tau, lambda_t and tolerance
-    (its ``max_error`` on ``sdf_e``'s grid); with ``match``, also with larger root
+    (its ``max_error`` on ``sdf_e``'s grid), cut to one sheet where ``surface`` marks open
+    sheets (:func:`proxy_and_surface`; not fitted to it); with ``match``, also with larger root
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
     the one nearest ``faces`` kept."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
                         max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, reach=o.reach)
-    best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy)
+    best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy, surface=surface)
     t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
-        ex = extract(sdf_e, grid, eo.replace(tau=t), progress=progress, proxy=proxy)
+        ex = extract(sdf_e, grid, eo.replace(tau=t), progress=progress, proxy=proxy, surface=surface)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     if match and len(best.F) < 0.9 * faces:
         ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), progress=progress,
-                     proxy=proxy)
+                     proxy=proxy, surface=surface)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best
@@ -145,13 +147,15 @@ def _extract(sdf_e, grid, proxy, faces, o: RetopoOptions, *, max_faces, match, p
 CAP_FINISH = -0.5
 
 
-def proxy_and_surface(V, F, sdf_e):
+def proxy_and_surface(V, F, sdf_e, one_sheet: bool = True):
     """The proxy of ``sdf_e`` (:func:`~.extraction.pipeline.proxy_parts`) and the surface
     the extractions are fitted to (:func:`~.extraction.fit.input_surface`: the input's own
-    triangles, the proxy only where open parts were thickened), made once per input and
-    band: every extraction of it (LODs, redo) re-uses both."""
+    triangles, its open sheets marked for ``one_sheet``; without it the proxy where open
+    parts were thickened), made once per input and band: every extraction of it (LODs,
+    redo) re-uses both."""
     proxy = proxy_parts(sdf_e)
-    return proxy, input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.thickened)
+    return proxy, input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.sheet_faces,
+                                one_sheet=one_sheet, frame=sdf_e.frame)
 
 
 def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
@@ -171,19 +175,19 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     from .extraction.metrics import chamfer_hausdorff
 
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
-    ex = _extract(sdf_e, grid, proxy, faces, o, **kw)
+    ex = _extract(sdf_e, grid, proxy, surface, faces, o, **kw)
     cands = [(ex, resolution)]
     if max_faces is not None and len(ex.F) > max_faces:
         r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
         while True:
             if ex.qem.reached == "floor":
-                cands.append((_extract(sdf_r, grid, proxy_r, faces, o, cap_finish=CAP_FINISH, **kw), r))
+                cands.append((_extract(sdf_r, grid, proxy_r, surface, faces, o, cap_finish=CAP_FINISH, **kw), r))
             if r <= 32:
                 break
             r = max(32, int(round(r / 2 ** 0.5)))
-            sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r))
+            sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r), open_sheets=o.one_sheet)
             proxy_r = proxy_parts(sdf_r)
-            ex = _extract(sdf_r, grid, proxy_r, faces, o, **kw)
+            ex = _extract(sdf_r, grid, proxy_r, surface, faces, o, **kw)
             cands.append((ex, r))
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break
@@ -265,7 +269,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
 
     key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
            o.faces, o.quad_ratio, o.steps, o.seed, o.resolution, str(o.weights), str(o.device), o.temperature,
-           o.views, None if nvf is None else id(nvf))
+           o.views, o.one_sheet, None if nvf is None else id(nvf))
     if reuse is not None and reuse.get("key") == key:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex, warn = _fit(V, F, sdf_e, grid, proxy, reuse["surface"], o.faces, o, **opts)
@@ -275,16 +279,16 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     warnings += range_warning(models, o.faces)
     used = V[np.unique(F)]
     field_res = getattr(nvf, "resolution", None) or models.resolution
-    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, field_res))
+    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, field_res), open_sheets=o.one_sheet)
     gen = np.random.default_rng(o.seed)
     grid = (stage("model", predict_nvf, models, sdf_m, o.faces, o.quad_ratio, o.steps, gen, o.temperature,
                   o.views)
             if nvf is None else stage("model", nvf, sdf_m))
     # the field's grid may be the extraction's (an exact field at 256³): its band is the same band
     sdf_e = (stage("sdf", lambda: sdf_m) if field_res == o.resolution
-             else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution)))
+             else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet))
     warnings += thin_warning(sdf_e)
-    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e)
+    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet)
     ex, warn = _fit(V, F, sdf_e, grid, proxy, surface, o.faces, o, **opts)
     if reuse is not None:
         reuse.clear()

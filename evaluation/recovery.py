@@ -123,7 +123,9 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
         src = src[kept]
     after_clean = _regions_of(reg.ids, lab[src], n)
     placed = _near(Vv, Vc)
-    Vo = fit_surface(Vc, Fc, input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.thickened)).V if fit else Vc
+    # the dense input is closed (marching cubes): nothing is cut to one sheet here
+    surface = input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.sheet_faces, one_sheet=False)
+    Vo = fit_surface(Vc, Fc, surface).V if fit else Vc
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     todo = resolvable & ~recovered

@@ -112,11 +112,24 @@ def _laplacian(F, n):
 class Surface:
     """A reference surface ``Vs (p,3)``, ``Fs (q,3)`` (voxel units) for :func:`fit_surface`:
     exact closest points on its triangles (libigl's AABB tree, built once), so any
-    mesh can be the reference — the input's own triangles however coarse, or the proxy."""
+    mesh can be the reference — the input's own triangles however coarse, or the proxy.
 
-    def __init__(self, Vs, Fs):
+    ``sheet (q,)`` (or ``None``) marks faces of the input's open sheets (bool, or the
+    part of each, −1 for none), each part wound one way (:func:`input_surface`):
+    :func:`~.sheets.one_sheet` keeps the layer of a shell they point to (``sheet`` a bool
+    array, ``sheet_part`` the parts); ``frame``, the :class:`~.meshin.Frame` whose
+    voxels these are.
+    """
+
+    def __init__(self, Vs, Fs, sheet=None, frame=None):
         self.V = np.ascontiguousarray(Vs, np.float64)
         self.F = np.ascontiguousarray(Fs, np.int64)
+        part = None if sheet is None else np.asarray(sheet)
+        if part is not None and part.dtype == bool:
+            part = np.where(part, 0, -1)
+        self.sheet_part = None if part is None or not (part >= 0).any() else part.astype(np.int64)
+        self.sheet = None if self.sheet_part is None else self.sheet_part >= 0
+        self.frame = frame
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
 
@@ -149,24 +162,71 @@ class Surface:
 NEAR_PROXY = 1.0
 
 
-def input_surface(Vv, F, Vp, Fp, thickened: int = 0) -> Surface:
+def input_surface(Vv, F, Vp, Fp, sheet_faces=None, *, one_sheet: bool = True, frame=None) -> Surface:
     """The surface an extraction is fitted to: the input's own triangles ``Vv (n,3)``,
-    ``F (m,3)`` (voxel units), those whose centre lies within :data:`NEAR_PROXY` of the
-    proxy ``Vp``, ``Fp`` (faces inside the shape or hidden under its skin are not its
-    surface); the proxy itself where the input had open parts thickened into shells
-    (``thickened``: the result is a shell around them, not the sheet) or where fewer than
-    half of the input's area lies on the proxy."""
-    proxy = Surface(Vp, Fp)
+    ``F (m,3)`` (voxel units of ``frame``), those whose centre lies within
+    :data:`NEAR_PROXY` of the proxy ``Vp``, ``Fp`` (faces inside the shape or hidden under
+    its skin are not its surface), and every face of an open sheet (``sheet_faces (m,)
+    bool``, :attr:`~.sdf.SparseSDF.sheet_faces`: the proxy stands a voxel off them),
+    marked in :attr:`Surface.sheet` and wound one way per part (:func:`orient_sheets`).
+    The proxy itself where fewer than half of the input's area lies on it, or where open
+    parts were thickened into shells and the result stays a shell (not ``one_sheet``)."""
+    proxy = Surface(Vp, Fp, frame=frame)
     Vv, F = np.ascontiguousarray(Vv, np.float64), np.asarray(F, np.int64)
-    if thickened or len(F) == 0:
+    sheet = np.zeros(len(F), bool) if sheet_faces is None else np.asarray(sheet_faces, bool)
+    if len(F) == 0 or (sheet.any() and not one_sheet):
         return proxy
     centre = Vv[F].mean(axis=1)
     C, _ = proxy.project(centre)
-    near = np.linalg.norm(C - centre, axis=1) <= NEAR_PROXY
+    near = (np.linalg.norm(C - centre, axis=1) <= NEAR_PROXY) | sheet
     area = _face_normals(Vv, F)[1]
     if not area[near].sum() >= 0.5 * area.sum():
         return proxy
-    return Surface(Vv, F[near])
+    F, idx = F.copy(), np.flatnonzero(sheet)
+    F[idx], part = orient_sheets(Vv, F[idx])
+    # a sheet part without a boundary is closed round no volume (a double-sided card
+    # sharing its vertices): its shell is its two sides, which the result keeps
+    parts = np.full(len(F), -1, np.int64)
+    parts[idx] = np.where(_open_part(F[idx], part), part, -1)
+    near &= ~((parts >= 0) & _repeated(Vv, F))
+    return Surface(Vv, F[near], parts[near], frame=frame)
+
+
+def _repeated(V, F) -> np.ndarray:
+    """``(m,) bool``: faces whose corners' positions (to 1e-4 voxel) are an earlier face's:
+    the back of a double-sided card, whose two opposite windings would claim both sides."""
+    _, weld = np.unique(np.round(V / 1e-4), axis=0, return_inverse=True)
+    key = np.sort(weld.reshape(-1)[F], axis=1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    out = np.ones(len(F), bool)
+    out[first] = False
+    return out
+
+
+def orient_sheets(V, F):
+    """``(F', part)``: ``F (m,3)`` wound consistently within each edge-connected part
+    (libigl's ``bfs_orient``; ``part (m,) int64``), each part the way most of its area
+    already was."""
+    if len(F) == 0:
+        return np.asarray(F, np.int64), np.zeros(0, np.int64)
+    G, part = igl.bfs_orient(np.ascontiguousarray(F, np.int64))
+    area = _face_normals(V, F)[1]
+    flipped = (np.asarray(G) != F).any(axis=1)
+    vote = np.bincount(part, weights=np.where(flipped, area, -area))
+    back = vote[part] > 0                   # more of the part's area turned over than kept
+    G = np.asarray(G, np.int64).copy()
+    G[back] = G[back][:, ::-1]
+    return G, np.asarray(part, np.int64)
+
+
+def _open_part(F, part) -> np.ndarray:
+    """``(m,) bool``: the faces whose ``part`` has an edge used by one face only."""
+    if len(F) == 0:
+        return np.zeros(0, bool)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, inv, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    lone = (count[inv.reshape(-1)] == 1).reshape(3, -1).any(axis=0)
+    return np.bincount(part, weights=lone, minlength=part.max() + 1)[part] > 0
 
 
 def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: int = 10,

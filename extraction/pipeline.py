@@ -22,6 +22,7 @@ from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
+from .sheets import back_share, compact, cut_faces, split_fans
 from .sdf import SparseSDF, voxel_sdf
 from .watershed import Regions, watershed
 
@@ -59,6 +60,7 @@ class Extraction:
     specks: int                   # proxy parts dropped as smaller than the grid resolves
     dropped_parts: int            # output parts dropped to meet max_faces (every part needs ≥ 4)
     thickened: int                # input components thickened as open sheets
+    back_faces: int = 0           # faces of the shells' back layers cut away (one sheet)
     timings: dict = field(default_factory=dict)
 
 
@@ -126,10 +128,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
             grid = stage("smoothing", smooth_targets, grid)
         X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach)
-    Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
-                             lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
-                             max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
-    Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+    Vc, Fc, src, lab, rep, back = _collapse(stage, Vp, Fp, reg, o, sdf.frame, surface)
     dropped = 0
     if o.max_faces is not None and len(Fc) > o.max_faces:
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
@@ -139,7 +138,44 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
-                      thickened=sdf.thickened, timings=timings)
+                      thickened=sdf.thickened, back_faces=back, timings=timings)
+
+
+def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
+    """The QEM, the clean-up and, where ``surface`` marks open sheets, the cut to one sheet
+    (:func:`~.sheets.one_sheet`); the QEM's face counts are raised by the share of the
+    proxy's area the cut will drop and, where the cut still leaves more than
+    ``max_faces``, lowered by the excess and run again (twice at most).
+    → ``(V, F, src, label, report, faces dropped by the cut)``."""
+    sheets = surface is not None and surface.sheet is not None
+    if sheets:
+        to_surface = (lambda P: P) if surface.frame is None else (
+            lambda P: surface.frame.to_voxel(frame.to_world(P)))
+        voxel = 1.0 if surface.frame is None else surface.frame.scale / frame.scale
+    capped = o.max_faces is not None or o.min_faces is not None
+    share = stage("sheets", back_share, to_surface(Vp), Fp, surface, voxel) if sheets and capped else 0.0
+    keep = 1.0 - min(share, 0.9)
+
+    def scaled(n):
+        return None if n is None else max(4, int(round(n / keep)))
+
+    cap, least = scaled(o.max_faces), scaled(o.min_faces)
+    for attempt in range(3):
+        Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
+                                 lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
+                                 max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
+        Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+        back = 0
+        if sheets:
+            cut = cut_faces(to_surface(Vc), Fc, surface, voxel)
+            back = int(cut.sum())
+            Vc, Fc, kept = compact(Vc, Fc[~cut])
+            Fc, owner = split_fans(Fc, len(Vc))
+            Vc, src = Vc[owner], src[kept[owner]]
+        over = 0 if o.max_faces is None else len(Fc) - o.max_faces
+        if not sheets or over <= 0 or rep.reached != "cap" or attempt == 2:
+            return Vc, Fc, src, lab, rep, back
+        cap = max(4, cap - int(np.ceil(over / keep)))
 
 
 def densify(V, F, resolution: int = 256):
@@ -179,7 +215,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     progress("sdf", 0.0)
     t0 = time.perf_counter()
     frame = Frame.fit(np.concatenate([tV[np.unique(tF)], gV[np.unique(gF)]]), options.resolution)
-    sdf = voxel_sdf(tV, tF, frame=frame)
+    sdf = voxel_sdf(tV, tF, frame=frame, open_sheets=options.one_sheet)
     t_sdf = time.perf_counter() - t0
     progress("sdf", 1.0)
     progress("nvf", 0.0)
@@ -198,7 +234,8 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     progress("proxy", 0.0)
     t0 = time.perf_counter()
     proxy = proxy_parts(sdf)
-    surface = input_surface(tVv, tF, proxy[0], proxy[1], sdf.thickened)
+    surface = input_surface(tVv, tF, proxy[0], proxy[1], sdf.sheet_faces, one_sheet=options.one_sheet,
+                            frame=frame)
     t_proxy = time.perf_counter() - t0
     progress("proxy", 1.0)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,

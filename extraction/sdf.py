@@ -42,6 +42,7 @@ class SparseSDF:
     thickened: int = 0      # number of input components treated as open sheets
     closest_face: np.ndarray = field(default=None, repr=False)  # (k,) int64 input face per voxel
     sheet: np.ndarray = field(default=None, repr=False)  # (k,) bool, value from a thickened sheet
+    sheet_faces: np.ndarray = field(default=None, repr=False)  # (m,) bool, input faces thickened
 
     @property
     def resolution(self) -> int:
@@ -61,7 +62,7 @@ def linear_keys(coords: np.ndarray, R: int) -> np.ndarray:
 
 
 def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
-              sheet_inside_fraction: float = 0.02) -> SparseSDF:
+              sheet_inside_fraction: float = 0.02, open_sheets: bool = False) -> SparseSDF:
     """Sparse narrow-band SDF of a mesh at ``resolution``³.
 
     Parameters
@@ -71,6 +72,9 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     frame : voxel frame to use (default: fitted to ``V``)
     sheet_inside_fraction : a mesh component whose nearby band voxels are less than
         this fraction inside is treated as an open sheet and thickened
+    open_sheets : also an open component (an edge used by one face) whose winding number
+        a voxel off it is mostly an open sheet's ±½ (:func:`_half_wound`: a leaf, a cloth,
+        a helmet modelled as one layer, whose sign is otherwise half the band's guess)
 
     Returns a :class:`SparseSDF` with voxels whose centre lies within
     :func:`~.meshin.band_half_width` voxels of the surface.
@@ -104,12 +108,14 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     n_in = np.bincount(sdf_comp, weights=inside, minlength=ncomp)
     n_all = np.bincount(sdf_comp, minlength=ncomp)
     sheet = (n_all > 0) & (n_in < sheet_inside_fraction * n_all)
+    if open_sheets:
+        sheet |= _half_wound(Vv, F, comp, ncomp, coords, d, sdf_comp)
     values = np.where(inside, -d, d)
     is_sheet = np.zeros(len(values), bool)
     thickened = int(sheet.sum())
+    sheet_faces = sheet[comp]
     if thickened:
         # Sheets: offset |d| − 1, which needs the band one voxel wider around them.
-        sheet_faces = sheet[comp]
         Fs = F[sheet_faces]
         c2, d2, t2 = _unsigned_band(Vv, Fs, R, w + 1.0)
         t2 = np.flatnonzero(sheet_faces)[t2]
@@ -137,7 +143,8 @@ def voxel_sdf(V, F, resolution: int = 256, *, frame: Frame | None = None,
     tiny = 1e-3  # keeps marching-cubes vertices >= 3e-4 voxel from grid points
     values = np.where(np.abs(values) < tiny, np.where(values < 0, -tiny, tiny), values)
     return SparseSDF(coords=coords, values=values.astype(np.float32), frame=frame,
-                     half_width=w, thickened=thickened, closest_face=tri, sheet=is_sheet)
+                     half_width=w, thickened=thickened, closest_face=tri, sheet=is_sheet,
+                     sheet_faces=sheet_faces)
 
 
 def _unsigned_band(Vv, F, R, w):
@@ -337,6 +344,50 @@ def _face_components(F, n_vertices):
                    shape=(n_vertices, n_vertices))
     lab_v = connected_components(g, directed=False)[1]
     return lab_v[F[:, 0]].astype(np.int64)
+
+
+#: :func:`_half_wound`: band voxels sampled per component, their distance range (voxels),
+#: the winding numbers that count as an open sheet's ±½, and the share of them needed
+HALF_WOUND_SAMPLES = 48
+HALF_WOUND_BAND = (0.5, 1.5)
+HALF_WOUND_RANGE = (0.2, 0.8)
+HALF_WOUND_SHARE = 0.5
+#: ... and the faces a component needs: foliage cards of a few triangles each, crossing
+#: in clumps, come back nearer the input without (measured in docs/experiments.md)
+HALF_WOUND_MIN_FACES = 8
+
+
+def _half_wound(Vv, F, comp, ncomp, coords, d, vcomp) -> np.ndarray:
+    """``(ncomp,) bool``: the open components (an edge used by one face; at least
+    :data:`HALF_WOUND_MIN_FACES` faces) whose band
+    voxels between :data:`HALF_WOUND_BAND` voxels off them mostly (:data:`HALF_WOUND_SHARE`)
+    have a winding number ``|w|`` within :data:`HALF_WOUND_RANGE`. Next to a closed
+    surface ``|w|`` is near 0 or 1 (a hole in it changes that only near the hole); next
+    to an open sheet near ½, on both sides."""
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, inv, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    lone = count[inv.reshape(-1)] == 1
+    is_open = np.zeros(ncomp, bool)
+    is_open[np.tile(comp, 3)[lone]] = True
+    is_open &= np.bincount(comp, minlength=ncomp) >= HALF_WOUND_MIN_FACES
+    lo, hi = HALF_WOUND_BAND
+    cand = np.flatnonzero(is_open[vcomp] & (d >= lo) & (d <= hi))
+    out = np.zeros(ncomp, bool)
+    if len(cand) == 0:
+        return out
+    cand = cand[np.argsort(vcomp[cand], kind="stable")]
+    starts = np.searchsorted(vcomp[cand], np.arange(ncomp + 1))
+    sizes = np.diff(starts)
+    has = np.flatnonzero(sizes > 0)
+    k = np.minimum(sizes[has], HALF_WOUND_SAMPLES)
+    owner = np.repeat(has, k)
+    t = np.concatenate([np.linspace(0, 1, n) if n > 1 else np.zeros(1) for n in k])
+    pick = cand[starts[owner] + np.round(t * (sizes[owner] - 1)).astype(np.int64)]
+    w = np.abs(igl.fast_winding_number(Vv, F, coords[pick].astype(np.float64) + 0.5))
+    half = (w > HALF_WOUND_RANGE[0]) & (w < HALF_WOUND_RANGE[1])
+    share = np.bincount(owner, weights=half, minlength=ncomp) / np.maximum(np.bincount(owner, minlength=ncomp), 1)
+    out[has] = share[has] >= HALF_WOUND_SHARE
+    return out
 
 
 def thin_voxels(sdf: SparseSDF) -> int:

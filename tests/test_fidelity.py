@@ -48,8 +48,8 @@ def test_input_surface_keeps_the_skin_and_drops_hidden_faces():
     Vp, Fp = proxy_mesh(sdf)
     s = fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp)
     assert len(s.F) == len(outer.faces) and s.F.max() < len(outer.vertices)
-    assert fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp, thickened=1).F is not F
-    assert len(fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp, thickened=1).F) == len(Fp)
+    every = np.ones(len(F), bool)                   # as if all of it were a thickened sheet, kept a shell
+    assert len(fit.input_surface(sdf.frame.to_voxel(V), F, Vp, Fp, every, one_sheet=False).F) == len(Fp)
 
 
 def test_flat_under_tells_a_plane_from_a_bend():

@@ -34,10 +34,11 @@ def test_random_meshes_error_cleanly_or_give_manifold_meshes(mesh):
         return
     finally:
         assert np.array_equal(V, V0) and np.array_equal(F, F0)
-    assert len(r.F) >= 4
+    cut = r.extraction.back_faces > 0          # open parts cut back to one sheet: a boundary, maybe one face
+    assert len(r.F) >= (1 if cut else 4)
     assert (r.F >= 0).all() and (r.F < len(r.V)).all()
     e = metrics.edge_stats(r.F)
-    assert e["nonmanifold_edge_ratio"] == 0.0 and e["boundary_edge_ratio"] == 0.0
+    assert e["nonmanifold_edge_ratio"] == 0.0 and (cut or e["boundary_edge_ratio"] == 0.0)
     assert metrics.nonmanifold_vertices(r.F) == 0
     assert metrics.winding_consistency(r.F) == 1.0
     assert np.isfinite(r.V).all()

@@ -89,7 +89,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     V, F = _merged(objs)
     o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
-                             up="z")                          # Blender's world is z-up
+                             up="z", one_sheet=a.sheets == "one")   # Blender's world is z-up
     if a.max_faces:
         o = o.replace(max_faces=a.max_faces)
     if a.lods:
@@ -133,6 +133,8 @@ def main(argv=None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--shard", default=None, help="K/N: take every N-th asset from K")
     p.add_argument("--format", default=".glb", help="output format for scene objects")
+    p.add_argument("--sheets", choices=["one", "shell"], default="one" if R.one_sheet else "shell",
+                   help="open parts (leaves, cloth, cards): one sheet with a boundary, or the closed shell")
     a = p.parse_args(argv)
     os.makedirs(a.output, exist_ok=True)
     try:

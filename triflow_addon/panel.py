@@ -33,6 +33,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
             box.prop(s, "views")
         out = col.box()
         out.label(text="Output")
+        out.prop(s, "one_sheet")
         out.prop(s, "join_quads")
         row = out.row()
         row.prop(s, "mark_sharp")

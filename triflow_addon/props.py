@@ -47,6 +47,10 @@ class TriflowSettings(bpy.types.PropertyGroup):
     views: IntProperty(name="Mirrored Views", default=0, min=0, max=4,
                        description="Copies of the input mirrored in x, y and both whose fields are "
                                    "mirrored back and averaged (0: the weights' own)")
+    one_sheet: BoolProperty(name="Open Parts as One Sheet", default=DEFAULTS["one_sheet"],
+                            description="Open parts with no inside (leaves, cloth, cards) come back as "
+                                        "one sheet with a boundary, facing as the input; off: as the "
+                                        "closed shell the voxel band thickens them into")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
                              description="Smooth shading with sharp edges above the angle")
@@ -66,7 +70,7 @@ def options(s: TriflowSettings):
                          device=s.device.lower(), seed=int(s.seed), tau=float(s.tau),
                          lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
                          up="z",                                  # Blender's world is z-up
-                         tolerance=float(s.tolerance) or None)
+                         tolerance=float(s.tolerance) or None, one_sheet=bool(s.one_sheet))
 
 
 def budgets(text: str) -> list[int]:
