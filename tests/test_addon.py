@@ -262,3 +262,69 @@ def test_redo_with_a_new_lambda_reuses_the_field(scene, monkeypatch):
     strict = bpy.data.objects["Suzanne_retopo"]
     _valid(strict)
     assert _tris(strict) <= bpy.context.scene.triflow.faces
+
+
+@pytest.mark.parametrize("one_sheet", [True, False])
+def test_an_open_sheet_comes_back_one_sheet_or_as_its_shell(scene, one_sheet):
+    from triflow.extraction import metrics
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=12, y_subdivisions=12, size=2.0)
+    ob = bpy.context.active_object
+    m = ob.modifiers.new("bend", "SIMPLE_DEFORM")
+    m.deform_method, m.deform_axis, m.angle = "BEND", "Y", 1.0
+    scene.triflow.one_sheet = one_sheet
+    scene.triflow.resolution = 128                     # the layers of its shell 2 voxels apart
+    _select(ob)
+    assert bpy.ops.triflow.retopologize("INVOKE_DEFAULT") == {"FINISHED"}
+    new = bpy.data.objects["Grid_retopo"]
+    new.data.calc_loop_triangles()
+    F = np.empty(3 * len(new.data.loop_triangles), np.int64)
+    new.data.loop_triangles.foreach_get("vertices", F)
+    st = metrics.edge_stats(F.reshape(-1, 3))
+    assert st["nonmanifold_edge_ratio"] == 0.0 and not new.data.validate()
+    assert (st["boundary_edge_ratio"] > 0) == one_sheet
+    assert 0.9 * 300 <= _tris(new) <= 300
+
+
+@pytest.mark.parametrize("mode", ["EDIT", "SCULPT"])
+def test_retopologize_from_edit_and_sculpt_mode(scene, mode):
+    import bmesh
+    ob = _suzanne()
+    _select(ob)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bm = bmesh.from_edit_mesh(ob.data)                 # an edit not yet flushed to the mesh
+    for v in bm.verts:
+        v.co.x += 2.0
+    bmesh.update_edit_mesh(ob.data)
+    if mode == "SCULPT":
+        bpy.ops.object.mode_set(mode="SCULPT")
+    assert bpy.ops.triflow.retopologize.poll()
+    assert bpy.ops.triflow.retopologize("INVOKE_DEFAULT") == {"FINISHED"}
+    assert ob.mode == mode and bpy.context.view_layer.objects.active is ob      # back where the user was
+    made = [o for o in bpy.data.objects if o.name.startswith("Suzanne_retopo")]
+    assert [o.name for o in made] == ["Suzanne_retopo"] and len(bpy.data.meshes) == 2
+    bpy.ops.object.mode_set(mode="OBJECT")
+    wn = np.array([made[0].matrix_world @ v.co for v in made[0].data.vertices])
+    wo = np.array([ob.matrix_world @ v.co for v in ob.data.vertices])
+    mid = lambda P: (P.min(0) + P.max(0)) / 2                           # noqa: E731
+    assert np.abs(mid(wn) - mid(wo)).max() < 0.05 * np.ptp(wo, axis=0).max()   # the edited shape (2 units off the old)
+
+
+def test_operators_are_greyed_out_with_the_reason(scene):
+    ops = (bpy.ops.triflow.retopologize, bpy.ops.triflow.generate_lods, bpy.ops.triflow.transfer_topology)
+    bpy.ops.object.select_all(action="DESELECT")
+    assert not any(op.poll() for op in ops)                              # nothing selected
+    with pytest.raises(RuntimeError, match="select one or more objects with geometry"):
+        bpy.ops.triflow.retopologize()
+    bpy.ops.object.armature_add()
+    arm = bpy.context.active_object
+    bpy.ops.object.mode_set(mode="POSE")
+    assert not any(op.poll() for op in ops)
+    with pytest.raises(RuntimeError, match="not available in Pose mode"):
+        bpy.ops.triflow.generate_lods()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    ob = _suzanne()
+    _select(ob, arm, active=ob)                                         # geometry and a guide, but one object
+    assert bpy.ops.triflow.retopologize.poll() and not bpy.ops.triflow.transfer_topology.poll()
+    with pytest.raises(RuntimeError, match="select the new geometry too"):
+        bpy.ops.triflow.transfer_topology()
+    assert len(bpy.data.objects) == 2 and len(bpy.data.meshes) == 1

@@ -65,14 +65,77 @@ def _finish(context, obj, src, V, F, arrays, op=None):
         src.hide_set(True)
 
 
+#: ``context.mode`` values the operators run from: the objects' own data is current in
+#: each once back in Object mode (Edit mode's edits are flushed by the switch)
+MODES = {"OBJECT": "Object", "EDIT_MESH": "Edit", "SCULPT": "Sculpt", "PAINT_WEIGHT": "Weight Paint",
+         "PAINT_VERTEX": "Vertex Paint", "PAINT_TEXTURE": "Texture Paint", "EDIT_CURVE": "Edit",
+         "EDIT_SURFACE": "Edit", "EDIT_TEXT": "Edit", "EDIT_METABALL": "Edit"}
+
+
+def _why_not(context, transfer: bool = False) -> str | None:
+    """Why the operators cannot run in ``context`` (their ``poll`` message), or ``None``."""
+    if context.mode not in MODES:
+        return (f"not available in {context.mode.replace('_', ' ').title()} mode: switch to Object, "
+                "Edit or Sculpt mode")
+    geometry = [o for o in context.selected_objects if o.type in bridge.GEOMETRY_TYPES]
+    if transfer:
+        guide = context.view_layer.objects.active
+        if guide is None or guide.type != "MESH" or not guide.select_get():
+            return "select the new geometry, then the guide mesh last (active)"
+        if not [o for o in geometry if o is not guide]:
+            return "select the new geometry too: the guide mesh is the active object"
+    elif not geometry:
+        return "select one or more objects with geometry (mesh, curve, surface, text or metaball)"
+    return None
+
+
+class _Mode:
+    """Object mode for the run, and back afterwards: the active object's mode, its objects
+    in it (Edit mode edits several), selected and active again as they were."""
+
+    def __init__(self, context):
+        ob = context.view_layer.objects.active
+        self.mode = ob.mode if ob is not None and context.mode != "OBJECT" else None
+        self.active = ob
+        self.selected = list(context.selected_objects)
+        if self.mode:
+            bpy.ops.object.mode_set(mode="OBJECT")
+
+    def restore(self, context):
+        if not self.mode or self.active is None or self.active.name not in context.view_layer.objects:
+            return
+        for o in context.selected_objects:
+            o.select_set(False)
+        for o in self.selected:
+            if o.name in context.view_layer.objects:
+                o.select_set(True)
+        context.view_layer.objects.active = self.active
+        bpy.ops.object.mode_set(mode=self.mode)
+
+
 class _TriflowOperator:
     bl_options = {"REGISTER", "UNDO"}
+    _transfer = False
+
+    @classmethod
+    def poll(cls, context):
+        why = _why_not(context, cls._transfer)
+        if why:
+            cls.poll_message_set(why)
+        return why is None
 
     def requests(self, context) -> list[_Request]:
         raise NotImplementedError
 
     # -- synchronous path ---------------------------------------------------------
     def execute(self, context):
+        mode = _Mode(context)
+        try:
+            return self._execute(context)
+        finally:
+            mode.restore(context)
+
+    def _execute(self, context):
         from ..tasks import run_task
         try:
             reqs = self.requests(context)
@@ -122,9 +185,11 @@ class _TriflowOperator:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
+        self._mode = _Mode(context)
         try:
             self._reqs = self.requests(context)
         except TriflowError as exc:
+            self._mode.restore(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         pr = prefs.get(context)
@@ -149,6 +214,7 @@ class _TriflowOperator:
         wm.event_timer_remove(self._timer)
         wm.progress_end()
         context.workspace.status_text_set(None)
+        self._mode.restore(context)
 
     def modal(self, context, event):
         if event.type == "ESC":
@@ -177,8 +243,10 @@ class _TriflowOperator:
         if len(self._results) < n:
             self._start_next()
             return {"RUNNING_MODAL"}
+        context.workspace.status_text_set(None)
+        out = self._build(context, self._reqs, self._results)
         self._stop(context)
-        return self._build(context, self._reqs, self._results)
+        return out
 
 
 class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
@@ -269,6 +337,7 @@ class TRIFLOW_OT_transfer_topology(_TriflowOperator, bpy.types.Operator):
     """Re-fit the active object's topology (the guide) onto each other selected object"""
     bl_idname = "triflow.transfer_topology"
     bl_label = "Transfer Topology"
+    _transfer = True
 
     def requests(self, context):
         guide = context.view_layer.objects.active
@@ -288,7 +357,7 @@ class TRIFLOW_OT_transfer_topology(_TriflowOperator, bpy.types.Operator):
         # the guide's exact field is worth following: TransferOptions' own λt, as on the CLI
         from ..options import TransferOptions
         o = _common(context)
-        params = TransferOptions(resolution=o.resolution, tau=o.tau).params()
+        params = TransferOptions(resolution=o.resolution, tau=o.tau, one_sheet=o.one_sheet).params()
         reqs = []
         for src in targets:
             V, F, mat = bridge.mesh_arrays(src, dg)
