@@ -37,8 +37,11 @@ ALIGN = 32
 KEEP = 8
 #: draws between two readings of the cache directory
 RESCAN = 200
-#: a drawn window's core must hold at least this many band voxels (else another is drawn)
+#: a drawn window's core must hold at least this many band voxels, and the window at most
+#: this many (else another is drawn: a step's time follows its voxels, ~20 s for 300k on
+#: one thread, and dense clumps of foliage fill a 128³ window with that many)
 MIN_CORE = 256
+MAX_VOXELS = 80_000
 
 _PER_VOXEL = ("coords", "sdf", "nvf", "vertex")
 
@@ -143,6 +146,6 @@ class CropSet:
             jitter = rng.integers(-(self.size // 4), self.size // 4 + 1, 3)
             origin = (centre + jitter - self.size // 2) // ALIGN * ALIGN
             c = crop(s, origin, self.size, self.margin)
-            if c["core"].sum() >= MIN_CORE:
+            if c["core"].sum() >= MIN_CORE and len(c["coords"]) <= MAX_VOXELS:
                 return c
         return c
