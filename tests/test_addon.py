@@ -328,3 +328,36 @@ def test_operators_are_greyed_out_with_the_reason(scene):
     with pytest.raises(RuntimeError, match="select the new geometry too"):
         bpy.ops.triflow.transfer_topology()
     assert len(bpy.data.objects) == 2 and len(bpy.data.meshes) == 1
+
+
+class _Layout:
+    """Records what a panel draws (background Blender has no UI to draw into)."""
+
+    def __init__(self, drawn):
+        self.drawn, self.active = drawn, True
+
+    def __getattr__(self, name):                     # column, row, box, label, separator, operator
+        return lambda *a, **k: self
+
+    def prop(self, data, name, **kw):
+        assert name in data.bl_rna.properties, name
+        self.drawn.append(name)
+
+    def panel(self, idname, default_closed=False):
+        assert "panel" in bpy.types.UILayout.bl_rna.functions     # Blender's collapsible sub-panel (4.1+)
+        return self, self
+
+
+def test_panel_settings_and_menu_follow_blenders_conventions(scene):
+    from triflow.triflow_addon import operators, panel, props
+    drawn = []
+    panel.TRIFLOW_PT_main.draw(type("P", (), {"layout": _Layout(drawn)})(), bpy.context)
+    settings = [p.identifier for p in props.TriflowSettings.bl_rna.properties if p.identifier not in ("rna_type", "name")]
+    assert set(drawn) == set(settings)                          # every setting is on the panel
+    rnas = [props.TriflowSettings.bl_rna] + [getattr(bpy.ops.triflow, c.bl_idname.split(".")[1]).get_rna_type()
+                                            for c in operators.CLASSES]
+    for rna in rnas:
+        for p in rna.properties:
+            if p.identifier not in ("rna_type", "name"):                # Blender's own
+                assert p.description, f"{rna.identifier}.{p.identifier} has no description"
+    assert panel.object_menu in bpy.types.VIEW3D_MT_object._dyn_ui_initialize()

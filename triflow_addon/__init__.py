@@ -29,9 +29,11 @@ def register():
     for c in CLASSES:
         bpy.utils.register_class(c)
     bpy.types.Scene.triflow = bpy.props.PointerProperty(type=props.TriflowSettings)
+    bpy.types.VIEW3D_MT_object.append(panel.object_menu)
 
 
 def unregister():
+    bpy.types.VIEW3D_MT_object.remove(panel.object_menu)
     del bpy.types.Scene.triflow
     for c in reversed(CLASSES):
         bpy.utils.unregister_class(c)

@@ -259,8 +259,10 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
     # second); a new face count, seed or resolution goes through the panel again
     lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
-    join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
-    mark_sharp: BoolProperty(name="Smooth by Angle", default=True)
+    join_quads: BoolProperty(name="Join Triangles into Quads", default=True,
+                             description="Join the result's triangle pairs into quads (within 40°)")
+    mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
+                             description="Smooth shading with sharp edges above the panel's angle")
 
     def setting(self, context, name):
         """The operator's value once set (redo panel, invoke), else the scene's."""

@@ -8,6 +8,15 @@ from __future__ import annotations
 import bpy
 
 
+def object_menu(self, context):
+    """The operators in 3D view → Object (so that F3 search finds them)."""
+    layout = self.layout
+    layout.separator()
+    layout.operator("triflow.retopologize", icon="MOD_REMESH")
+    layout.operator("triflow.generate_lods", icon="MOD_DECIM")
+    layout.operator("triflow.transfer_topology", icon="MOD_DATA_TRANSFER")
+
+
 class TRIFLOW_PT_main(bpy.types.Panel):
     bl_label = "TriFlow"
     bl_idname = "TRIFLOW_PT_main"
@@ -23,14 +32,12 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         col.prop(s, "resolution")
         col.prop(s, "device")
         col.prop(s, "seed")
-        box = col.box()
-        box.prop(s, "show_advanced", icon="TRIA_DOWN" if s.show_advanced else "TRIA_RIGHT", emboss=False)
-        if s.show_advanced:
-            box.prop(s, "tau")
-            box.prop(s, "lambda_t")
-            box.prop(s, "tolerance")
-            box.prop(s, "steps")
-            box.prop(s, "views")
+        # open or closed per region and window, not saved in the user's .blend
+        header, body = col.panel("TRIFLOW_PT_advanced", default_closed=True)
+        header.label(text="Advanced")
+        if body is not None:
+            for name in ("tau", "lambda_t", "tolerance", "steps", "views"):
+                body.prop(s, name)
         out = col.box()
         out.label(text="Output")
         out.prop(s, "one_sheet")

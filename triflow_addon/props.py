@@ -28,12 +28,15 @@ DEVICE_ITEMS = [
 class TriflowSettings(bpy.types.PropertyGroup):
     faces: IntProperty(name="Target Faces", default=DEFAULTS["faces"], min=4, soft_max=50000,
                        description="Triangle count the model is asked for")
-    quad_ratio: FloatProperty(name="Quad Ratio", default=DEFAULTS["quad_ratio"], min=0.0, max=1.0)
+    quad_ratio: FloatProperty(name="Quad Ratio", default=DEFAULTS["quad_ratio"], min=0.0, max=1.0,
+                              description="How much of the result the model lays out as quads "
+                                          "(triangle pairs), from 0 (triangles) to 1")
     resolution: IntProperty(name="Resolution", default=DEFAULTS["resolution"], min=64, max=512,
                             description="Extraction grid (voxels per side)")
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
                          description="Where the networks run (Auto: the preferences' Default Device)")
-    seed: IntProperty(name="Seed", default=DEFAULTS["seed"], min=0)
+    seed: IntProperty(name="Seed", default=DEFAULTS["seed"], min=0,
+                      description="The sampled field's random seed: the same seed gives the same mesh")
     tau: FloatProperty(name="τ (root threshold)", default=DEFAULTS["tau"], min=0.05, max=4.0,
                        description="Root threshold in voxels")
     lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0,
@@ -51,16 +54,19 @@ class TriflowSettings(bpy.types.PropertyGroup):
                             description="Open parts with no inside (leaves, cloth, cards) come back as "
                                         "one sheet with a boundary, facing as the input; off: as the "
                                         "closed shell the voxel band thickens them into")
-    join_quads: BoolProperty(name="Join Triangles into Quads", default=True)
+    join_quads: BoolProperty(name="Join Triangles into Quads", default=True,
+                             description="Join the result's triangle pairs into quads (within 40°)")
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
                              description="Smooth shading with sharp edges above the angle")
     sharp_angle: FloatProperty(name="Angle", default=math.radians(30.0), min=0.0, max=math.pi,
-                               subtype="ANGLE")
-    transfer_data: BoolProperty(name="Transfer UVs, Materials, Normals", default=True)
-    hide_original: BoolProperty(name="Hide Original", default=False)
+                               subtype="ANGLE", description="Edges whose faces meet above this angle are sharp")
+    transfer_data: BoolProperty(name="Transfer UVs, Materials, Normals", default=True,
+                                description="Carry the original's UVs, materials and custom normals over "
+                                            "to the result (nearest face)")
+    hide_original: BoolProperty(name="Hide Original", default=False,
+                                description="Hide the original object once its result is made")
     lod_budgets: StringProperty(name="LOD Budgets", default="6000,3000,1000",
                                 description="Comma-separated triangle caps, LOD0 first")
-    show_advanced: BoolProperty(name="Advanced", default=False)
 
 
 def options(s: TriflowSettings):
