@@ -361,3 +361,18 @@ def test_panel_settings_and_menu_follow_blenders_conventions(scene):
             if p.identifier not in ("rna_type", "name"):                # Blender's own
                 assert p.description, f"{rna.identifier}.{p.identifier} has no description"
     assert panel.object_menu in bpy.types.VIEW3D_MT_object._dyn_ui_initialize()
+
+
+def test_a_failure_while_building_leaves_nothing(scene, monkeypatch):
+    from triflow.errors import TriflowError
+    from triflow.triflow_addon import bridge
+    ob = _suzanne()
+    _select(ob)
+    n = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
+
+    def fail(*a, **k):
+        raise TriflowError("the result could not be finished")
+    monkeypatch.setattr(bridge, "finish", fail)          # after the new object and its mesh exist
+    with pytest.raises(RuntimeError, match="the result could not be finished"):
+        bpy.ops.triflow.generate_lods("INVOKE_DEFAULT")
+    assert {k: len(getattr(bpy.data, k)) for k in n} == n     # no LOD objects, meshes or collection

@@ -113,6 +113,14 @@ class _Mode:
         bpy.ops.object.mode_set(mode=self.mode)
 
 
+def _remove_new(before: dict) -> None:
+    """Remove the objects, then meshes, then collections not in ``before`` (``{kind: set}``)."""
+    for kind in ("objects", "meshes", "collections"):
+        coll = getattr(bpy.data, kind)
+        for item in [x for x in coll if x not in before[kind]]:
+            coll.remove(item)
+
+
 class _TriflowOperator:
     bl_options = {"REGISTER", "UNDO"}
     _transfer = False
@@ -156,9 +164,15 @@ class _TriflowOperator:
         return self._build(context, reqs, results)
 
     def _build(self, context, reqs, results):
+        before = {k: set(getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
         made = []
-        for r, res in zip(reqs, results):
-            made += r.build(context, res)
+        try:
+            for r, res in zip(reqs, results):
+                made += r.build(context, res)
+        except Exception as exc:            # anything made so far goes: the file stays as it was
+            _remove_new(before)
+            self.report({"ERROR"}, f"TriFlow: {exc}")
+            return {"CANCELLED"}
         for w in {str(w) for res in results for w in res.get("warnings", [])}:
             self.report({"WARNING"}, w)
         bpy.ops.object.select_all(action="DESELECT")
