@@ -9,6 +9,7 @@ exported with only the results selected.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -80,7 +81,9 @@ def _merged(objs):
 
 
 def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
-    """Retopologize the geometry of ``objs`` as one asset; returns the written paths."""
+    """Retopologize the geometry of ``objs`` as one asset; returns the written paths. The
+    results get the panel's output options (``a.join_quads``, ``a.sharp_angle``; the UVs
+    and normals of the source with ``a.transfer`` where the asset is one mesh object)."""
     from ..options import RetopoOptions
     from ..tasks import run_task
     objs = [o for o in objs if o.type in bridge.GEOMETRY_TYPES]
@@ -105,6 +108,10 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
         bridge.write_mesh(me, Vo, Fo)                     # world space: the asset's own frame
         ob = bpy.data.objects.new(name, me)
         bpy.context.scene.collection.objects.link(ob)
+        src = objs[0] if len(objs) == 1 else None        # Data Transfer matches in world space
+        bridge.finish(ob, src, quads=a.join_quads,
+                      sharp_angle=math.radians(a.sharp_angle) if a.sharp_angle >= 0 else None,
+                      transfer=a.transfer and src is not None)
         bpy.ops.object.select_all(action="DESELECT")
         ob.select_set(True)
         bpy.context.view_layer.objects.active = ob
@@ -135,6 +142,15 @@ def main(argv=None) -> int:
     p.add_argument("--format", default=".glb", help="output format for scene objects")
     p.add_argument("--sheets", choices=["one", "shell"], default="one" if R.one_sheet else "shell",
                    help="open parts (leaves, cloth, cards): one sheet with a boundary, or the closed shell")
+    p.add_argument("--per-object", action="store_true",
+                   help="each geometry object of a file (or the scene) is an asset of its own: "
+                        "<stem>_<object>_retopo.<ext>")
+    p.add_argument("--triangles", dest="join_quads", action="store_false",
+                   help="write the triangles (default: joined into quads, as the panel does)")
+    p.add_argument("--sharp-angle", type=float, default=30.0,
+                   help="smooth shading with sharp edges above this angle in degrees (-1: flat)")
+    p.add_argument("--no-transfer", dest="transfer", action="store_false",
+                   help="do not carry UVs and custom normals over (one-object assets only)")
     a = p.parse_args(argv)
     os.makedirs(a.output, exist_ok=True)
     try:
@@ -162,11 +178,16 @@ def main(argv=None) -> int:
                 objs = list(bpy.context.scene.objects)
             else:
                 objs = [bpy.context.scene.objects[src]]
-            written = run_asset(objs, stem, ext, a.output, a)
+            groups = ([(f"{stem}_{o.name}", [o]) for o in objs if o.type in bridge.GEOMETRY_TYPES]
+                      if a.per_object else [(stem, objs)])
+            if not groups:
+                raise TriflowError("no geometry in it")
+            written = [w for name, group in groups for w in run_asset(group, name, ext, a.output, a)]
             print(f"[{k + 1}/{len(jobs)}] ok     {src} → {', '.join(os.path.basename(w) for w in written)} "
                   f"({time.perf_counter() - t0:.1f} s)", flush=True)
-        except TriflowError as exc:
+        except Exception as exc:               # any failure ends this asset, never the batch
             failed += 1
-            print(f"[{k + 1}/{len(jobs)}] FAILED {src}: {exc}", flush=True)
+            why = str(exc) if isinstance(exc, TriflowError) else f"{type(exc).__name__}: {exc}"
+            print(f"[{k + 1}/{len(jobs)}] FAILED {src}: {why}", flush=True)
     print(f"batch: {len(jobs) - failed} of {len(jobs)} assets done, {failed} failed", flush=True)
     return 1 if failed else 0
