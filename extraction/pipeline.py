@@ -144,8 +144,10 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
 def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
     """The QEM, the clean-up and, where ``surface`` marks open sheets, the cut to one sheet
     (:func:`~.sheets.one_sheet`); the QEM's face counts are raised by the share of the
-    proxy's area the cut will drop and, where the cut still leaves more than
-    ``max_faces``, lowered by the excess and run again (twice at most).
+    proxy's area the cut will drop and, where the cut leaves more than ``max_faces`` (or,
+    under ``min_faces``, fewer than 95 % of it), set again from what it kept and run again
+    (twice at most). Where the cut still leaves more than the cap, the result is the shell,
+    as without the cut (a whole part left out to meet the cap costs more).
     → ``(V, F, src, label, report, faces dropped by the cut)``."""
     sheets = surface is not None and surface.sheet is not None
     if sheets:
@@ -165,7 +167,7 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
                                  max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
         Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
-        back = 0
+        back, shell = 0, len(Fc)
         if sheets:
             cut = cut_faces(to_surface(Vc), Fc, surface, voxel)
             back = int(cut.sum())
@@ -173,9 +175,25 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
             Fc, owner = split_fans(Fc, len(Vc))
             Vc, src = Vc[owner], src[kept[owner]]
         over = 0 if o.max_faces is None else len(Fc) - o.max_faces
-        if not sheets or over <= 0 or rep.reached != "cap" or attempt == 2:
+        if over > 0 and (attempt == 2 or rep.reached == "floor"):
+            break                         # the cut cannot meet the cap: the shell, as without it
+        if not back or attempt == 2 or rep.reached == "floor":
             return Vc, Fc, src, lab, rep, back
-        cap = max(4, cap - int(np.ceil(over / keep)))
+        share = max(len(Fc) / max(shell, 1), 0.1)            # what the cut kept of this shell
+        short = 0 if o.min_faces is None else int(np.ceil(0.95 * o.min_faces)) - len(Fc)
+        if over > 0:                  # still too many: collapse the shell further
+            cap = max(4, shell - int(np.ceil(over / share)))
+            least = None if least is None else min(least, cap)
+        elif short > 0 and rep.reached == "min_faces":       # too few: stop its collapses sooner
+            least = shell + int(np.ceil(short / share))
+            cap = None if cap is None else max(cap, least)
+        else:
+            return Vc, Fc, src, lab, rep, back
+    Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
+                             lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
+                             max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
+    Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+    return Vc, Fc, src, lab, rep, 0
 
 
 def densify(V, F, resolution: int = 256):

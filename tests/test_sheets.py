@@ -146,3 +146,15 @@ def test_option_is_checked():
     with pytest.raises(TriflowError, match="one_sheet must be true or false"):
         TransferOptions(one_sheet=1)
     assert sheets.one_sheet(np.zeros((0, 3)), np.zeros((0, 3), np.int64), fit.Surface(*leaf()))[1].shape == (0, 3)
+
+
+def test_budget_mode_never_leaves_a_sheet_out_for_the_cut():
+    # eight small shields: cut to one sheet where that meets the cap, else kept as shells;
+    # never a whole part left out (what dropped 2 of 8 shields of a validation mesh)
+    from triflow.retopo import retopo
+    parts = [leaf(n=3, bend=0.3) for _ in range(8)]
+    V = np.concatenate([p[0] * 0.4 + [3.0 * (k % 4), 3.0 * (k // 4), 0.0] for k, p in enumerate(parts)])
+    F = np.concatenate([p[1] + 16 * k for k, p in enumerate(parts)])
+    r = retopo(V, F, RetopoOptions.budget(len(F), resolution=128, steps=3))
+    assert len(r.F) <= len(F) and not any("left out" in w for w in r.warnings)
+    assert metrics.components(r.F) == 8
