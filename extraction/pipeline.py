@@ -22,7 +22,7 @@ from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
 from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
-from .sheets import back_share, compact, cut_faces, split_fans
+from .sheets import back_share, one_sheet
 from .sdf import SparseSDF, voxel_sdf
 from .watershed import Regions, watershed
 
@@ -169,11 +169,9 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
         Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
         back, shell = 0, len(Fc)
         if sheets:
-            cut = cut_faces(to_surface(Vc), Fc, surface, voxel)
-            back = int(cut.sum())
-            Vc, Fc, kept = compact(Vc, Fc[~cut])
-            Fc, owner = split_fans(Fc, len(Vc))
-            Vc, src = Vc[owner], src[kept[owner]]
+            _, Fs, kept = one_sheet(to_surface(Vc), Fc, surface, voxel)
+            back = len(Fc) - len(Fs)
+            Vc, Fc, src = Vc[kept], Fs, src[kept]
         over = 0 if o.max_faces is None else len(Fc) - o.max_faces
         if over > 0 and (attempt == 2 or rep.reached == "floor"):
             break                         # the cut cannot meet the cap: the shell, as without it
