@@ -171,9 +171,10 @@ def test_transfer_keeps_the_guides_uvs(scene, monkeypatch):
 
 @pytest.mark.parametrize("case", ["nothing", "camera", "empty mesh", "degenerate mesh", "bad budgets"])
 def test_errors_leave_the_scene_unchanged(scene, case):
-    if case == "camera":
+    if case == "camera":                     # with geometry beside it (alone, poll greys the button out)
+        ob = _suzanne()
         bpy.ops.object.camera_add()
-        _select(bpy.context.active_object)
+        _select(bpy.context.active_object, ob)
         match = "not geometry"
     elif case == "empty mesh":
         me = bpy.data.meshes.new("void")
@@ -195,7 +196,7 @@ def test_errors_leave_the_scene_unchanged(scene, case):
         match = "LOD budgets must be"
     else:
         bpy.ops.object.select_all(action="DESELECT")
-        match = "nothing selected"
+        match = "select one or more objects with geometry"       # the poll message
     names = sorted(o.name for o in bpy.data.objects)
     meshes = len(bpy.data.meshes)
     op = bpy.ops.triflow.generate_lods if case == "bad budgets" else bpy.ops.triflow.retopologize
