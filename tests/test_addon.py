@@ -354,8 +354,12 @@ def test_panel_settings_and_menu_follow_blenders_conventions(scene):
     drawn = []
     panel.TRIFLOW_PT_main.draw(type("P", (), {"layout": _Layout(drawn)})(), bpy.context)
     settings = [p.identifier for p in props.TriflowSettings.bl_rna.properties if p.identifier not in ("rna_type", "name")]
-    assert set(drawn) == set(settings)                          # every setting is on the panel
-    rnas = [props.TriflowSettings.bl_rna] + [getattr(bpy.ops.triflow, c.bl_idname.split(".")[1]).get_rna_type()
+    assert set(drawn) == set(settings) | {"device"}             # every setting is on the panel
+    # the device is this machine's, not the scene's: on the window manager, which no .blend saves
+    assert "device" not in props.TriflowSettings.bl_rna.properties
+    assert bpy.context.window_manager.triflow.device == "AUTO"
+    assert [item[3] for item in props.DEVICE_ITEMS] == list(range(len(props.DEVICE_ITEMS)))
+    rnas = [props.TriflowSettings.bl_rna, props.TriflowSession.bl_rna] + [getattr(bpy.ops.triflow, c.bl_idname.split(".")[1]).get_rna_type()
                                             for c in operators.CLASSES]
     for rna in rnas:
         for p in rna.properties:

@@ -13,7 +13,8 @@ import bpy
 
 from . import operators, panel, prefs, props
 
-CLASSES = (props.TriflowSettings, prefs.TriflowPreferences, *operators.CLASSES, panel.TRIFLOW_PT_main)
+CLASSES = (props.TriflowSettings, props.TriflowSession, prefs.TriflowPreferences, *operators.CLASSES,
+           panel.TRIFLOW_PT_main)
 
 
 def _cache_dirs():
@@ -29,11 +30,13 @@ def register():
     for c in CLASSES:
         bpy.utils.register_class(c)
     bpy.types.Scene.triflow = bpy.props.PointerProperty(type=props.TriflowSettings)
+    bpy.types.WindowManager.triflow = bpy.props.PointerProperty(type=props.TriflowSession)
     bpy.types.VIEW3D_MT_object.append(panel.object_menu)
 
 
 def unregister():
     bpy.types.VIEW3D_MT_object.remove(panel.object_menu)
+    del bpy.types.WindowManager.triflow
     del bpy.types.Scene.triflow
     for c in reversed(CLASSES):
         bpy.utils.unregister_class(c)

@@ -35,7 +35,7 @@ _REUSE: dict = {}
 
 def _common(context):
     """The panel's options with the preferences' weights folder and default device."""
-    o = props.options(context.scene.triflow)
+    o = props.options(context.scene.triflow, getattr(context.window_manager, "triflow", None))
     pr = prefs.get(context)
     if pr is not None and pr.weights:
         o = o.replace(weights=bpy.path.abspath(pr.weights))

@@ -30,7 +30,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         col.prop(s, "faces")
         col.prop(s, "quad_ratio", slider=True)
         col.prop(s, "resolution")
-        col.prop(s, "device")
+        col.prop(context.window_manager.triflow, "device")
         col.prop(s, "seed")
         # open or closed per region and window, not saved in the user's .blend
         header, body = col.panel("TRIFLOW_PT_advanced", default_closed=True)

@@ -17,12 +17,23 @@ from ..options import DEFAULTS
 #: never loads torch). CPU is the bundled numpy runtime; a GPU needs a torch built with
 #: it, in Blender's Python or in the External Python of the preferences; a job asked for
 #: a GPU that is not there fails with a message that says so.
+#: Each item's number is fixed (the preferences store it): a new device goes at a new
+#: number, so saved preferences never come back as another device.
 DEVICE_ITEMS = [
-    ("AUTO", "Auto", "A GPU where a torch with CUDA or MPS is installed, else the CPU"),
-    ("CPU", "CPU", "The processor (the bundled runtime, no torch needed)"),
-    ("CUDA", "CUDA", "NVIDIA GPU (needs a CUDA torch: see External Python in the preferences)"),
-    ("MPS", "MPS", "Apple GPU (needs torch in Blender's Python or the External Python)"),
+    ("AUTO", "Auto", "A GPU where a torch with CUDA or MPS is installed, else the CPU", 0),
+    ("CPU", "CPU", "The processor (the bundled runtime, no torch needed)", 1),
+    ("CUDA", "CUDA", "NVIDIA GPU (needs a CUDA torch: see External Python in the preferences)", 2),
+    ("MPS", "MPS", "Apple GPU (needs torch in Blender's Python or the External Python)", 3),
 ]
+
+
+class TriflowSession(bpy.types.PropertyGroup):
+    """What belongs to this artist's session, not to the scene (on the window manager, which
+    is not saved into .blend files): the device of this machine."""
+
+    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
+                         description="Where the networks run on this machine (Auto: the preferences' "
+                                     "Default Device); not saved in the .blend")
 
 
 class TriflowSettings(bpy.types.PropertyGroup):
@@ -33,8 +44,6 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                           "(triangle pairs), from 0 (triangles) to 1")
     resolution: IntProperty(name="Resolution", default=DEFAULTS["resolution"], min=64, max=512,
                             description="Extraction grid (voxels per side)")
-    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="AUTO",
-                         description="Where the networks run (Auto: the preferences' Default Device)")
     seed: IntProperty(name="Seed", default=DEFAULTS["seed"], min=0,
                       description="The sampled field's random seed: the same seed gives the same mesh")
     tau: FloatProperty(name="τ (root threshold)", default=DEFAULTS["tau"], min=0.05, max=4.0,
@@ -69,11 +78,13 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                 description="Comma-separated triangle caps, LOD0 first")
 
 
-def options(s: TriflowSettings):
-    """The panel's :class:`~triflow.options.RetopoOptions` (0 in a field: the default)."""
+def options(s: TriflowSettings, session: TriflowSession | None = None):
+    """The panel's :class:`~triflow.options.RetopoOptions` (0 in a field: the default), on
+    ``session``'s device (none: Auto)."""
     from ..options import RetopoOptions
     return RetopoOptions(faces=int(s.faces), quad_ratio=float(s.quad_ratio), resolution=int(s.resolution),
-                         device=s.device.lower(), seed=int(s.seed), tau=float(s.tau),
+                         device=session.device.lower() if session is not None else "auto", seed=int(s.seed),
+                         tau=float(s.tau),
                          lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
                          up="z",                                  # Blender's world is z-up
                          tolerance=float(s.tolerance) or None, one_sheet=bool(s.one_sheet))
