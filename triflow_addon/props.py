@@ -38,7 +38,9 @@ class TriflowSession(bpy.types.PropertyGroup):
 
 class TriflowSettings(bpy.types.PropertyGroup):
     faces: IntProperty(name="Target Faces", default=DEFAULTS["faces"], min=4, soft_max=50000,
-                       description="Triangle count the model is asked for")
+                       description="Triangles the result is matched to (90–100 %) and capped at; with "
+                                   "Join Triangles into Quads on, Blender's statistics then show fewer "
+                                   "faces (each joined pair is one quad)")
     quad_ratio: FloatProperty(name="Quad Ratio", default=DEFAULTS["quad_ratio"], min=0.0, max=1.0,
                               description="How much of the result the model lays out as quads "
                                           "(triangle pairs), from 0 (triangles) to 1")
