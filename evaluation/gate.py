@@ -60,14 +60,15 @@ def reconstruct(vae, coords, sdf, nvf, resolution: int, size: int, margin: int) 
     core holds it, as if the whole band had been run at once)."""
     import torch
 
+    from ..extraction.sdf import linear_keys
     from ..training.crops import crop, windows
     from ..training.train import crop_batch
 
     s = {"coords": np.asarray(coords), "sdf": np.asarray(sdf, np.float32), "nvf": np.asarray(nvf, np.float32)}
     R = int(resolution)
-    key = lambda c: (c[:, 0].astype(np.int64) * R + c[:, 1]) * R + c[:, 2]     # noqa: E731
-    order = np.argsort(key(s["coords"]))
-    sorted_keys = key(s["coords"])[order]
+    keys = linear_keys(s["coords"].astype(np.int64), R)
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
     out = np.full((len(coords), 3), np.nan)
     with torch.no_grad():
         for o in windows(s["coords"], R, size, margin):
@@ -78,7 +79,7 @@ def reconstruct(vae, coords, sdf, nvf, resolution: int, size: int, margin: int) 
             mean, _, h, pyr = vae.encode(x)
             d, sq = vae.decode(h.with_feats(mean), pyr, x.feats[:, 4])
             t = (d * (sq ** 2)[:, None])[mask].numpy()
-            at = order[np.searchsorted(sorted_keys, key(x.coords[mask][:, 1:].numpy()))]
+            at = order[np.searchsorted(sorted_keys, linear_keys(x.coords[mask][:, 1:].numpy(), R))]
             out[at] = t
     return out
 

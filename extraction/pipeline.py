@@ -161,12 +161,15 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
     def scaled(n):
         return None if n is None else max(4, int(round(n / keep)))
 
-    cap, least = scaled(o.max_faces), scaled(o.min_faces)
-    for attempt in range(3):
+    def collapse(cap, least):
         Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
                                  max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
-        Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
+        return (*stage("cleanup", clean_mesh, Vq, Fq), lab, rep)
+
+    cap, least = scaled(o.max_faces), scaled(o.min_faces)
+    for attempt in range(3):
+        Vc, Fc, src, lab, rep = collapse(cap, least)
         back, shell = 0, len(Fc)
         if sheets:
             _, Fs, kept = one_sheet(to_surface(Vc), Fc, surface, voxel)
@@ -187,11 +190,7 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
             cap = None if cap is None else max(cap, least)
         else:
             return Vc, Fc, src, lab, rep, back
-    Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
-                             lambda_t=o.lambda_t, max_faces=o.max_faces, min_faces=o.min_faces,
-                             max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
-    Vc, Fc, src = stage("cleanup", clean_mesh, Vq, Fq)
-    return Vc, Fc, src, lab, rep, 0
+    return (*collapse(o.max_faces, o.min_faces), 0)
 
 
 def densify(V, F, resolution: int = 256):

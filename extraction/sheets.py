@@ -119,17 +119,17 @@ def one_sheet(V, F, surface, voxel: float = 1.0):
     """
     F = np.asarray(F, np.int64)
     Vc, Fc, src = compact(V, F[~cut_faces(V, F, surface, voxel)])
-    Fs, owner = split_fans(Fc, len(Vc))
+    Fs, owner = split_fans(Fc)
     return Vc[owner], Fs, src[owner]
 
 
-def split_fans(F, n: int):
+def split_fans(F):
     """``(F', owner)``: ``F (m,3)`` with each vertex whose faces form several fans (two
     cut faces meeting at a corner only) given one copy per fan, so that every vertex is
     manifold; ``owner (n',) int64`` is the vertex each copy stands for (in order: a mesh
     with nothing to split comes back as it was).
 
-    >>> F2, owner = split_fans(np.array([[0, 1, 2], [0, 3, 4]]), 5)     # a bow tie at 0
+    >>> F2, owner = split_fans(np.array([[0, 1, 2], [0, 3, 4]]))     # a bow tie at 0
     >>> F2.tolist(), owner.tolist()
     ([[0, 2, 3], [1, 4, 5]], [0, 0, 1, 2, 3, 4])
     """
