@@ -64,6 +64,14 @@ REACH = 1.5
 #: ... 2.5 for an exact one: a sharp tip that marching cubes rounds twice (the dense input,
 #: then the proxy of it) leaves the proxy up to ~2 voxels short of its vertex.
 EXACT_REACH = 2.5
+#: What ``faces`` and ``max_faces`` count: triangles (the networks' and the CLI's unit), or
+#: the polygons once triangle pairs are joined into quads (:mod:`~.extraction.quads`; what
+#: Blender's statistics show with the panel's *Join Triangles into Quads* on).
+COUNTS = ("triangles", "polygons")
+#: The panel's first Target Faces, in polygons: about what the 2,000 triangles of
+#: ``RetopoOptions.faces`` show once joined, and inside the triangle counts the bundled
+#: networks learned at the default quad ratio.
+PANEL_FACES = 1500
 
 
 def _is_int(x) -> bool:
@@ -157,7 +165,14 @@ class RetopoOptions:
     it trusts the field's targets: :data:`SETTLE`, :data:`REACH`; :meth:`exact` for an exact
     field); ``up`` is the input's up axis; ``one_sheet``: open parts of the input (a leaf,
     a cloth, a card), which the band thickens into shells, come back as one sheet with a
-    boundary, wound as the input (:mod:`~.extraction.sheets`), not as the closed shell."""
+    boundary, wound as the input (:mod:`~.extraction.sheets`), not as the closed shell.
+
+    ``count`` (:data:`COUNTS`) is what ``faces`` and ``max_faces`` count; with
+    ``"polygons"`` the model is conditioned on the triangles that many polygons take at
+    the asked quad ratio, and the cap and the match hold for the joined result (each
+    re-extraction of the one field, :func:`~.retopo.retopo`). ``condition``: the triangle
+    count the model is conditioned on instead (``None``: from ``faces``), so that a redo
+    with a new budget re-extracts the field already sampled."""
 
     faces: int = 2000
     max_faces: int | None = None
@@ -177,9 +192,14 @@ class RetopoOptions:
     settle: float = SETTLE
     reach: float = REACH
     one_sheet: bool = True
+    count: str = "triangles"
+    condition: int | None = None
 
     def __post_init__(self):
         check_faces("faces", self.faces)
+        check_faces("condition", self.condition, optional=True)
+        if not isinstance(self.count, str) or self.count not in COUNTS:
+            raise TriflowError(f"count must be 'triangles' or 'polygons', got {self.count!r}")
         if not _is_number(self.quad_ratio) or not 0.0 <= self.quad_ratio <= 1.0:
             raise TriflowError(f"quad ratio must lie in [0, 1], got {self.quad_ratio!r}")
         if self.steps is not None and (not _is_int(self.steps) or not 1 <= self.steps <= 1000):
@@ -200,6 +220,17 @@ class RetopoOptions:
     def budget(cls, faces: int, **options) -> "RetopoOptions":
         """The panel's mode: ``faces`` is a target (matched to 90–100 %) and a hard cap."""
         return cls(faces=faces, **options).as_budget()
+
+    @property
+    def conditioned_on(self) -> int:
+        """The triangle count the model is conditioned on: ``condition``, else ``faces``
+        (counting triangles) or the triangles ``faces`` polygons take at ``quad_ratio``
+        (``quads / (quads + triangles)``: a mesh of P polygons has P·(1 + ratio) triangles)."""
+        if self.condition is not None:
+            return self.condition
+        if self.count == "triangles":
+            return self.faces
+        return max(4, int(round(self.faces * (1.0 + self.quad_ratio))))
 
     def exact(self) -> "RetopoOptions":
         """These options with the extraction trusting the targets as an exact field's

@@ -17,6 +17,7 @@ from .errors import TriflowError
 from .extraction.meshin import Frame, check_mesh
 from .extraction.fit import fit_surface, input_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
+from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .options import ExtractOptions, RetopoOptions, check_faces
 
@@ -28,14 +29,18 @@ class Retopo:
     extraction: Extraction
     warnings: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    pairs: np.ndarray | None = None      # (k,2) faces joined into quads, where counting polygons
 
 
-def range_warning(models, faces: int) -> list[str]:
-    """A warning when ``faces`` is outside the face counts the model was trained on."""
+def range_warning(models, o: RetopoOptions) -> list[str]:
+    """A warning when the triangles ``o`` conditions the model on are outside the counts it
+    was trained on."""
     lo, hi = models.faces_range
-    if lo <= faces <= hi:
+    tris = o.conditioned_on
+    if lo <= tris <= hi:
         return []
-    return [f"{faces} faces is outside the range the model was trained on ({lo}–{hi}); "
+    asked = f"{tris} triangles" if o.count == "triangles" else f"{o.faces} faces ({tris} triangles)"
+    return [f"{asked} is outside the range the model was trained on ({lo}–{hi} triangles); "
             f"the result may not follow it"]
 
 
@@ -74,9 +79,10 @@ def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
 
 def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None,
          progress=None) -> list[Retopo]:
-    """One mesh per triangle budget in ``budgets``: each sampled for its own face count
-    and capped at it (the options' ``faces``, ``max_faces`` and ``match_faces`` are the
-    budget's; the rest as in :func:`retopo`), all reusing the two band SDFs and the proxy."""
+    """One mesh per budget in ``budgets`` (counting what the options' ``count`` says): each
+    sampled for its own face count and capped at it (the options' ``faces``, ``max_faces``,
+    ``match_faces`` and ``condition`` are the budget's; the rest as in :func:`retopo`), all
+    reusing the two band SDFs and the proxy."""
     from .model.generate import load_models, predict_nvf
 
     o = options
@@ -99,12 +105,13 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     for k, b in enumerate(budgets):
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
-        grid = predict_nvf(models, sdf_m, b, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
+        ob = o.replace(faces=b, max_faces=b, match_faces=False, condition=None)
+        grid = predict_nvf(models, sdf_m, ob.conditioned_on, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
                            o.temperature, o.views)
-        ex, fit_warn = _fit(V, F, sdf_e, grid, proxy, surface, b, o, max_faces=b, match=False, progress=None)
-        warn = range_warning(models, b) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
+        ex, fit_warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, ob, progress=None)
+        warn = range_warning(models, ob) + (thin_warning(sdf_e) if k == 0 else []) + fit_warn
         ex.V = from_y_up(ex.V, o.up)
-        out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}))
+        out.append(Retopo(ex.V, ex.F, ex, warn, {"total": time.perf_counter() - t0, **ex.timings}, pairs))
         progress(f"LOD{k}", 1.0)
     return out
 
@@ -219,6 +226,75 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     return ex, warn
 
 
+#: counting polygons under a cap, the joined result is aimed at POLYGON_AIM of the budget
+#: and re-extracted (the one field, a new triangle target) until within POLYGON_BAND–1 of
+#: it, at most POLYGON_ROUNDS extractions
+POLYGON_AIM = 0.975
+POLYGON_BAND = 0.95
+POLYGON_ROUNDS = 6
+
+
+def _next_target(tried, aim, under, over):
+    """The next triangle target after ``tried`` (``[(tris, polygons), …]``, in order): by
+    the secant through the last two (the first step scales by how far the polygons
+    missed ``aim``), kept between the largest target known to land under the cap and the
+    smallest over it (``under``, ``over``: ``(tris, polygons)`` or ``None``) and at least
+    ``aim`` (a mesh has no fewer triangles than polygons)."""
+    (t1, n1) = tried[-1]
+    if len(tried) > 1 and tried[-2][1] != n1:
+        t0, n0 = tried[-2]
+        t = t1 + (aim - n1) * (t1 - t0) / (n1 - n0)
+    else:
+        t = t1 * aim / max(n1, 1)
+    lo = under[0] + 1 if under else aim
+    hi = over[0] - 1 if over else np.inf
+    return int(round(min(max(t, lo), hi)))
+
+
+def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):
+    """:func:`_fit` for ``o``'s face count as ``o.count`` counts it → ``(Extraction,
+    warnings, pairs)``; ``pairs`` (:func:`~.extraction.quads.join_quads`) only where
+    counting polygons. Counting polygons under a cap, the triangle target starts at the
+    condition's and moves by :func:`_next_target` (each fewer triangle also joins fewer
+    pairs: the polygons fall by a third of the triangles, measured in docs/development.md);
+    the result within the cap nearest
+    :data:`POLYGON_AIM` of the budget is kept, and where none is, the one extracted for as
+    many triangles as the cap allows polygons (which cannot join into more)."""
+    fit = lambda tris, cap: _fit(V, F, sdf_e, grid, proxy, surface, tris, o, max_faces=cap,  # noqa: E731
+                                 match=o.match_faces, progress=progress)
+    if o.count == "triangles":
+        return (*fit(o.faces, o.max_faces), None)
+    if o.max_faces is None:
+        ex, warn = fit(o.conditioned_on, None)
+        return ex, warn, join_quads(ex.V, ex.F)
+    target = min(o.faces, o.max_faces)
+    aim, tris, best, under, over, tried = POLYGON_AIM * target, o.conditioned_on, None, None, None, []
+
+    def attempt(tris):
+        ex, warn = fit(tris, max(4, int(round(tris * o.max_faces / o.faces))))
+        pairs = join_quads(ex.V, ex.F)
+        n = len(ex.F) - len(pairs)
+        return (n > o.max_faces, abs(n - aim)), ex, warn, pairs, n
+
+    for _ in range(POLYGON_ROUNDS):
+        *run, n = attempt(tris)
+        tried.append((tris, n))
+        best = run if best is None or run[0] < best[0] else best
+        if POLYGON_BAND * target <= n <= o.max_faces:
+            break
+        if n > o.max_faces:
+            over = (tris, n) if over is None or tris < over[0] else over
+        else:
+            under = (tris, n) if under is None or tris > under[0] else under
+        nxt = _next_target(tried, aim, under, over)
+        if nxt in [t for t, _ in tried] or (under and over and over[0] - under[0] <= 1):
+            break
+        tris = nxt
+    if best[0][0]:                  # none within the cap: as many triangles as the cap allows polygons
+        best = attempt(o.max_faces)[:4]
+    return tuple(best[1:])
+
+
 def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: dict | None = None,
            nvf=None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
@@ -229,7 +305,8 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
 
     ``reuse`` (a dict the caller keeps) holds the sampled field, the extraction band, the
     proxy and the fit's surface of the last call; a call with the same input and conditions only
-    re-extracts (a new λ_t or cap takes a second).
+    re-extracts (a new λ_t or cap takes a second). One read back by :func:`load_reuse` holds
+    the field alone: the band and proxy are made again, the networks not run.
 
     ``match_faces``: when the field implies fewer than 90 % of ``faces``, re-extract the
     same field with larger root thresholds (2τ, 4τ, … up to 4 voxels: more roots, more
@@ -257,42 +334,79 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     world): a z-up input is turned y-up for the whole pipeline (:func:`y_up`) and the
     result turned back."""
     import hashlib
+    import json
 
     from .model.generate import load_models, predict_nvf
 
     o = options
-    opts = dict(max_faces=o.max_faces, match=o.match_faces, progress=progress)
     V, F = check_mesh(V, F)
     V = y_up(V, o.up)
     timings, warnings = {}, []
     stage = stager(timings, progress)
 
-    key = (hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes()).hexdigest(),
-           o.faces, o.quad_ratio, o.steps, o.seed, o.resolution, str(o.weights), str(o.device), o.temperature,
-           o.views, o.one_sheet, None if nvf is None else id(nvf))
-    if reuse is not None and reuse.get("key") == key:
+    key = json.dumps([hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes())
+                      .hexdigest(), o.conditioned_on, o.quad_ratio, o.steps, o.seed, o.resolution, str(o.weights),
+                      str(o.device), o.temperature, o.views, o.one_sheet, None if nvf is None else id(nvf)])
+    cached = reuse is not None and reuse.get("key") == key
+    if cached and "sdf_e" in reuse:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
-        ex, warn = _fit(V, F, sdf_e, grid, proxy, reuse["surface"], o.faces, o, **opts)
+        ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, reuse["surface"], o, progress=progress)
         ex.V = from_y_up(ex.V, o.up)
-        return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings))
-    models = models or stage("load", load_models, o.weights, o.device)
-    warnings += range_warning(models, o.faces)
+        return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings), pairs)
     used = V[np.unique(F)]
-    field_res = getattr(nvf, "resolution", None) or models.resolution
-    sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, field_res), open_sheets=o.one_sheet)
-    gen = np.random.default_rng(o.seed)
-    grid = (stage("model", predict_nvf, models, sdf_m, o.faces, o.quad_ratio, o.steps, gen, o.temperature,
-                  o.views)
-            if nvf is None else stage("model", nvf, sdf_m))
+    if cached:                           # the field alone (load_reuse): the band and proxy again
+        grid, warnings, sdf_m = reuse["grid"], list(reuse["warnings"]), None
+    else:
+        models = models or stage("load", load_models, o.weights, o.device)
+        warnings += range_warning(models, o)
+        field_res = getattr(nvf, "resolution", None) or models.resolution
+        sdf_m = stage("sdf (model)", voxel_sdf, V, F, frame=Frame.fit(used, field_res), open_sheets=o.one_sheet)
+        gen = np.random.default_rng(o.seed)
+        grid = (stage("model", predict_nvf, models, sdf_m, o.conditioned_on, o.quad_ratio, o.steps, gen,
+                      o.temperature, o.views)
+                if nvf is None else stage("model", nvf, sdf_m))
     # the field's grid may be the extraction's (an exact field at 256³): its band is the same band
-    sdf_e = (stage("sdf", lambda: sdf_m) if field_res == o.resolution
+    sdf_e = (stage("sdf", lambda: sdf_m) if sdf_m is not None and sdf_m.frame.resolution == o.resolution
              else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet))
-    warnings += thin_warning(sdf_e)
+    if not cached:
+        warnings += thin_warning(sdf_e)
     proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet)
-    ex, warn = _fit(V, F, sdf_e, grid, proxy, surface, o.faces, o, **opts)
+    ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, o, progress=progress)
     if reuse is not None:
         reuse.clear()
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, surface=surface, warnings=list(warnings))
     timings.update(ex.timings)
     ex.V = from_y_up(ex.V, o.up)
-    return Retopo(ex.V, ex.F, ex, warnings + warn, timings)
+    return Retopo(ex.V, ex.F, ex, warnings + warn, timings, pairs)
+
+
+def save_reuse(reuse: dict, path: str) -> None:
+    """Write the sampled field of ``reuse`` (:func:`retopo`'s) to the ``.npz`` file ``path``
+    (atomically; a few MB): what a redo in another process needs not to run the networks."""
+    import os
+    import tempfile
+    g = reuse["grid"]
+    arrays = dict(key=np.array(reuse["key"]), warnings=np.array(reuse["warnings"], dtype=str),
+                  coords=g.coords, targets=g.targets, centre=g.frame.centre,
+                  scale=np.array(g.frame.scale), resolution=np.array(g.frame.resolution))
+    if g.ids is not None:
+        arrays["ids"] = g.ids
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".npz.tmp")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def load_reuse(path: str) -> dict:
+    """The ``reuse`` dict that :func:`save_reuse` wrote to ``path`` (the field alone); an
+    empty one where there is no such file or it cannot be read (the field is sampled again)."""
+    from .extraction.field import NVFGrid
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            frame = Frame(centre=z["centre"], scale=float(z["scale"]), resolution=int(z["resolution"]))
+            grid = NVFGrid(z["coords"], z["targets"], frame, z["ids"] if "ids" in z.files else None)
+            return {"key": str(z["key"]), "grid": grid, "warnings": [str(w) for w in z["warnings"]]}
+    except (OSError, ValueError, KeyError):
+        return {}

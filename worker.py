@@ -7,8 +7,11 @@ basename from the directory above it.
 
 Data form, all files in ``JOBDIR``:
 
-* in: ``request.json`` ``{"kind": str, "params": {...}}`` and ``input.npz`` (the job's
-  arrays: world-space ``V (n,3) float64``, ``F (m,3) int64``, see :mod:`triflow.tasks`);
+* in: ``request.json`` ``{"kind": str, "params": {...}, "field": path or null}`` and
+  ``input.npz`` (the job's arrays: world-space ``V (n,3) float64``, ``F (m,3) int64``, see
+  :mod:`triflow.tasks`); a retopo job's ``field`` file (:func:`triflow.retopo.save_reuse`)
+  is read where it exists (a field sampled for the same input and conditions is not
+  sampled again) and written once the job is done;
 * ``progress.jsonl``: one flushed JSON line per progress call,
   ``{"stage": str, "fraction": float, "time": unix seconds}``;
 * ``output.npz``: the result arrays, written to a temporary name in ``JOBDIR`` and
@@ -45,9 +48,12 @@ if not __package__:
     run_task = importlib.import_module(_pkg.__name__ + ".tasks").run_task
     TriflowError = importlib.import_module(_pkg.__name__ + ".errors").TriflowError
     set_threads = importlib.import_module(_pkg.__name__ + ".model.generate").set_threads
+    _retopo = importlib.import_module(_pkg.__name__ + ".retopo")
+    load_reuse, save_reuse = _retopo.load_reuse, _retopo.save_reuse
 else:
     from .errors import TriflowError
     from .model.generate import set_threads
+    from .retopo import load_reuse, save_reuse
     from .tasks import run_task
 
 import numpy as np
@@ -85,10 +91,15 @@ def run(jobdir: str) -> int:
             if crash_hook:
                 os._exit(3)
 
+        field = req.get("field")
+        reuse = load_reuse(field) if field and req["kind"] == "retopo" else None
         try:
-            out = run_task(req["kind"], req.get("params") or {}, arrays, progress)
+            out = run_task(req["kind"], req.get("params") or {}, arrays, progress,
+                           **({"reuse": reuse} if reuse is not None else {}))
         finally:
             log.close()
+        if reuse:
+            save_reuse(reuse, field)
         fd, tmp = tempfile.mkstemp(dir=jobdir, prefix=".output-", suffix=".npz.tmp")
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **out)

@@ -57,12 +57,17 @@ class Fitted:
     rounds: int
 
 
-def match_quads(V, F, max_dihedral: float = 10.0) -> np.ndarray:
+def match_quads(V, F, max_dihedral: float = 10.0, max_corner: float | None = None) -> np.ndarray:
     """Pairs ``(k,2) int64`` of adjacent faces of ``V (n,3)``, ``F (m,3)`` that form convex
-    quads whose triangles meet within ``max_dihedral`` degrees: as many as possible,
-    then the squarest (the matching :func:`.metrics.quad_ratio` counts at 5°)."""
+    quads whose triangles meet within ``max_dihedral`` degrees (and, given ``max_corner``,
+    whose corners are all within 90° ± it): as many as possible, then the squarest (the
+    matching :func:`.metrics.quad_ratio` counts at 5°)."""
+    convex = 185.0 if max_corner is None else 90.0 + float(max_corner)
     pairs, quality = _quad_candidates(np.asarray(V, np.float64), np.asarray(F, np.int64),
-                                      float(max_dihedral), 185.0)
+                                      float(max_dihedral), convex)
+    if max_corner is not None:          # quality is 1 − (the worst corner's distance from 90°) / 180°
+        keep = quality >= 1.0 - float(max_corner) / 180.0 - 1e-12
+        pairs, quality = pairs[keep], quality[keep]
     return pairs[_max_matching(len(F), pairs, quality)] if len(pairs) else pairs
 
 

@@ -138,13 +138,16 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
     assert old_mesh not in bpy.data.meshes or bpy.data.meshes[old_mesh].users > 0
 
 
-def test_transfer_keeps_the_guides_uvs(scene, monkeypatch):
+@pytest.mark.parametrize("quads", [False, True])
+def test_transfer_keeps_the_guides_uvs(scene, monkeypatch, quads):
+    """The guide's own mesh, moved: triangles, or quads (its polygons come back whole)."""
     bpy.ops.mesh.primitive_cube_add(size=2.0)
     guide = bpy.context.active_object
     guide.name = "cage"
-    bpy.ops.object.mode_set(mode="EDIT")
-    bpy.ops.mesh.quads_convert_to_tris()
-    bpy.ops.object.mode_set(mode="OBJECT")
+    if not quads:
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.quads_convert_to_tris()
+        bpy.ops.object.mode_set(mode="OBJECT")
     uv = np.empty(2 * len(guide.data.loops))
     guide.data.uv_layers[0].data.foreach_get("uv", uv)
     target = guide.copy()
@@ -163,7 +166,7 @@ def test_transfer_keeps_the_guides_uvs(scene, monkeypatch):
     assert bpy.ops.triflow.transfer_topology() == {"FINISHED"}
     assert seen == [TransferOptions(resolution=scene.triflow.resolution).params()]
     out = bpy.data.objects["sculpt_retopo"]
-    assert len(out.data.polygons) == 12 and out.data.uv_layers
+    assert len(out.data.polygons) == (6 if quads else 12) and out.data.uv_layers
     got = np.empty_like(uv)
     out.data.uv_layers[0].data.foreach_get("uv", got)
     assert np.array_equal(got, uv)
@@ -381,3 +384,175 @@ def test_a_failure_while_building_leaves_nothing(scene, monkeypatch):
     with pytest.raises(RuntimeError, match="the result could not be finished"):
         bpy.ops.triflow.generate_lods("INVOKE_DEFAULT")
     assert {k: len(getattr(bpy.data, k)) for k in n} == n     # no LOD objects, meshes or collection
+
+
+def _suzanne3():
+    ob = _suzanne()
+    ob.modifiers["sub"].levels = 3
+    return ob
+
+
+def _bevelled_cube():
+    bpy.ops.mesh.primitive_cube_add(size=1.5, location=(0.5, 0.0, 0.0))
+    ob = bpy.context.active_object
+    m = ob.modifiers.new("bevel", "BEVEL")
+    m.width, m.segments = 0.15, 4
+    return ob
+
+
+def _bezier_text():
+    bpy.ops.object.text_add(location=(0.0, 1.0, 0.0))
+    ob = bpy.context.active_object
+    ob.data.body, ob.data.extrude, ob.data.bevel_depth = "Tri", 0.1, 0.02
+    return ob
+
+
+@pytest.mark.parametrize("make", [_suzanne3, _bevelled_cube, _bezier_text])
+@pytest.mark.parametrize("join", [True, False])
+def test_target_faces_are_the_faces_blenders_statistics_show(scene, make, join):
+    """Joined into quads the result has fewer faces than triangles: the panel counts
+    what Blender shows, and lands within 5 % of it (at 64³, 300 faces)."""
+    scene.triflow.join_quads = join
+    ob = make()
+    _select(ob)
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    new = bpy.data.objects[f"{ob.name}_retopo"]
+    _valid(new)
+    quads = sum(p.loop_total == 4 for p in new.data.polygons)
+    assert 0.95 * 300 <= len(new.data.polygons) <= 300
+    assert (quads > 0) == join and all(p.loop_total in (3, 4) for p in new.data.polygons)
+
+
+def test_redo_with_a_new_face_count_re_extracts_in_a_worker(scene, monkeypatch):
+    """As in the UI (every job in a worker): the first run samples the field there and keeps
+    it in a file; the redo panel's new face count re-extracts that field in a worker, the
+    networks not loaded."""
+    import json
+    import os
+
+    from triflow.options import RetopoOptions
+    from triflow.triflow_addon import jobs, operators
+    stages = []
+    cleanup = jobs.Job.cleanup
+
+    def record(job):
+        if os.path.exists(job._path("progress.jsonl")):
+            with open(job._path("progress.jsonl")) as f:
+                stages.append({json.loads(line)["stage"] for line in f})
+        cleanup(job)
+    monkeypatch.setattr(jobs.Job, "cleanup", record)
+    monkeypatch.setattr(operators, "_in_process", lambda r: False)
+    ob = _suzanne()
+    _select(ob)
+    assert bpy.ops.triflow.retopologize(join_quads=True) == {"FINISHED"}
+    assert {"load", "model"} <= stages[-1] and os.path.exists(jobs.field_path("Suzanne"))
+    bpy.data.objects.remove(bpy.data.objects["Suzanne_retopo"])
+    _select(ob)
+    kept = RetopoOptions(faces=300, quad_ratio=scene.triflow.quad_ratio, count="polygons").conditioned_on
+    assert bpy.ops.triflow.retopologize(faces=200, condition=kept, join_quads=True) == {"FINISHED"}
+    assert not {"load", "model"} & stages[-1] and "qem" in stages[-1]
+    new = bpy.data.objects["Suzanne_retopo"]
+    _valid(new)
+    assert 0.95 * 200 <= len(new.data.polygons) <= 200
+    bpy.ops.wm.read_factory_settings(use_empty=True)            # a file load: the kept fields go
+    assert not os.path.exists(jobs.FIELDS)
+
+
+class _Run:
+    """A modal run's state without Blender's event loop (background mode has none): a
+    real worker job, as :meth:`invoke` leaves it."""
+
+    def __init__(self, context):
+        from triflow.triflow_addon import jobs, operators
+        dg = context.evaluated_depsgraph_get()
+        V, F, _ = operators.bridge.mesh_arrays(_suzanne3(), dg)
+        params = {"faces": 300, "max_faces": 300, "resolution": 256}
+        self.op = type("Op", (operators._TriflowOperator,), {"report": lambda s, kind, text: self.reports.append(text)})()
+        self.op._job = jobs.Job("retopo", params, {"V": V, "F": F}).start()
+        self.op._timer, self.op._aborted, self.op._mode = None, None, operators._Mode(context)
+        self.job, self.reports = self.op._job, []
+        operators._ACTIVE.append(self.op)
+
+    def ended(self):
+        import os
+        return self.job.proc.poll() is not None and not os.path.exists(self.job.workdir)
+
+
+def test_a_run_is_cancelled_by_blender_a_file_load_or_a_second_click_waits(scene):
+    from triflow.triflow_addon import operators
+    run = _Run(bpy.context)
+    _select(bpy.data.objects["Suzanne"])
+    assert not bpy.ops.triflow.retopologize.poll()                # a second click waits, greyed out
+    with pytest.raises(RuntimeError, match="TriFlow is running"):
+        bpy.ops.triflow.retopologize()
+    run.op.cancel(bpy.context)                                    # Blender ends the operator
+    assert run.ended() and not operators._ACTIVE
+    assert bpy.ops.triflow.retopologize.poll()
+    run = _Run(bpy.context)
+    bpy.ops.wm.read_factory_settings(use_empty=True)            # the load handler ends the worker now
+    assert run.ended() and run.op._aborted
+    assert run.op.modal(bpy.context, type("E", (), {"type": "TIMER"})()) == {"CANCELLED"}
+    assert run.reports == ["TriFlow: a file was loaded during the run; nothing was changed"]
+    assert not operators._ACTIVE and len(bpy.data.objects) == 0
+
+
+def test_a_source_deleted_during_the_run_makes_nothing(scene):
+    from triflow.triflow_addon import operators
+    ob = _suzanne()
+    reports = []
+    op = type("Op", (operators._TriflowOperator,), {"report": lambda s, kind, text: reports.append(text)})()
+    built = []
+    req = operators._Request("retopo", {}, {}, lambda context, res: built.append(1) or [], [ob])
+    bpy.data.objects.remove(ob)                                   # deleted (or undone) while the worker ran
+    n = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
+    assert op._build(bpy.context, [req], [{}]) == {"CANCELLED"}
+    assert not built and "deleted during the run" in reports[0]
+    assert {k: len(getattr(bpy.data, k)) for k in n} == n
+
+
+def test_uvs_stay_on_one_island_and_groups_and_colours_come_over(scene):
+    """A cube projected into six UV islands: each result polygon's corners take their UVs
+    from one island (Data Transfer's nearest-face interpolation spans seams); its vertex
+    group and colour attribute come over."""
+    from triflow.extraction.uvs import uv_islands
+    from triflow.triflow_addon import bridge
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    ob = bpy.context.active_object
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.uv.smart_project(island_margin=0.05)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    sub = ob.modifiers.new("sub", "SUBSURF")
+    sub.subdivision_type, sub.levels = "SIMPLE", 4
+    top = ob.vertex_groups.new(name="top")
+    top.add([v.index for v in ob.data.vertices if v.co.z > 0], 1.0, "REPLACE")
+    col = ob.data.color_attributes.new("tint", "FLOAT_COLOR", "POINT")
+    for k, v in enumerate(ob.data.vertices):
+        col.data[k].color = (v.co.x > 0, 0.0, 0.0, 1.0)
+    _select(ob)
+    dg = bpy.context.evaluated_depsgraph_get()
+    V, F, _ = bridge.mesh_arrays(ob, dg)
+    uv = bridge.corner_uvs(ob, dg)["UVMap"]
+    island = uv_islands(F, uv)
+    assert island.max() + 1 == 6
+    boxes = np.array([[uv[island == k].reshape(-1, 2).min(0), uv[island == k].reshape(-1, 2).max(0)]
+                      for k in range(6)])
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    new = bpy.data.objects["Cube_retopo"]
+    me = new.data
+    got = np.empty(2 * len(me.loops))
+    me.uv_layers["UVMap"].data.foreach_get("uv", got)
+    got = got.reshape(-1, 2)
+    for p in me.polygons:
+        c = got[p.loop_start:p.loop_start + p.loop_total]
+        inside = [(c >= b[0] - 1e-6).all() and (c <= b[1] + 1e-6).all() for b in boxes]
+        assert any(inside), f"polygon {p.index} spans islands: {c.tolist()}"
+    assert "top" in new.vertex_groups and "tint" in me.color_attributes
+    g = new.vertex_groups["top"].index
+    w = [next((e.weight for e in v.groups if e.group == g), 0.0) for v in me.vertices]
+    z = [v.co.z for v in me.vertices]
+    # the source's weight, subdivided, rises linearly from the bottom (0) to the top (1)
+    assert np.abs(np.array(w) - (np.array(z) + 1.0) / 2.0).max() < 0.1
+    red = np.array([me.color_attributes["tint"].data[k].color[0] for k in range(len(me.vertices))])
+    x = np.array([v.co.x for v in me.vertices])
+    assert red[x > 0.5].min() > 0.6 and red[x < -0.5].max() < 0.4

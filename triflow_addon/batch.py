@@ -90,27 +90,30 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     if not objs:
         raise TriflowError("no geometry in it")
     V, F = _merged(objs)
+    uvs = bridge.corner_uvs(objs[0], bpy.context.evaluated_depsgraph_get()) if len(objs) == 1 else {}
     o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
-                             up="z", one_sheet=a.sheets == "one")   # Blender's world is z-up
+                             up="z", one_sheet=a.sheets == "one",   # Blender's world is z-up
+                             count="polygons" if a.count == "polygons" and a.join_quads else "triangles")
     if a.max_faces:
         o = o.replace(max_faces=a.max_faces)
     if a.lods:
         budgets = [int(x) for x in a.lods.split(",")]
         res = run_task("lods", {**o.params(), "budgets": budgets}, {"V": V, "F": F})
-        meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"]) for k in range(len(budgets))]
+        meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"], res[f"pairs{k}"]) for k in range(len(budgets))]
     else:                                                     # like the operator: the budget is a cap
         res = run_task("retopo", o.params(), {"V": V, "F": F})
-        meshes = [(f"{stem}_retopo", res["V"], res["F"])]
+        meshes = [(f"{stem}_retopo", res["V"], res["F"], res["pairs"])]
     written = []
-    for name, Vo, Fo in meshes:
+    for name, Vo, Fo, pairs in meshes:
         me = bpy.data.meshes.new(name)
-        bridge.write_mesh(me, Vo, Fo)                     # world space: the asset's own frame
+        bridge.write_mesh(me, Vo, Fo, pairs if a.join_quads else None)   # world space: the asset's own frame
         ob = bpy.data.objects.new(name, me)
         bpy.context.scene.collection.objects.link(ob)
         src = objs[0] if len(objs) == 1 else None        # Data Transfer matches in world space
-        bridge.finish(ob, src, quads=a.join_quads,
-                      sharp_angle=math.radians(a.sharp_angle) if a.sharp_angle >= 0 else None,
+        if a.transfer and src is not None:
+            bridge.write_uvs(ob, None, V, F, uvs)
+        bridge.finish(ob, src, sharp_angle=math.radians(a.sharp_angle) if a.sharp_angle >= 0 else None,
                       transfer=a.transfer and src is not None)
         bpy.ops.object.select_all(action="DESELECT")
         ob.select_set(True)
@@ -129,6 +132,9 @@ def main(argv=None) -> int:
     p.add_argument("--input", nargs="*", default=None, help="mesh files or folders (default: the scene)")
     p.add_argument("--output", required=True)
     p.add_argument("--faces", type=int, default=6000)
+    p.add_argument("--count", choices=["triangles", "polygons"], default=R.count,
+                   help="what --faces, --max-faces and --lods count: triangles, or the polygons once "
+                        "joined into quads (what Blender's statistics show; with --triangles, triangles)")
     p.add_argument("--max-faces", type=int, default=None, help="hard cap (default: faces)")
     p.add_argument("--lods", default=None, help="comma-separated triangle caps")
     p.add_argument("--quad-ratio", type=float, default=R.quad_ratio, help="target quad ratio in [0, 1]")

@@ -58,25 +58,29 @@ def _to_local(obj, V) -> np.ndarray:
     return V @ M[:3, :3].T + M[:3, 3]
 
 
-def write_mesh(me, V_local, F) -> None:
-    """Replace the (empty) mesh datablock ``me``'s geometry by ``V_local``, ``F``."""
-    n, m = len(V_local), len(F)
-    me.vertices.add(n)
+def write_mesh(me, V_local, F, pairs=None) -> None:
+    """Replace the (empty) mesh datablock ``me``'s geometry by ``V_local`` and the triangles
+    ``F``, the triangle pairs ``pairs (k,2)`` joined into quads
+    (:func:`~triflow.extraction.quads.polygons`)."""
+    from ..extraction.quads import polygons
+    loops, starts, _, _ = polygons(F, np.zeros((0, 2), np.int64) if pairs is None else pairs)
+    me.vertices.add(len(V_local))
     me.vertices.foreach_set("co", np.ascontiguousarray(V_local, np.float32).ravel())
-    me.loops.add(3 * m)
-    me.loops.foreach_set("vertex_index", np.ascontiguousarray(F, np.int32).ravel())
-    me.polygons.add(m)
-    me.polygons.foreach_set("loop_start", np.arange(0, 3 * m, 3, dtype=np.int32))
+    me.loops.add(len(loops))
+    me.loops.foreach_set("vertex_index", loops.astype(np.int32))
+    me.polygons.add(len(starts))
+    me.polygons.foreach_set("loop_start", starts.astype(np.int32))
     me.update()
     if me.validate():
         raise TriflowError("the result was not a valid mesh (Blender had to repair it)")
 
 
-def new_object(src, name: str, V, F, collection=None):
-    """A new mesh object ``name`` with world-space ``V``, ``F``, placed like ``src``
-    (same parent, transform and collections, or ``collection`` when given)."""
+def new_object(src, name: str, V, F, collection=None, pairs=None):
+    """A new mesh object ``name`` with world-space ``V``, ``F`` (``pairs`` joined into
+    quads: :func:`write_mesh`), placed like ``src`` (same parent, transform and
+    collections, or ``collection`` when given)."""
     me = bpy.data.meshes.new(name)
-    write_mesh(me, _to_local(src, V), F)
+    write_mesh(me, _to_local(src, V), F, pairs)
     return _place(bpy.data.objects.new(name, me), src, collection)
 
 
@@ -116,45 +120,106 @@ def copy_with_positions(guide, name: str, V):
     return obj
 
 
-def assign_materials(obj, src, V, F, src_V, src_F, src_mat) -> None:
-    """Give ``obj`` the material slots of ``src`` and each face the material of the
-    nearest source triangle (by centroid)."""
+def assign_materials(obj, src, src_V, src_F, src_mat) -> None:
+    """Give ``obj`` (placed like ``src``) the material slots of ``src`` and each polygon the
+    material of the source triangle nearest its centre."""
     from scipy.spatial import cKDTree
     for slot in src.material_slots:
         obj.data.materials.append(slot.material)
     if len(src.material_slots) < 2:
         return
-    _, near = cKDTree(src_V[src_F].mean(axis=1)).query(V[F].mean(axis=1))
+    c = np.empty(3 * len(obj.data.polygons), np.float64)
+    obj.data.polygons.foreach_get("center", c)
+    M = _matrix(src.matrix_world)
+    _, near = cKDTree(src_V[src_F].mean(axis=1)).query(c.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3])
     obj.data.polygons.foreach_set("material_index", src_mat[near].astype(np.int32))
 
 
-def finish(obj, src, *, quads: bool, sharp_angle: float | None, transfer: bool) -> None:
-    """Blender's own tools on the result: join triangles into quads, sharp edges /
-    smooth by angle, and UVs + custom normals from ``src`` by Data Transfer."""
-    import bmesh
+def corner_uvs(obj, depsgraph) -> dict:
+    """``{name: (m,2·3) → (m,3,2) float64}``: each UV layer of the evaluated object at the
+    corners of its loop triangles (the triangles of :func:`mesh_arrays`, in their order)."""
+    ev = obj.evaluated_get(depsgraph)
+    me = ev.to_mesh()
+    try:
+        if me is None or not me.uv_layers:
+            return {}
+        me.calc_loop_triangles()
+        loops = np.empty(3 * len(me.loop_triangles), np.int64)
+        me.loop_triangles.foreach_get("loops", loops)
+        out = {}
+        for layer in me.uv_layers:
+            uv = np.empty(2 * len(me.loops), np.float64)
+            layer.data.foreach_get("uv", uv)
+            out[layer.name] = uv.reshape(-1, 2)[loops].reshape(-1, 3, 2)
+        return out
+    finally:
+        ev.to_mesh_clear()
+
+
+def write_uvs(obj, like, V, F, uvs: dict) -> None:
+    """UV layers on ``obj`` (placed like the object ``like``; ``None``: in world space) from
+    the source triangles ``V, F`` (world) and their corners' ``uvs`` (:func:`corner_uvs`),
+    per corner and never across a seam (:func:`~triflow.extraction.uvs.transfer_uvs`)."""
+    from ..extraction.uvs import transfer_uvs
     me = obj.data
-    if quads:
-        bm = bmesh.new()
-        bm.from_mesh(me)
-        bmesh.ops.join_triangles(bm, faces=bm.faces[:], angle_face_threshold=np.radians(40.0),
-                                 angle_shape_threshold=np.radians(40.0))
-        bm.to_mesh(me)
-        bm.free()
+    if not uvs or not len(me.polygons):
+        return
+    M = _matrix(like.matrix_world) if like is not None else np.eye(4)
+    co = np.empty(3 * len(me.vertices), np.float64)
+    me.vertices.foreach_get("co", co)
+    Vw = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    lv = np.empty(len(me.loops), np.int64)
+    me.loops.foreach_get("vertex_index", lv)
+    total = np.empty(len(me.polygons), np.int64)
+    me.polygons.foreach_get("loop_total", total)
+    poly = np.repeat(np.arange(len(total)), total)
+    C = np.zeros((len(total), 3))
+    np.add.at(C, poly, Vw[lv])
+    C /= total[:, None]
+    for name, uv in uvs.items():
+        layer = me.uv_layers.new(name=name)
+        layer.data.foreach_set("uv", transfer_uvs(V, F, uv, C, Vw[lv], poly).astype(np.float32).ravel())
+
+
+def _transfer_layers(mod, obj, src) -> bool:
+    """Set Data Transfer ``mod`` to carry ``src``'s custom normals, vertex groups and colour
+    attributes (made on ``obj`` by name first); whether there is any."""
+    loops, verts = set(), set()
+    if src.data.has_custom_normals:
+        loops.add("CUSTOM_NORMAL")
+    for vg in src.vertex_groups:
+        obj.vertex_groups.new(name=vg.name)
+        verts.add("VGROUP_WEIGHTS")
+    for attr in src.data.color_attributes:
+        obj.data.color_attributes.new(attr.name, attr.data_type, attr.domain)
+        (verts if attr.domain == "POINT" else loops).add("COLOR_VERTEX" if attr.domain == "POINT" else "COLOR_CORNER")
+    if verts:
+        mod.use_vert_data = True
+        mod.data_types_verts = verts
+        mod.vert_mapping = "POLYINTERP_NEAREST"
+        mod.layers_vgroup_select_dst = mod.layers_vcol_vert_select_dst = "NAME"
+    if loops:
+        mod.use_loop_data = True
+        mod.data_types_loops = loops
+        mod.loop_mapping = "POLYINTERP_NEAREST"
+        mod.layers_vcol_loop_select_dst = "NAME"
+    return bool(loops or verts)
+
+
+def finish(obj, src, *, sharp_angle: float | None, transfer: bool) -> None:
+    """Blender's own tools on the result: sharp edges / smooth by angle, and ``src``'s
+    custom normals, vertex groups and colour attributes by Data Transfer (the quads are
+    joined when it is made, :func:`write_mesh`; UVs by :func:`write_uvs`)."""
+    me = obj.data
     if sharp_angle is not None:
         me.shade_smooth()
         me.set_sharp_from_angle(angle=sharp_angle)
-    if transfer and src.type == "MESH" and (src.data.uv_layers or src.data.has_custom_normals):
+    if transfer and src is not None and src.type == "MESH":
         mod = obj.modifiers.new("TriFlow transfer", "DATA_TRANSFER")
         mod.object = src
-        mod.use_loop_data = True
-        types = set()
-        for uv in src.data.uv_layers:
-            me.uv_layers.new(name=uv.name)
-            types.add("UV")
-        if src.data.has_custom_normals:
-            types.add("CUSTOM_NORMAL")
-        mod.data_types_loops = types
-        mod.loop_mapping = "POLYINTERP_NEAREST"
-        with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
-            bpy.ops.object.modifier_apply(modifier=mod.name)
+        if _transfer_layers(mod, obj, src):
+            with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj]):
+                bpy.ops.object.modifier_apply(modifier=mod.name)
+        else:
+            obj.modifiers.remove(mod)
     me.update()

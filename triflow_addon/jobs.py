@@ -48,6 +48,22 @@ def expected_stages(kind: str, params: dict) -> list[str]:
     return list(_STAGES.get(kind, []))
 
 
+#: this Blender session's sampled fields (one file per source object, a few MB each), for
+#: the redo panel: removed when a file is loaded, the add-on disabled or Blender quits
+FIELDS = os.path.join(tempfile.gettempdir(), f"triflow-fields-{os.getpid()}")
+
+
+def field_path(name: str) -> str:
+    """The field file of the source object ``name`` (:data:`FIELDS`)."""
+    import hashlib
+    return os.path.join(FIELDS, hashlib.sha1(name.encode("utf-8")).hexdigest()[:16] + ".npz")
+
+
+def clear_fields() -> None:
+    """Remove every field file of this session."""
+    shutil.rmtree(FIELDS, ignore_errors=True)
+
+
 @dataclass(frozen=True)
 class JobState:
     """What :meth:`Job.poll` reports: ``state`` (one of :data:`STATES`), the last
@@ -88,12 +104,15 @@ class Job:
     ``sys.path``, so the extension's bundled wheels are found. Another ``python`` (an
     environment with CUDA torch and this package installed) runs ``-m triflow.worker``
     with the environment left as it is. ``env`` adds variables (e.g. ``TRIFLOW_THREADS``)
-    and ``workdir`` (default: a fresh temporary directory) holds the job files.
+    and ``workdir`` (default: a fresh temporary directory) holds the job files. ``field``
+    (retopo): a file (:func:`field_path`) the worker reads the sampled field from where it
+    was sampled for the same input and conditions (then the networks do not run) and
+    writes it to afterwards (:func:`triflow.retopo.save_reuse`).
     """
 
     def __init__(self, kind: str, params: dict, arrays: dict, python: str | None = None,
-                 workdir: str | os.PathLike | None = None, env: dict | None = None):
-        self.kind, self.params, self.arrays = kind, dict(params or {}), arrays
+                 workdir: str | os.PathLike | None = None, env: dict | None = None, field: str | None = None):
+        self.kind, self.params, self.arrays, self.field = kind, dict(params or {}), arrays, field
         self.python = python or sys.executable
         self.by_path = python is None
         self.workdir = os.fspath(workdir) if workdir is not None else tempfile.mkdtemp(prefix="triflow-job-")
@@ -121,7 +140,8 @@ class Job:
         if self.proc is not None:
             raise RuntimeError("job already started")
         os.makedirs(self.workdir, exist_ok=True)
-        request = json.dumps({"kind": self.kind, "params": self.params}, default=_json_default)
+        request = json.dumps({"kind": self.kind, "params": self.params, "field": self.field},
+                             default=_json_default)
         with open(self._path("request.json"), "w", encoding="utf-8") as f:
             f.write(request)
         with open(self._path("input.npz"), "wb") as f:

@@ -13,24 +13,44 @@ import math
 import os
 
 import bpy
-from bpy.props import BoolProperty, FloatProperty
+from bpy.props import BoolProperty, FloatProperty, IntProperty
 
 from ..errors import TriflowError
-from ..options import DEFAULTS
+from ..options import DEFAULTS, PANEL_FACES
 from . import bridge, prefs, props
+from .jobs import field_path
 
 
 class _Request:
-    """One job: ``kind``, ``params``, ``arrays`` and what to build from its result;
-    ``reuse`` keeps a retopo job's field, band and proxy for the redo panel."""
+    """One job: ``kind``, ``params``, ``arrays``, its ``sources`` (objects) and what to
+    build from its result; ``field`` (retopo): the file its sampled field is kept in for
+    the redo panel (:func:`.jobs.field_path`)."""
 
-    def __init__(self, kind, params, arrays, build, reuse=None):
+    def __init__(self, kind, params, arrays, build, sources, field=None):
         self.kind, self.params, self.arrays, self.build = kind, params, arrays, build
-        self.reuse = reuse
+        self.sources, self.field = sources, field
 
 
-#: per source object, the last synchronous retopo's sampled field, band and proxy
-_REUSE: dict = {}
+#: the operators running in a worker now (at most one: a second click waits, greyed out)
+_ACTIVE: list = []
+
+
+def _in_process(r: _Request) -> bool:
+    """Whether ``r`` runs in Blender's own process: only in background mode (batch, scripts),
+    and not where a field is kept for it (a redo re-extracts it in a worker). In the UI
+    every job runs in a worker, so the networks never run in Blender's process."""
+    return bpy.app.background and not (r.field and os.path.exists(r.field))
+
+
+def _sources_alive(reqs) -> None:
+    """A :class:`TriflowError` when a source object was deleted (or undone) during the run."""
+    for r in reqs:
+        for src in r.sources:
+            try:
+                src.name
+            except ReferenceError:
+                raise TriflowError("an object being retopologized was deleted during the run; "
+                                   "nothing was made") from None
 
 
 def _common(context):
@@ -53,16 +73,29 @@ def _geometry_selection(context) -> list:
     return objs
 
 
-def _finish(context, obj, src, V, F, arrays, op=None):
+def _source(src, dg) -> tuple[dict, dict]:
+    """``(arrays, uvs)`` of ``src``: the job's arrays (world-space ``V``, ``F`` and each
+    triangle's material ``mat``) and its UVs at their corners (kept here, not sent)."""
+    V, F, mat = bridge.mesh_arrays(src, dg)
+    return {"V": V, "F": F, "mat": mat}, bridge.corner_uvs(src, dg)
+
+
+def _make(context, src, name, V, F, pairs, source, op=None, collection=None):
+    """The result object ``name`` of ``src`` with the panel's output options (the
+    operator's where set): quads joined (``pairs``), and from ``source`` (:func:`_source`)
+    materials, UVs, normals, vertex groups and colours; smoothing."""
+    arrays, uvs = source
     s = context.scene.triflow
-    quads = op.setting(context, "join_quads") if op else s.join_quads
-    sharp = op.setting(context, "mark_sharp") if op else s.mark_sharp
-    if s.transfer_data:
-        bridge.assign_materials(obj, src, V, F, arrays["V"], arrays["F"], arrays["mat"])
-    bridge.finish(obj, src, quads=quads, sharp_angle=s.sharp_angle if sharp else None,
-                  transfer=s.transfer_data)
+    get = (lambda name: op.setting(context, name)) if op else (lambda name: getattr(s, name))  # noqa: E731
+    obj = bridge.new_object(src, name, V, F, collection, pairs if get("join_quads") else None)
+    if get("transfer_data"):
+        bridge.assign_materials(obj, src, arrays["V"], arrays["F"], arrays["mat"])
+        bridge.write_uvs(obj, src, arrays["V"], arrays["F"], uvs)
+    bridge.finish(obj, src, sharp_angle=get("sharp_angle") if get("mark_sharp") else None,
+                  transfer=get("transfer_data"))
     if s.hide_original:
         src.hide_set(True)
+    return obj
 
 
 #: ``context.mode`` values the operators run from: the objects' own data is current in
@@ -74,6 +107,8 @@ MODES = {"OBJECT": "Object", "EDIT_MESH": "Edit", "SCULPT": "Sculpt", "PAINT_WEI
 
 def _why_not(context, transfer: bool = False) -> str | None:
     """Why the operators cannot run in ``context`` (their ``poll`` message), or ``None``."""
+    if _ACTIVE:
+        return "TriFlow is running: wait for it to finish or press ESC"
     if context.mode not in MODES:
         return (f"not available in {context.mode.replace('_', ' ').title()} mode: switch to Object, "
                 "Edit or Sculpt mode")
@@ -102,13 +137,19 @@ class _Mode:
             bpy.ops.object.mode_set(mode="OBJECT")
 
     def restore(self, context):
-        if not self.mode or self.active is None or self.active.name not in context.view_layer.objects:
+        try:
+            if not self.mode or self.active is None or self.active.name not in context.view_layer.objects:
+                return
+        except ReferenceError:                   # deleted during the run
             return
         for o in context.selected_objects:
             o.select_set(False)
         for o in self.selected:
-            if o.name in context.view_layer.objects:
-                o.select_set(True)
+            try:
+                if o.name in context.view_layer.objects:
+                    o.select_set(True)
+            except ReferenceError:
+                pass
         context.view_layer.objects.active = self.active
         bpy.ops.object.mode_set(mode=self.mode)
 
@@ -144,7 +185,6 @@ class _TriflowOperator:
             mode.restore(context)
 
     def _execute(self, context):
-        from ..tasks import run_task
         try:
             reqs = self.requests(context)
             self._threads(context)
@@ -153,8 +193,7 @@ class _TriflowOperator:
             wm.progress_begin(0, len(reqs))
             try:
                 for k, r in enumerate(reqs):
-                    results.append(run_task(r.kind, r.params, r.arrays, self._print_progress,
-                                            **({"reuse": r.reuse} if r.reuse is not None else {})))
+                    results.append(self._run_in_process(r) if _in_process(r) else self._run_in_worker(context, r))
                     wm.progress_update(k + 1)
             finally:
                 wm.progress_end()
@@ -163,10 +202,32 @@ class _TriflowOperator:
             return {"CANCELLED"}
         return self._build(context, reqs, results)
 
+    def _run_in_process(self, r: _Request) -> dict:
+        from ..retopo import load_reuse, save_reuse
+        from ..tasks import run_task
+        reuse = load_reuse(r.field) if r.field else None
+        out = run_task(r.kind, r.params, r.arrays, self._print_progress,
+                       **({"reuse": reuse} if reuse is not None else {}))
+        if reuse:
+            save_reuse(reuse, r.field)
+        return out
+
+    def _run_in_worker(self, context, r: _Request) -> dict:
+        """``r`` in a worker, waited for (the redo panel's path: the field is kept)."""
+        from .jobs import Job
+        python, env = self._worker(context)
+        job = Job(r.kind, r.params, r.arrays, python=python, env=env, field=r.field).start()
+        try:
+            job.wait()
+            return job.result()
+        finally:
+            job.cleanup()
+
     def _build(self, context, reqs, results):
         before = {k: set(getattr(bpy.data, k)) for k in ("objects", "meshes", "collections")}
         made = []
         try:
+            _sources_alive(reqs)
             for r, res in zip(reqs, results):
                 made += r.build(context, res)
         except Exception as exc:            # anything made so far goes: the file stays as it was
@@ -195,6 +256,15 @@ class _TriflowOperator:
             from ..model.generate import set_threads
             set_threads(int(pr.threads))
 
+    @staticmethod
+    def _worker(context):
+        """The worker's Python (the preferences' External Python, else Blender's) and its
+        environment's thread count."""
+        pr = prefs.get(context)
+        python = bpy.path.abspath(pr.external_python) if pr and pr.external_python else None
+        n = str(pr.threads) if pr and pr.threads else None
+        return python, ({"TRIFLOW_THREADS": n, "OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n} if n else None)
+
     # -- modal path -----------------------------------------------------------------
     def invoke(self, context, event):
         if bpy.app.background:
@@ -206,36 +276,55 @@ class _TriflowOperator:
             self._mode.restore(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        pr = prefs.get(context)
-        self._python = bpy.path.abspath(pr.external_python) if pr and pr.external_python else None
-        n = str(pr.threads) if pr and pr.threads else None
-        self._env = dict(os.environ, TRIFLOW_THREADS=n, OMP_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n) if n else None
-        self._results, self._job = [], None
+        self._python, self._env = self._worker(context)
+        self._results, self._job, self._aborted = [], None, None
         self._start_next()
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.2, window=context.window)
         wm.progress_begin(0, 100)
         wm.modal_handler_add(self)
+        _ACTIVE.append(self)
         return {"RUNNING_MODAL"}
 
     def _start_next(self):
         from .jobs import Job
         r = self._reqs[len(self._results)]
-        self._job = Job(r.kind, r.params, r.arrays, python=self._python, env=self._env).start()
+        self._job = Job(r.kind, r.params, r.arrays, python=self._python, env=self._env, field=r.field).start()
 
-    def _stop(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        context.workspace.status_text_set(None)
-        self._mode.restore(context)
+    def abort(self, why: str) -> None:
+        """End the run from outside (a file load, an undo): the worker is killed now, the
+        next event ends the operator with ``why`` as a warning."""
+        self._aborted = why
+        self._end_job()
 
-    def modal(self, context, event):
-        if event.type == "ESC":
+    def _end_job(self):
+        if self._job is not None:
             self._job.cancel()
             self._job.cleanup()
+            self._job = None
+
+    def _stop(self, context):
+        if self in _ACTIVE:
+            _ACTIVE.remove(self)
+        self._end_job()
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        self._mode.restore(context)
+
+    def cancel(self, context):
+        """Blender ends the run (a file load, Blender quitting, the window closed): the worker
+        is killed and its files removed; nothing is made."""
+        self._stop(context)
+
+    def modal(self, context, event):
+        if event.type == "ESC" or self._aborted:
             self._stop(context)
-            self.report({"WARNING"}, "TriFlow: cancelled; nothing was changed")
+            self.report({"WARNING"}, f"TriFlow: {self._aborted or 'cancelled'}; nothing was changed")
             return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
@@ -253,14 +342,31 @@ class _TriflowOperator:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         finally:
-            self._job.cleanup()
+            if self._job is not None:
+                self._job.cleanup()
         if len(self._results) < n:
             self._start_next()
             return {"RUNNING_MODAL"}
-        context.workspace.status_text_set(None)
+        self._job = None
         out = self._build(context, self._reqs, self._results)
         self._stop(context)
         return out
+
+
+def abort_all(why: str) -> None:
+    """:meth:`_TriflowOperator.abort` every running operator."""
+    for op in list(_ACTIVE):
+        op.abort(why)
+
+
+def _count(join: bool) -> str:
+    """What the panel's face counts count: the polygons Blender's statistics show, which are
+    quads and triangles with Join Triangles into Quads on, triangles with it off."""
+    return "polygons" if join else "triangles"
+
+
+#: the redo panel's values start from the panel's at each click (not remembered between clicks)
+_REDO = {"options": {"SKIP_SAVE"}}
 
 
 class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
@@ -269,39 +375,55 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
     bl_idname = "triflow.retopologize"
     bl_label = "Retopologize"
 
-    # the redo panel offers only what re-uses the cached field (a re-extraction in a
-    # second); a new face count, seed or resolution goes through the panel again
-    lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0,
+    # the redo panel offers what re-uses the sampled field (kept in a file per object:
+    # a re-extraction in a worker, no networks); a new seed or resolution goes through the panel
+    faces: IntProperty(name="Target Faces", default=PANEL_FACES, min=4, soft_max=50000, **_REDO,
+                       description="Faces of the result as Blender's statistics show them (quads and "
+                                   "triangles with Join Triangles into Quads on), matched to 95–100 % and capped")
+    lambda_t: FloatProperty(name="λt (topology weight)", default=DEFAULTS["lambda_t"], min=0.0, max=10.0, **_REDO,
                              description="Pull of the vertices towards the predicted ones (0: the surface fit places them)")
-    join_quads: BoolProperty(name="Join Triangles into Quads", default=True,
-                             description="Join the result's triangle pairs into quads (within 40°)")
-    mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
-                             description="Smooth shading with sharp edges above the panel's angle")
+    join_quads: BoolProperty(name="Join Triangles into Quads", default=True, **_REDO,
+                             description="Join the result's triangle pairs into quads (normals within 40°, "
+                                         "corners within 90° ± 40°)")
+    mark_sharp: BoolProperty(name="Smooth by Angle", default=True, **_REDO,
+                             description="Smooth shading with sharp edges above the angle")
+    sharp_angle: FloatProperty(name="Angle", default=math.radians(30.0), min=0.0, max=math.pi, subtype="ANGLE",
+                               **_REDO, description="Edges whose faces meet above this angle are sharp")
+    transfer_data: BoolProperty(name="Transfer UVs, Materials, Normals", default=True, **_REDO,
+                                description="Carry the original's UVs, materials and custom normals over "
+                                            "to the result (nearest face)")
+    # the triangle count the field was sampled for: kept by a redo, so a new face count
+    # re-extracts the same field (0: from the face count)
+    condition: IntProperty(name="Conditioned On", default=0, min=0, options={"HIDDEN", "SKIP_SAVE"},
+                           description="Triangles the model's field was sampled for (0: from Target Faces)")
 
     def setting(self, context, name):
         """The operator's value once set (redo panel, invoke), else the scene's."""
         return getattr(self, name) if self.properties.is_property_set(name) else getattr(context.scene.triflow, name)
 
     def invoke(self, context, event):
-        for name in ("lambda_t", "join_quads", "mark_sharp"):
+        for name in ("faces", "lambda_t", "join_quads", "mark_sharp", "sharp_angle", "transfer_data"):
             if not self.properties.is_property_set(name):
                 setattr(self, name, getattr(context.scene.triflow, name))
         return super().invoke(context, event)
 
     def requests(self, context):
+        o = _common(context).replace(faces=int(self.setting(context, "faces")),
+                                     lambda_t=float(self.setting(context, "lambda_t")),
+                                     count=_count(self.setting(context, "join_quads")))
+        if self.condition:
+            o = o.replace(condition=self.condition)
+        else:                                  # kept for the redo panel
+            self.condition = o.conditioned_on
+        o = o.as_budget()                      # the slider is a budget
         dg = context.evaluated_depsgraph_get()
         reqs = []
         for src in _geometry_selection(context):
-            V, F, mat = bridge.mesh_arrays(src, dg)
-            arrays = {"V": V, "F": F, "mat": mat}
+            arrays, uvs = _source(src, dg)
 
-            def build(context, res, src=src, arrays=arrays):
-                obj = bridge.new_object(src, f"{src.name}_retopo", res["V"], res["F"])
-                _finish(context, obj, src, res["V"], res["F"], arrays, self)
-                return [obj]
-            o = _common(context)
-            o = o.replace(lambda_t=float(self.setting(context, "lambda_t"))).as_budget()   # the slider is a budget
-            reqs.append(_Request("retopo", o.params(), arrays, build, _REUSE.setdefault(src.name, {})))
+            def build(context, res, src=src, source=(arrays, uvs)):
+                return [_make(context, src, f"{src.name}_retopo", res["V"], res["F"], res["pairs"], source, self)]
+            reqs.append(_Request("retopo", o.params(), arrays, build, [src], field_path(src.name)))
         return reqs
 
 
@@ -333,19 +455,18 @@ class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
         dg = context.evaluated_depsgraph_get()
         reqs = []
         for src in _geometry_selection(context):
-            V, F, mat = bridge.mesh_arrays(src, dg)
-            arrays = {"V": V, "F": F, "mat": mat}
-            p = {**_common(context).params(), "budgets": budgets}
+            arrays, uvs = _source(src, dg)
+            p = {**_common(context).replace(count=_count(context.scene.triflow.join_quads)).params(),
+                 "budgets": budgets}
 
-            def build(context, res, src=src, arrays=arrays):
+            def build(context, res, src=src, source=(arrays, uvs)):
                 coll = _lod_collection(context, src)
                 out = []
                 for k in range(len(budgets)):
-                    obj = bridge.new_object(src, f"{src.name}_LOD{k}", res[f"V{k}"], res[f"F{k}"], coll)
-                    _finish(context, obj, src, res[f"V{k}"], res[f"F{k}"], arrays)
-                    out.append(obj)
+                    out.append(_make(context, src, f"{src.name}_LOD{k}", res[f"V{k}"], res[f"F{k}"],
+                                     res[f"pairs{k}"], source, collection=coll))
                 return out
-            reqs.append(_Request("lods", p, arrays, build))
+            reqs.append(_Request("lods", p, arrays, build, [src]))
         return reqs
 
 
@@ -366,27 +487,25 @@ class TRIFLOW_OT_transfer_topology(_TriflowOperator, bpy.types.Operator):
             bridge.check_object(o)
         dg = context.evaluated_depsgraph_get()
         gV, gF, _ = bridge.mesh_arrays(guide, dg)
-        if len(guide.data.polygons) != len(gF) or any(p.loop_total != 3 for p in guide.data.polygons):
-            keep_ok = False                    # quads in the guide: its faces cannot come back as is
-        else:
-            keep_ok = not guide.modifiers
+        # where every triangle of the guide's polygons comes back, so do its polygons (quads and
+        # n-gons alike): the result is the guide's own mesh, moved, when nothing between it and
+        # its arrays renumbers the vertices
+        keep_ok = not guide.modifiers and len(gV) == len(guide.data.vertices)
         # the guide's exact field is worth following: TransferOptions' own λt, as on the CLI
         from ..options import TransferOptions
         o = _common(context)
         params = TransferOptions(resolution=o.resolution, tau=o.tau, one_sheet=o.one_sheet).params()
         reqs = []
         for src in targets:
-            V, F, mat = bridge.mesh_arrays(src, dg)
-            arrays = {"guide_V": gV, "guide_F": gF, "V": V, "F": F, "mat": mat}
+            arrays, uvs = _source(src, dg)
+            arrays.update(guide_V=gV, guide_F=gF)
 
-            def build(context, res, src=src, arrays=arrays):
+            def build(context, res, src=src, source=(arrays, uvs)):
                 name = f"{src.name}_retopo"
                 if keep_ok and bool(res["guide_faces_kept"][0]):
                     return [bridge.copy_with_positions(guide, name, res["V"])]
-                obj = bridge.new_object(src, name, res["V"], res["F"])
-                _finish(context, obj, src, res["V"], res["F"], arrays)
-                return [obj]
-            reqs.append(_Request("transfer", params, arrays, build))
+                return [_make(context, src, name, res["V"], res["F"], res["pairs"], source)]
+            reqs.append(_Request("transfer", params, arrays, build, [src, guide]))
         return reqs
 
 

@@ -11,7 +11,7 @@ import math
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..options import DEFAULTS
+from ..options import DEFAULTS, PANEL_FACES
 
 #: Devices the panel offers; none of them imports anything to be listed (the UI thread
 #: never loads torch). CPU is the bundled numpy runtime; a GPU needs a torch built with
@@ -37,10 +37,10 @@ class TriflowSession(bpy.types.PropertyGroup):
 
 
 class TriflowSettings(bpy.types.PropertyGroup):
-    faces: IntProperty(name="Target Faces", default=DEFAULTS["faces"], min=4, soft_max=50000,
-                       description="Triangles the result is matched to (90–100 %) and capped at; with "
-                                   "Join Triangles into Quads on, Blender's statistics then show fewer "
-                                   "faces (each joined pair is one quad)")
+    faces: IntProperty(name="Target Faces", default=PANEL_FACES, min=4, soft_max=50000,
+                       description="Faces of the result as Blender's statistics show them (quads and "
+                                   "triangles with Join Triangles into Quads on, else triangles), "
+                                   "matched to 95–100 % and capped at it")
     quad_ratio: FloatProperty(name="Quad Ratio", default=DEFAULTS["quad_ratio"], min=0.0, max=1.0,
                               description="How much of the result the model lays out as quads "
                                           "(triangle pairs), from 0 (triangles) to 1")
@@ -66,7 +66,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                         "one sheet with a boundary, facing as the input; off: as the "
                                         "closed shell the voxel band thickens them into")
     join_quads: BoolProperty(name="Join Triangles into Quads", default=True,
-                             description="Join the result's triangle pairs into quads (within 40°)")
+                             description="Join the result's triangle pairs into quads (normals within 40°, "
+                                         "corners within 90° ± 40°)")
     mark_sharp: BoolProperty(name="Smooth by Angle", default=True,
                              description="Smooth shading with sharp edges above the angle")
     sharp_angle: FloatProperty(name="Angle", default=math.radians(30.0), min=0.0, max=math.pi,
@@ -77,7 +78,8 @@ class TriflowSettings(bpy.types.PropertyGroup):
     hide_original: BoolProperty(name="Hide Original", default=False,
                                 description="Hide the original object once its result is made")
     lod_budgets: StringProperty(name="LOD Budgets", default="6000,3000,1000",
-                                description="Comma-separated triangle caps, LOD0 first")
+                                description="Comma-separated face caps, LOD0 first, counted as Target "
+                                            "Faces counts them")
 
 
 def options(s: TriflowSettings, session: TriflowSession | None = None):
