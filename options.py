@@ -68,6 +68,8 @@ EXACT_REACH = 2.5
 #: the polygons once triangle pairs are joined into quads (:mod:`~.extraction.quads`; what
 #: Blender's statistics show with the panel's *Join Triangles into Quads* on).
 COUNTS = ("triangles", "polygons")
+#: Mirror planes a result can be made symmetric across: the plane where that coordinate is 0.
+SYMMETRY = ("x", "y", "z")
 #: The panel's first Target Faces, in polygons: about what the 2,000 triangles of
 #: ``RetopoOptions.faces`` show once joined, and inside the triangle counts the bundled
 #: networks learned at the default quad ratio.
@@ -146,6 +148,13 @@ def _check_common(o, resolution: bool = True) -> None:
     check_faces("max_faces", o.max_faces, optional=True)
 
 
+def _numbers(x) -> bool:
+    try:
+        return all(_is_number(v) for v in x)
+    except TypeError:
+        return False
+
+
 def check_flag(name: str, value) -> bool:
     """``value`` as a bool, else a :class:`TriflowError` (a string or a number is not one)."""
     if not isinstance(value, (bool, np.bool_)):
@@ -194,8 +203,17 @@ class RetopoOptions:
     one_sheet: bool = True
     count: str = "triangles"
     condition: int | None = None
+    symmetry: str | None = None
+    local_frame: tuple | None = None
 
     def __post_init__(self):
+        if self.symmetry is not None and self.symmetry not in SYMMETRY:
+            raise TriflowError(f"symmetry must be 'x', 'y', 'z' or none, got {self.symmetry!r}")
+        if self.local_frame is not None:
+            M = np.asarray(self.local_frame, dtype=np.float64) if _numbers(self.local_frame) else None
+            if M is None or M.shape != (16,) or not np.isfinite(M).all() or abs(np.linalg.det(M.reshape(4, 4))) < 1e-12:
+                raise TriflowError("local_frame must be 16 finite numbers, an invertible 4×4 matrix by rows")
+            object.__setattr__(self, "local_frame", tuple(float(v) for v in M))
         check_faces("faces", self.faces)
         check_faces("condition", self.condition, optional=True)
         if not isinstance(self.count, str) or self.count not in COUNTS:

@@ -19,6 +19,7 @@ from .extraction.fit import fit_surface, input_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
+from .extraction.symmetry import mirror_half
 from .options import ExtractOptions, RetopoOptions, check_faces
 
 
@@ -235,45 +236,68 @@ POLYGON_ROUNDS = 6
 
 
 def _next_target(tried, aim, under, over):
-    """The next triangle target after ``tried`` (``[(tris, polygons), …]``, in order): by
+    """The next triangle target after ``tried`` (``[(tris, faces), …]``, in order): by
     the secant through the last two (the first step scales by how far the polygons
     missed ``aim``), kept between the largest target known to land under the cap and the
-    smallest over it (``under``, ``over``: ``(tris, polygons)`` or ``None``) and at least
-    ``aim`` (a mesh has no fewer triangles than polygons)."""
+    smallest over it (``under``, ``over``: ``(tris, faces)`` or ``None``)."""
     (t1, n1) = tried[-1]
     if len(tried) > 1 and tried[-2][1] != n1:
         t0, n0 = tried[-2]
         t = t1 + (aim - n1) * (t1 - t0) / (n1 - n0)
     else:
         t = t1 * aim / max(n1, 1)
-    lo = under[0] + 1 if under else aim
+    lo = under[0] + 1 if under else 4
     hi = over[0] - 1 if over else np.inf
     return int(round(min(max(t, lo), hi)))
 
 
+def _symmetric(ex: Extraction, o: RetopoOptions) -> int:
+    """Make ``ex``'s mesh (y-up, :func:`y_up`) mirror-symmetric as ``o.symmetry`` says, in
+    ``o.local_frame`` (:func:`~.extraction.symmetry.mirror_half`); returns the faces of one
+    half (its first ones; the rest mirror them)."""
+    M = np.asarray(o.local_frame if o.local_frame is not None else np.eye(4).ravel()).reshape(4, 4)
+    Minv = np.linalg.inv(M)
+    P = from_y_up(ex.V, o.up) @ Minv[:3, :3].T + Minv[:3, 3]
+    P, ex.F, half = mirror_half(P, ex.F, "xyz".index(o.symmetry))
+    ex.V = y_up(P @ M[:3, :3].T + M[:3, 3], o.up)
+    return half
+
+
+def _finished(ex: Extraction, o: RetopoOptions):
+    """``ex`` made symmetric where ``o`` asks (:func:`_symmetric`) → ``(ex, pairs, faces)``:
+    the triangle pairs joined into quads where counting polygons (on one half, mirrored:
+    the quads are symmetric too; else ``None``) and the faces counted as ``o.count`` says."""
+    half = _symmetric(ex, o) if o.symmetry else len(ex.F)
+    if o.count == "triangles":
+        return ex, None, len(ex.F)
+    pairs = join_quads(ex.V, ex.F[:half])
+    if o.symmetry:
+        pairs = np.concatenate([pairs, pairs + half])
+    return ex, pairs, len(ex.F) - len(pairs)
+
+
 def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):
-    """:func:`_fit` for ``o``'s face count as ``o.count`` counts it → ``(Extraction,
-    warnings, pairs)``; ``pairs`` (:func:`~.extraction.quads.join_quads`) only where
-    counting polygons. Counting polygons under a cap, the triangle target starts at the
-    condition's and moves by :func:`_next_target` (each fewer triangle also joins fewer
-    pairs: the polygons fall by a third of the triangles, measured in docs/development.md);
-    the result within the cap nearest
-    :data:`POLYGON_AIM` of the budget is kept, and where none is, the one extracted for as
-    many triangles as the cap allows polygons (which cannot join into more)."""
+    """:func:`_fit` for ``o``'s face count as ``o.count`` counts it, made symmetric where
+    ``o`` asks → ``(Extraction, warnings, pairs)`` (:func:`_finished`). Where those change the
+    count (polygons, symmetry) under a cap, the triangle target starts at the condition's and
+    moves by :func:`_next_target` (each fewer triangle also joins fewer pairs: the polygons
+    fall by a third of the triangles, measured in docs/development.md); the result within the
+    cap nearest :data:`POLYGON_AIM` of the budget is kept, and where none is, the nearer of
+    the best and the one extracted for as many triangles as the cap."""
     fit = lambda tris, cap: _fit(V, F, sdf_e, grid, proxy, surface, tris, o, max_faces=cap,  # noqa: E731
                                  match=o.match_faces, progress=progress)
-    if o.count == "triangles":
+    if o.count == "triangles" and not o.symmetry:
         return (*fit(o.faces, o.max_faces), None)
     if o.max_faces is None:
         ex, warn = fit(o.conditioned_on, None)
-        return ex, warn, join_quads(ex.V, ex.F)
+        ex, pairs, _ = _finished(ex, o)
+        return ex, warn, pairs
     target = min(o.faces, o.max_faces)
     aim, tris, best, under, over, tried = POLYGON_AIM * target, o.conditioned_on, None, None, None, []
 
     def attempt(tris):
         ex, warn = fit(tris, max(4, int(round(tris * o.max_faces / o.faces))))
-        pairs = join_quads(ex.V, ex.F)
-        n = len(ex.F) - len(pairs)
+        ex, pairs, n = _finished(ex, o)
         return (n > o.max_faces, abs(n - aim)), ex, warn, pairs, n
 
     for _ in range(POLYGON_ROUNDS):
@@ -290,8 +314,8 @@ def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):
         if nxt in [t for t, _ in tried] or (under and over and over[0] - under[0] <= 1):
             break
         tris = nxt
-    if best[0][0]:                  # none within the cap: as many triangles as the cap allows polygons
-        best = attempt(o.max_faces)[:4]
+    if best[0][0] and o.max_faces not in [t for t, _ in tried]:
+        best = min(best, attempt(o.max_faces)[:4], key=lambda r: r[0])
     return tuple(best[1:])
 
 

@@ -435,6 +435,62 @@ def winding_consistency(F):
 
 
 # ---------------------------------------------------------------------------
+# hard edges
+# ---------------------------------------------------------------------------
+
+def sharp_edges(V, F, angle_deg=30.0):
+    """Vertex pairs ``(k,2) int64`` of the manifold interior edges of ``V``, ``F`` whose two
+    faces' normals are more than ``angle_deg`` degrees apart (either winding)."""
+    V, F = _check_mesh(V, F)
+    N, _ = _face_normals(V, F)
+    E = _Edges(F)
+    h1, h2 = E.pairs()
+    f, g = E.face[h1], E.face[h2]
+    same = E.frm[h2] == E.frm[h1]                      # g runs the edge as f does: wound the other way
+    ng = N[g] * np.where(same, -1.0, 1.0)[:, None]
+    cos = np.einsum("ij,ij->i", N[f], ng)
+    sharp = cos < np.cos(np.radians(angle_deg))
+    return np.stack([E.frm[h1][sharp], E.to[h1][sharp]], axis=1).astype(np.int64)
+
+
+def _segment_distance(P, A, B):
+    """Distance of each point ``P (k,3)`` to the segment ``A (k,3)``–``B (k,3)``."""
+    d = B - A
+    t = np.clip(np.einsum("ij,ij->i", P - A, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(P - (A + t[:, None] * d), axis=1)
+
+
+def sharp_edge_share(V_in, F_in, V, F, within, angle_deg=30.0):
+    """The share of the length of ``V_in, F_in``'s sharp edges (:func:`sharp_edges`) that lies
+    within ``within`` (same units) of an edge of ``V, F``: how well the result's edges follow
+    the input's hard edges (1.0 where the input has none)."""
+    from scipy.spatial import cKDTree
+    V_in, F_in = _check_mesh(V_in, F_in)
+    V, F = _check_mesh(V, F)
+    S = sharp_edges(V_in, F_in, angle_deg)
+    if len(S) == 0:
+        return 1.0
+    step = within / 4.0
+    A, B = V_in[S[:, 0]], V_in[S[:, 1]]
+    L = np.linalg.norm(B - A, axis=1)
+    n = np.maximum(1, np.ceil(L / step)).astype(np.int64)
+    e = np.repeat(np.arange(len(S)), n)                # samples at the midpoints of pieces ≤ step long
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + 0.5) / n[e]
+    P, W = A[e] + t[:, None] * (B - A)[e], (L / n)[e]
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    A, B = V[E[:, 0]], V[E[:, 1]]
+    n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step)).astype(np.int64) + 1
+    seg = np.repeat(np.arange(len(E)), n)              # the result's edges, sampled as finely
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / (n[seg] - 1)
+    Q = A[seg] + t[:, None] * (B - A)[seg]
+    _, near = cKDTree(Q).query(P, k=min(8, len(Q)))
+    near = near.reshape(len(P), -1)
+    d = np.min([_segment_distance(P, A[seg[near[:, j]]], B[seg[near[:, j]]]) for j in range(near.shape[1])],
+               axis=0)
+    return float(W[d <= within].sum() / W.sum())
+
+
+# ---------------------------------------------------------------------------
 # quad pairing
 # ---------------------------------------------------------------------------
 

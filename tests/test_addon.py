@@ -494,6 +494,13 @@ def test_a_run_is_cancelled_by_blender_a_file_load_or_a_second_click_waits(scene
     assert run.op.modal(bpy.context, type("E", (), {"type": "TIMER"})()) == {"CANCELLED"}
     assert run.reports == ["TriFlow: a file was loaded during the run; nothing was changed"]
     assert not operators._ACTIVE and len(bpy.data.objects) == 0
+    from triflow import triflow_addon
+    assert triflow_addon._on_undo in bpy.app.handlers.undo_pre and triflow_addon._on_undo in bpy.app.handlers.redo_pre
+    run = _Run(bpy.context)
+    triflow_addon._on_undo()                                     # what undo_pre calls
+    assert run.ended() and run.op._aborted == "undo or redo during the run"
+    run.op.modal(bpy.context, type("E", (), {"type": "TIMER"})())
+    assert not operators._ACTIVE
 
 
 def test_a_source_deleted_during_the_run_makes_nothing(scene):
@@ -556,3 +563,23 @@ def test_uvs_stay_on_one_island_and_groups_and_colours_come_over(scene):
     red = np.array([me.color_attributes["tint"].data[k].color[0] for k in range(len(me.vertices))])
     x = np.array([v.co.x for v in me.vertices])
     assert red[x > 0.5].min() > 0.6 and red[x < -0.5].max() < 0.4
+
+
+def test_symmetry_x_is_in_the_objects_local_space(scene):
+    """A turned, moved Suzanne bent out of symmetry: its result is mirror-symmetric across
+    its own YZ plane to 1e-6 of its box, quads and all (at 64³)."""
+    from scipy.spatial import cKDTree
+    ob = _suzanne()
+    ob.modifiers.new("bend", "SIMPLE_DEFORM").deform_method = "BEND"           # no longer symmetric
+    scene.triflow.symmetry, scene.triflow.join_quads = "X", True
+    _select(ob)
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    new = bpy.data.objects["Suzanne_retopo"]
+    _valid(new)
+    co = np.array([v.co for v in new.data.vertices])           # local space: the result is placed like the source
+    size = np.ptp(co, axis=0).max()
+    mirrored = co * (-1.0, 1.0, 1.0)
+    assert cKDTree(co).query(mirrored)[0].max() < 1e-6 * size
+    quads = np.array([co[list(p.vertices)].mean(0) for p in new.data.polygons if p.loop_total == 4])
+    assert len(quads) and cKDTree(quads).query(quads * (-1.0, 1.0, 1.0))[0].max() < 1e-6 * size
+    assert 0.95 * 300 <= len(new.data.polygons) <= 300

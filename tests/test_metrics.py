@@ -438,3 +438,23 @@ def test_sliver_share_and_valence_by_hand():
     fan = np.array([[0, 1 + k, 1 + (k + 1) % 8] for k in range(8)])
     h = valence_histogram(fan, max_valence=6)
     assert h[6] == 1 and h[3] == 8
+
+
+def test_sharp_edges_and_the_share_of_them_a_result_follows():
+    box = trimesh.creation.box(extents=(2.0, 1.5, 1.0))
+    V, F = box.vertices, box.faces
+    for _ in range(3):
+        V, F = trimesh.remesh.subdivide(V, F)
+    S = metrics.sharp_edges(V, F)
+    L = np.linalg.norm(V[S[:, 0]] - V[S[:, 1]], axis=1).sum()
+    assert L == pytest.approx(4 * (2.0 + 1.5 + 1.0))           # the 12 edges of the box, nothing else
+    assert len(metrics.sharp_edges(V, F, angle_deg=95.0)) == 0
+    assert metrics.sharp_edge_share(V, F, box.vertices, box.faces, within=0.01) == pytest.approx(1.0)
+    # the same box cut along other lines: its edges cross the creases, they do not follow them
+    R = trimesh.transformations.rotation_matrix(np.radians(45.0), [1, 1, 1])[:3, :3]
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    P = ico.vertices @ R.T
+    P = P / np.abs(P / (1.0, 0.75, 0.5)).max(axis=1, keepdims=True)    # pushed onto the box
+    share = metrics.sharp_edge_share(V, F, P, ico.faces, within=0.01)
+    assert share < 0.3
+    assert metrics.sharp_edge_share(V, F, P, ico.faces, within=10.0) == pytest.approx(1.0)

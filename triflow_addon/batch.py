@@ -94,7 +94,9 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
                              up="z", one_sheet=a.sheets == "one",   # Blender's world is z-up
-                             count="polygons" if a.count == "polygons" and a.join_quads else "triangles")
+                             count="polygons" if a.count == "polygons" and a.join_quads else "triangles",
+                             symmetry=a.symmetry, local_frame=(tuple(v for row in objs[0].matrix_world for v in row)
+                                                               if a.symmetry and len(objs) == 1 else None))
     if a.max_faces:
         o = o.replace(max_faces=a.max_faces)
     if a.lods:
@@ -148,6 +150,9 @@ def main(argv=None) -> int:
     p.add_argument("--format", default=".glb", help="output format for scene objects")
     p.add_argument("--sheets", choices=["one", "shell"], default="one" if R.one_sheet else "shell",
                    help="open parts (leaves, cloth, cards): one sheet with a boundary, or the closed shell")
+    p.add_argument("--symmetry", choices=["x", "y", "z"], default=None,
+                   help="mirror-symmetric results, in the object's local space (one-object assets; "
+                        "else in world space)")
     p.add_argument("--per-object", action="store_true",
                    help="each geometry object of a file (or the scene) is an asset of its own: "
                         "<stem>_<object>_retopo.<ext>")

@@ -80,6 +80,11 @@ def _source(src, dg) -> tuple[dict, dict]:
     return {"V": V, "F": F, "mat": mat}, bridge.corner_uvs(src, dg)
 
 
+def _local(o, src):
+    """``o`` with ``src``'s local frame, where it asks for symmetry (in the object's local space)."""
+    return o.replace(local_frame=tuple(v for row in src.matrix_world for v in row)) if o.symmetry else o
+
+
 def _make(context, src, name, V, F, pairs, source, op=None, collection=None):
     """The result object ``name`` of ``src`` with the panel's output options (the
     operator's where set): quads joined (``pairs``), and from ``source`` (:func:`_source`)
@@ -423,7 +428,7 @@ class TRIFLOW_OT_retopologize(_TriflowOperator, bpy.types.Operator):
 
             def build(context, res, src=src, source=(arrays, uvs)):
                 return [_make(context, src, f"{src.name}_retopo", res["V"], res["F"], res["pairs"], source, self)]
-            reqs.append(_Request("retopo", o.params(), arrays, build, [src], field_path(src.name)))
+            reqs.append(_Request("retopo", _local(o, src).params(), arrays, build, [src], field_path(src.name)))
         return reqs
 
 
@@ -456,7 +461,7 @@ class TRIFLOW_OT_generate_lods(_TriflowOperator, bpy.types.Operator):
         reqs = []
         for src in _geometry_selection(context):
             arrays, uvs = _source(src, dg)
-            p = {**_common(context).replace(count=_count(context.scene.triflow.join_quads)).params(),
+            p = {**_local(_common(context).replace(count=_count(context.scene.triflow.join_quads)), src).params(),
                  "budgets": budgets}
 
             def build(context, res, src=src, source=(arrays, uvs)):

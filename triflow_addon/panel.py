@@ -32,6 +32,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         col.prop(s, "resolution")
         col.prop(context.window_manager.triflow, "device")
         col.prop(s, "seed")
+        col.prop(s, "symmetry", expand=True)
         # open or closed per region and window, not saved in the user's .blend
         header, body = col.panel("TRIFLOW_PT_advanced", default_closed=True)
         header.label(text="Advanced")

@@ -61,6 +61,13 @@ class TriflowSettings(bpy.types.PropertyGroup):
     views: IntProperty(name="Mirrored Views", default=0, min=0, max=4,
                        description="Copies of the input mirrored in x, y and both whose fields are "
                                    "mirrored back and averaged (0: the weights' own)")
+    symmetry: EnumProperty(name="Symmetry", default="NONE",
+                           items=[("NONE", "None", "No symmetry", 0),
+                                  ("X", "X", "Mirror-symmetric across the object's local YZ plane", 1),
+                                  ("Y", "Y", "Mirror-symmetric across the object's local XZ plane", 2),
+                                  ("Z", "Z", "Mirror-symmetric across the object's local XY plane", 3)],
+                           description="Make the result mirror-symmetric in the object's local space "
+                                       "(the side of the axis above its origin is kept and mirrored)")
     one_sheet: BoolProperty(name="Open Parts as One Sheet", default=DEFAULTS["one_sheet"],
                             description="Open parts with no inside (leaves, cloth, cards) come back as "
                                         "one sheet with a boundary, facing as the input; off: as the "
@@ -91,7 +98,8 @@ def options(s: TriflowSettings, session: TriflowSession | None = None):
                          tau=float(s.tau),
                          lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
                          up="z",                                  # Blender's world is z-up
-                         tolerance=float(s.tolerance) or None, one_sheet=bool(s.one_sheet))
+                         tolerance=float(s.tolerance) or None, one_sheet=bool(s.one_sheet),
+                         symmetry=None if s.symmetry == "NONE" else s.symmetry.lower())
 
 
 def budgets(text: str) -> list[int]:
