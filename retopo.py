@@ -30,7 +30,7 @@ class Retopo:
     extraction: Extraction
     warnings: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
-    pairs: np.ndarray | None = None      # (k,2) faces joined into quads, where counting polygons
+    pairs: np.ndarray | None = None      # (k,2) faces joined into quads (counting polygons, or symmetric)
 
 
 def range_warning(models, o: RetopoOptions) -> list[str]:
@@ -265,15 +265,16 @@ def _symmetric(ex: Extraction, o: RetopoOptions) -> int:
 
 def _finished(ex: Extraction, o: RetopoOptions):
     """``ex`` made symmetric where ``o`` asks (:func:`_symmetric`) → ``(ex, pairs, faces)``:
-    the triangle pairs joined into quads where counting polygons (on one half, mirrored:
-    the quads are symmetric too; else ``None``) and the faces counted as ``o.count`` says."""
-    half = _symmetric(ex, o) if o.symmetry else len(ex.F)
-    if o.count == "triangles":
+    the triangle pairs joined into quads where counting polygons or symmetric (then on one
+    half and mirrored, so the quads are symmetric too; else ``None``) and the faces counted
+    as ``o.count`` says."""
+    if not o.symmetry and o.count == "triangles":
         return ex, None, len(ex.F)
+    half = _symmetric(ex, o) if o.symmetry else len(ex.F)
     pairs = join_quads(ex.V, ex.F[:half])
     if o.symmetry:
         pairs = np.concatenate([pairs, pairs + half])
-    return ex, pairs, len(ex.F) - len(pairs)
+    return ex, pairs, len(ex.F) - (len(pairs) if o.count == "polygons" else 0)
 
 
 def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):

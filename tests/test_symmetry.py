@@ -65,13 +65,12 @@ def test_retopo_in_a_local_frame_is_symmetric_there_and_meets_the_budget(count):
     Rinv = np.linalg.inv(R)
     L = r.V @ Rinv[:3, :3].T + Rinv[:3, 3]
     assert _mirror_gap(L, 0) < 1e-6 * np.ptp(L, axis=0).max()
-    n = len(r.F) - (0 if r.pairs is None else len(r.pairs))
+    n = len(r.F) - (len(r.pairs) if count == "polygons" else 0)
     assert 0.95 * 300 <= n <= 300
     st = metrics.edge_stats(r.F)
     assert st["nonmanifold_edge_ratio"] == 0.0 and st["boundary_edge_ratio"] == 0.0
-    if count == "polygons":
-        C = L[r.F[r.pairs]].mean(axis=(1, 2))                  # the quads' centres, mirrored onto each other
-        assert len(r.pairs) > 0 and _mirror_gap(C, 0) < 1e-6 * np.ptp(L, axis=0).max()
+    C = L[r.F[r.pairs]].mean(axis=(1, 2))                      # the quads' centres, mirrored onto each other
+    assert len(r.pairs) > 0 and _mirror_gap(C, 0) < 1e-6 * np.ptp(L, axis=0).max()
 
 
 def test_the_command_line_makes_it_symmetric(tmp_path):
