@@ -136,6 +136,12 @@ def test_lods_are_capped_and_collected(scene, monkeypatch):
     assert "Suzanne_LOD1" not in bpy.data.objects
     assert not any(m.name.startswith("Suzanne_LOD") and m.users == 0 for m in bpy.data.meshes)
     assert old_mesh not in bpy.data.meshes or bpy.data.meshes[old_mesh].users > 0
+    # joined into quads, a budget counts the faces Blender shows: more triangles than it
+    scene.triflow.join_quads = True
+    _select(ob)
+    assert bpy.ops.triflow.generate_lods() == {"FINISHED"}
+    lod = coll.objects[0]
+    assert 0.9 * 300 <= len(lod.data.polygons) <= 300 < _tris(lod)
 
 
 @pytest.mark.parametrize("quads", [False, True])
