@@ -45,7 +45,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import TriflowError
-from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples
+from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples, lone_edges
 
 
 @dataclass
@@ -228,9 +228,7 @@ def _open_part(F, part) -> np.ndarray:
     """``(m,) bool``: the faces whose ``part`` has an edge used by one face only."""
     if len(F) == 0:
         return np.zeros(0, bool)
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, inv, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    lone = (count[inv.reshape(-1)] == 1).reshape(3, -1).any(axis=0)
+    lone = lone_edges(F).any(axis=0)
     return np.bincount(part, weights=lone, minlength=part.max() + 1)[part] > 0
 
 

@@ -128,6 +128,22 @@ def _face_normals(V, F):
     return N, 0.5 * norm
 
 
+def face_edges(F) -> np.ndarray:
+    """``(3m,2) int64``: the edges of the faces ``F (m,3)`` as they run, ``F[:, k] → F[:, k+1]``
+    for k = 0, 1, 2 in turn (edge k of face f at row ``k·m + f``)."""
+    F = np.asarray(F, np.int64).reshape(-1, 3)
+    return np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+
+
+def lone_edges(F) -> np.ndarray:
+    """``(3,m) bool``: which edges of each face (:func:`face_edges`' order) no other face has."""
+    F = np.asarray(F, np.int64).reshape(-1, 3)
+    if len(F) == 0:
+        return np.zeros((3, 0), bool)
+    _, inv, count = np.unique(np.sort(face_edges(F), axis=1), axis=0, return_inverse=True, return_counts=True)
+    return (count[inv.reshape(-1)] == 1).reshape(3, -1)
+
+
 class _Edges:
     """Half-edge / undirected-edge incidence of a face array.
 
@@ -477,7 +493,7 @@ def sharp_edge_share(V_in, F_in, V, F, within, angle_deg=30.0):
     e = np.repeat(np.arange(len(S)), n)                # samples at the midpoints of pieces ≤ step long
     t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + 0.5) / n[e]
     P, W = A[e] + t[:, None] * (B - A)[e], (L / n)[e]
-    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    E = np.unique(np.sort(face_edges(F), axis=1), axis=0)
     A, B = V[E[:, 0]], V[E[:, 1]]
     n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step)).astype(np.int64) + 1
     seg = np.repeat(np.arange(len(E)), n)              # the result's edges, sampled as finely

@@ -27,6 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import TriflowError
+from .metrics import lone_edges
 from .meshin import (MAX_BAND_VOXELS, MEMORY_LIMIT, Frame, band_half_width, check_mesh,
                      estimate_band_voxels, estimate_memory)
 
@@ -364,9 +365,7 @@ def _half_wound(Vv, F, comp, ncomp, coords, d, vcomp) -> np.ndarray:
     have a winding number ``|w|`` within :data:`HALF_WOUND_RANGE`. Next to a closed
     surface ``|w|`` is near 0 or 1 (a hole in it changes that only near the hole); next
     to an open sheet near ½, on both sides."""
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, inv, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    lone = count[inv.reshape(-1)] == 1
+    lone = lone_edges(F).ravel()
     is_open = np.zeros(ncomp, bool)
     is_open[np.tile(comp, 3)[lone]] = True
     is_open &= np.bincount(comp, minlength=ncomp) >= HALF_WOUND_MIN_FACES

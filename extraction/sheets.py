@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import _face_normals
+from .metrics import _face_normals, face_edges, lone_edges
 
 #: a face belongs to a sheet's shell when its centre lies within this many voxels (of the
 #: extraction's grid) of the sheet: the shell stands one voxel off it, large faces of a
@@ -63,9 +63,8 @@ def _rim_distance(surface, P) -> np.ndarray:
     tree = getattr(surface, "_rim_tree", None)
     if tree is None:
         Fs = surface.F[surface.sheet]
-        e = np.sort(np.concatenate([Fs[:, [0, 1]], Fs[:, [1, 2]], Fs[:, [2, 0]]]), axis=1)
-        u, count = np.unique(e, axis=0, return_counts=True)
-        a, b = surface.V[u[count == 1, 0]], surface.V[u[count == 1, 1]]
+        rim = face_edges(Fs)[lone_edges(Fs).ravel()]
+        a, b = surface.V[rim[:, 0]], surface.V[rim[:, 1]]
         steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / 0.1)).astype(np.int64)
         t = np.concatenate([np.arange(k + 1) / k for k in steps]) if len(a) else np.zeros(0)
         owner = np.repeat(np.arange(len(a)), steps + 1)

@@ -21,13 +21,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from .metrics import face_edges
+
 #: vertices nearer the plane than this share of their shortest edge are put on it
 SNAP = 0.25
 
 
 def _snapped(V, F, axis):
     """``V``'s coordinate ``axis`` with the vertices near the plane put on it (module doc)."""
-    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    E = face_edges(F)
     L = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
     shortest = np.full(len(V), np.inf)
     np.minimum.at(shortest, E[:, 0], L)
