@@ -233,6 +233,62 @@ def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
+# windows: the autoencoders at the extraction's grid, run a window at a time
+
+#: window origins, sizes and margins are multiples of this many voxels: the autoencoders'
+#: coarsest cell and the flow's attention windows at 256³ (``training/crops.py``)
+ALIGN = 32
+
+
+def window_origins(coords, R: int, size: int, margin: int) -> np.ndarray:
+    """Origins ``(w,3) int64`` of windows of ``size`` voxels whose cores (``margin`` inside
+    them) tile ``[0, R)³`` with a stride of ``size − 2·margin``, keeping those whose core
+    holds a voxel of ``coords (k,3)``: the windows that assemble a whole band's output."""
+    stride = size - 2 * margin
+    if stride <= 0 or stride % ALIGN or margin % ALIGN:
+        raise ValueError(f"core ({stride}) and margin ({margin}) must be positive multiples of {ALIGN}")
+    cell = np.unique(np.asarray(coords, np.int64) // stride, axis=0)
+    return cell * stride - margin
+
+
+class WindowedBand:
+    """A band whose autoencoders run window by window (:func:`window_origins`), each
+    window's pyramid that of its voxels — the whole band's restricted to it, since windows
+    are aligned — and each output row taken from the window whose core holds it; the flow
+    runs on the whole latent level (``pyr``, ``windows``: what :class:`Band` has for it)."""
+
+    def __init__(self, coords: np.ndarray, R: int, levels: int, window: int, size: int, margin: int):
+        self.coords, self.R, self.levels, self.size, self.margin = coords, R, levels, size, margin
+        c, r = coords, R
+        for _ in range(levels):
+            r = (r + 1) // 2
+            uk = np.unique(_keys(c // 2, r))
+            c = np.stack([uk // r ** 2, (uk // r) % r, uk % r], 1)
+        lat = Level(c, r)
+        self.pyr = [lat]
+        self.windows = (Windows(lat.coords, lat.R, window, 0), Windows(lat.coords, lat.R, window, window // 2))
+        self.origins = window_origins(coords, R, size, margin)
+
+    def each(self):
+        """Per window: ``(rows, core, pyr, latent rows, latent core)`` — the band rows inside
+        it, which of them lie in its core, its pyramid, the latent level's rows of that
+        pyramid's coarsest voxels and which of those lie in the core."""
+        lat = self.pyr[-1]
+        keys, f = _keys(lat.coords, lat.R), 2 ** self.levels
+        for o in self.origins:
+            rel = self.coords - o
+            rows = np.flatnonzero(((rel >= 0) & (rel < self.size)).all(1))
+            core = ((rel[rows] >= self.margin) & (rel[rows] < self.size - self.margin)).all(1)
+            if not core.any():
+                continue
+            pyr = pyramid(self.coords[rows], self.R, self.levels)
+            top = pyr[-1]
+            lrel = top.coords * f - o
+            lcore = ((lrel >= self.margin) & (lrel < self.size - self.margin)).all(1)
+            yield rows, core, pyr, np.searchsorted(keys, _keys(top.coords, top.R)), lcore
+
+
+# ---------------------------------------------------------------------------------------
 # the three networks
 
 
@@ -258,17 +314,29 @@ class Networks:
         self.levels = _count(weights["sdf_ae"], "enc.blocks") - 1
         self.geometry = "geo.inp.weight" in weights["nvf_vae"]
         self.latent_channels = int(weights["flow"]["latent_mean"].shape[0])
+        crop = configs["sdf_ae"].get("crop")        # networks trained on crops run on windows
+        self.crop = None if not crop else (int(crop["size"]), int(crop["margin"]))
 
     @staticmethod
     def array(a):
         return a
 
     def encode_sdf(self, coords: np.ndarray, R: int, sdf: np.ndarray):
-        """``(band, latent)``: the :class:`Band` of the sorted voxels ``coords`` and the SDF
-        latent ``(m, C)`` on its coarsest level."""
-        band = Band(pyramid(coords, R, self.levels), self.window)
+        """``(band, latent)``: the :class:`Band` of the sorted voxels ``coords`` (a
+        :class:`WindowedBand` for networks trained on crops) and the SDF latent ``(m, C)``
+        on its coarsest level."""
         x = (np.asarray(sdf, np.float32) / np.float32(SDF_SCALE))[:, None]
-        return band, encoder(self.w["sdf_ae"], "enc", x, band.pyr)
+        if self.crop is None:
+            band = Band(pyramid(coords, R, self.levels), self.window)
+            return band, encoder(self.w["sdf_ae"], "enc", x, band.pyr)
+        band = WindowedBand(coords, R, self.levels, self.window, *self.crop)
+        latent = None
+        for rows, _, pyr, lrows, lcore in band.each():
+            z = encoder(self.w["sdf_ae"], "enc", x[rows], pyr)
+            if latent is None:
+                latent = np.zeros((len(band.pyr[-1].coords), z.shape[1]), np.float32)
+            latent[lrows[lcore]] = z[lcore]
+        return band, latent
 
     def velocity(self, z, latent, band: Band, i: float, faces: float, quad: float):
         """The flow's velocity ``(m, C)`` at time ``i`` for the (normalised) NVF latent ``z``."""
@@ -291,13 +359,20 @@ class Networks:
     def decode_offsets(self, z, band: Band, sdf: np.ndarray) -> np.ndarray:
         """NVF offsets ``t = d̂·ŝ² (n,3) float64`` on the band's fine rows from the
         normalised NVF latent ``z`` (denormalised with the flow's latent statistics)."""
-        f, w = self.w["flow"], self.w["nvf_vae"]
+        f = self.w["flow"]
         z = z * f["latent_std"] + f["latent_mean"]
-        skips = None
-        if self.geometry:
-            x = (np.asarray(sdf, np.float32) / np.float32(SDF_SCALE))[:, None]
-            skips = encoder(w, "geo", x, band.pyr, skips=True)
-        y = decoder(w, "dec", z, band.pyr, skips)
+        x = (np.asarray(sdf, np.float32) / np.float32(SDF_SCALE))[:, None]
+        if not isinstance(band, WindowedBand):
+            return self._offsets(z, band.pyr, x)
+        out = np.zeros((len(band.coords), 3))
+        for rows, core, pyr, lrows, _ in band.each():
+            out[rows[core]] = self._offsets(z[lrows], pyr, x[rows])[core]
+        return out
+
+    def _offsets(self, z, pyr, x) -> np.ndarray:
+        w = self.w["nvf_vae"]
+        skips = encoder(w, "geo", x, pyr, skips=True) if self.geometry else None
+        y = decoder(w, "dec", z, pyr, skips)
         d = y[:, :3] / np.maximum(np.linalg.norm(y[:, :3], axis=1, keepdims=True), np.float32(1e-6))
         s = np.logaddexp(np.float32(0.0), y[:, 3])
         return (d * (s ** 2)[:, None]).astype(np.float64)

@@ -70,3 +70,21 @@ def test_marching_cubes_is_pymcubes_vertex_for_vertex():
     v2, f2 = marching_cubes(vol)
     assert len(f1) > 1000 and np.array_equal(v1, v2) and np.array_equal(f1, f2)
     assert marching_cubes(np.ones((4, 4, 4)))[1].shape == (0, 3)
+
+
+def test_networks_trained_on_crops_run_window_by_window_as_on_the_whole_band(both):
+    """The bundled weights told they were trained on 128³ crops (margin 32): the windowed
+    runtime's field at 128³ (several windows) is the whole band's to float32 precision."""
+    from triflow.model.generate import _sample_view
+    nets = both[0].nets
+    whole = runtime.Networks(nets.w, nets.configs)
+    windowed = runtime.Networks(nets.w, {**nets.configs, "sdf_ae": {**nets.configs["sdf_ae"],
+                                                                     "crop": {"size": 128, "margin": 32}}})
+    V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
+    sdf = voxel_sdf(V, F, frame=Frame.fit(V, 128))
+    order = runtime.sort_band(sdf.coords, 128)
+    c, d = np.asarray(sdf.coords, np.int64)[order], sdf.values[order]
+    band, _ = windowed.encode_sdf(c, 128, d)
+    assert isinstance(band, runtime.WindowedBand) and len(band.origins) > 1
+    a, b = (_sample_view(n, c, 128, d, 300, 0.95, 2, np.random.default_rng(0), 1.0) for n in (whole, windowed))
+    assert np.abs(a - b).max() < 1e-4 * max(np.abs(a).max(), 1.0)

@@ -29,10 +29,9 @@ from collections import OrderedDict
 
 import numpy as np
 
+from ..model.runtime import ALIGN, window_origins
 from .data import keep, load_sample, sample_labels
 
-#: window origins are multiples of this many voxels
-ALIGN = 32
 #: whole samples held in memory by a :class:`CropSet` (a 256³ sample is 10–60 MB loaded)
 KEEP = 8
 #: draws between two readings of the cache directory
@@ -76,13 +75,9 @@ def crop(sample: dict, origin, size: int, margin: int) -> dict:
 def windows(coords, resolution: int, size: int, margin: int) -> np.ndarray:
     """Origins ``(w,3) int64`` of windows whose cores tile ``[0, resolution)³`` (a stride
     of ``size − 2·margin``, a multiple of :data:`ALIGN`), keeping those whose core holds a
-    voxel of ``coords (k,3)``: the windows that assemble a whole band's inference."""
-    stride = size - 2 * margin
-    if stride <= 0 or stride % ALIGN or margin % ALIGN:
-        raise ValueError(f"core ({stride}) and margin ({margin}) must be positive multiples of {ALIGN}")
-    c = np.asarray(coords, np.int64)
-    cell = np.unique(c // stride, axis=0)
-    return cell * stride - margin
+    voxel of ``coords (k,3)``: the windows that assemble a whole band's inference (the
+    runtime's :func:`~triflow.model.runtime.window_origins`)."""
+    return window_origins(coords, resolution, size, margin)
 
 
 class CropSet:
