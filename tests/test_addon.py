@@ -544,8 +544,8 @@ def test_uvs_stay_on_one_island_and_groups_and_colours_come_over(scene):
         col.data[k].color = (v.co.x > 0, 0.0, 0.0, 1.0)
     _select(ob)
     dg = bpy.context.evaluated_depsgraph_get()
-    V, F, _ = bridge.mesh_arrays(ob, dg)
-    uv = bridge.corner_uvs(ob, dg)["UVMap"]
+    V, F, _, uvs = bridge.mesh_arrays(ob, dg, uvs=True)
+    uv = uvs["UVMap"]
     island = uv_islands(F, uv)
     assert island.max() + 1 == 6
     boxes = np.array([[uv[island == k].reshape(-1, 2).min(0), uv[island == k].reshape(-1, 2).max(0)]

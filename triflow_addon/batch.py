@@ -69,15 +69,17 @@ def shard(items: list, text: str | None) -> list:
 
 
 def _merged(objs):
+    """``(V, F, uvs)``: the objects' geometry merged in world space, and the UVs at its
+    triangles' corners where it is one object (else none)."""
     dg = bpy.context.evaluated_depsgraph_get()
-    Vs, Fs, off = [], [], 0
+    Vs, Fs, off, uvs = [], [], 0, {}
     for o in objs:
-        V, F, _ = bridge.mesh_arrays(o, dg)
+        V, F, _, uvs = bridge.mesh_arrays(o, dg, uvs=True)
         Vs.append(V)
         Fs.append(F + off)
         off += len(V)
     import numpy as np
-    return np.concatenate(Vs), np.concatenate(Fs)
+    return np.concatenate(Vs), np.concatenate(Fs), (uvs if len(objs) == 1 else {})
 
 
 def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
@@ -89,8 +91,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     objs = [o for o in objs if o.type in bridge.GEOMETRY_TYPES]
     if not objs:
         raise TriflowError("no geometry in it")
-    V, F = _merged(objs)
-    uvs = bridge.corner_uvs(objs[0], bpy.context.evaluated_depsgraph_get()) if len(objs) == 1 else {}
+    V, F, uvs = _merged(objs)
     o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
                              up="z", one_sheet=a.sheets == "one",   # Blender's world is z-up

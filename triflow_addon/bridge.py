@@ -30,8 +30,9 @@ def _matrix(m) -> np.ndarray:
     return np.array([list(r) for r in m], np.float64)
 
 
-def mesh_arrays(obj, depsgraph):
-    """``(V, F, mat)`` of the evaluated object in world space (module doc)."""
+def mesh_arrays(obj, depsgraph, uvs: bool = False):
+    """``(V, F, mat)`` of the evaluated object in world space (module doc); with ``uvs``
+    also ``{name: (m,3,2) float64}``, each UV layer at the corners of those triangles."""
     check_object(obj)
     ev = obj.evaluated_get(depsgraph)
     me = ev.to_mesh()
@@ -46,11 +47,26 @@ def mesh_arrays(obj, depsgraph):
         me.loop_triangles.foreach_get("vertices", tri)
         mat = np.empty(m, np.int64)
         me.loop_triangles.foreach_get("material_index", mat)
+        layers = _corner_uvs(me) if uvs else None
     finally:
         ev.to_mesh_clear()
     M = _matrix(obj.matrix_world)
     V = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
-    return V, tri.reshape(-1, 3), mat
+    return (V, tri.reshape(-1, 3), mat) + ((layers,) if uvs else ())
+
+
+def _corner_uvs(me) -> dict:
+    """Each UV layer of mesh ``me`` (its loop triangles computed) at the triangles' corners."""
+    if not me.uv_layers:
+        return {}
+    loops = np.empty(3 * len(me.loop_triangles), np.int64)
+    me.loop_triangles.foreach_get("loops", loops)
+    out = {}
+    for layer in me.uv_layers:
+        uv = np.empty(2 * len(me.loops), np.float64)
+        layer.data.foreach_get("uv", uv)
+        out[layer.name] = uv.reshape(-1, 2)[loops].reshape(-1, 3, 2)
+    return out
 
 
 def _to_local(obj, V) -> np.ndarray:
@@ -135,30 +151,9 @@ def assign_materials(obj, src, src_V, src_F, src_mat) -> None:
     obj.data.polygons.foreach_set("material_index", src_mat[near].astype(np.int32))
 
 
-def corner_uvs(obj, depsgraph) -> dict:
-    """``{name: (m,2·3) → (m,3,2) float64}``: each UV layer of the evaluated object at the
-    corners of its loop triangles (the triangles of :func:`mesh_arrays`, in their order)."""
-    ev = obj.evaluated_get(depsgraph)
-    me = ev.to_mesh()
-    try:
-        if me is None or not me.uv_layers:
-            return {}
-        me.calc_loop_triangles()
-        loops = np.empty(3 * len(me.loop_triangles), np.int64)
-        me.loop_triangles.foreach_get("loops", loops)
-        out = {}
-        for layer in me.uv_layers:
-            uv = np.empty(2 * len(me.loops), np.float64)
-            layer.data.foreach_get("uv", uv)
-            out[layer.name] = uv.reshape(-1, 2)[loops].reshape(-1, 3, 2)
-        return out
-    finally:
-        ev.to_mesh_clear()
-
-
 def write_uvs(obj, like, V, F, uvs: dict) -> None:
     """UV layers on ``obj`` (placed like the object ``like``; ``None``: in world space) from
-    the source triangles ``V, F`` (world) and their corners' ``uvs`` (:func:`corner_uvs`),
+    the source triangles ``V, F`` (world) and their corners' ``uvs`` (:func:`mesh_arrays`),
     per corner and never across a seam (:func:`~triflow.extraction.uvs.transfer_uvs`)."""
     from ..extraction.uvs import transfer_uvs
     me = obj.data

@@ -31,7 +31,7 @@ class _Request:
         self.sources, self.field = sources, field
 
 
-#: the operators running in a worker now (at most one: a second click waits, greyed out)
+#: the operators running in a worker now (at most one: while it runs, the operators are greyed out)
 _ACTIVE: list = []
 
 
@@ -76,8 +76,8 @@ def _geometry_selection(context) -> list:
 def _source(src, dg) -> tuple[dict, dict]:
     """``(arrays, uvs)`` of ``src``: the job's arrays (world-space ``V``, ``F`` and each
     triangle's material ``mat``) and its UVs at their corners (kept here, not sent)."""
-    V, F, mat = bridge.mesh_arrays(src, dg)
-    return {"V": V, "F": F, "mat": mat}, bridge.corner_uvs(src, dg)
+    V, F, mat, uvs = bridge.mesh_arrays(src, dg, uvs=True)
+    return {"V": V, "F": F, "mat": mat}, uvs
 
 
 def _local(o, src):
