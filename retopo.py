@@ -281,8 +281,8 @@ def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):
     """:func:`_fit` for ``o``'s face count as ``o.count`` counts it, made symmetric where
     ``o`` asks → ``(Extraction, warnings, pairs)`` (:func:`_finished`). Where those change the
     count (polygons, symmetry) under a cap, the triangle target starts at the condition's and
-    moves by :func:`_next_target` (each fewer triangle also joins fewer pairs: the polygons
-    fall by a third of the triangles, measured in docs/development.md); the result within the
+    moves by :func:`_next_target` (each fewer triangle also joins fewer pairs, so the count
+    moves less than the target: docs/experiments.md); the result within the
     cap nearest :data:`POLYGON_AIM` of the budget is kept, and where none is, the nearer of
     the best and the one extracted for as many triangles as the cap."""
     fit = lambda tris, cap: _fit(V, F, sdf_e, grid, proxy, surface, tris, o, max_faces=cap,  # noqa: E731
