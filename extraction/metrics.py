@@ -469,6 +469,15 @@ def sharp_edges(V, F, angle_deg=30.0):
     return np.stack([E.frm[h1][sharp], E.to[h1][sharp]], axis=1).astype(np.int64)
 
 
+def segment_points(A, B, step):
+    """``(points (k,3), owner (k,))``: points at most ``step`` apart along each segment
+    ``A (s,3)``–``B (s,3)``, both ends included, and the segment each belongs to."""
+    n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step)).astype(np.int64) + 1
+    owner = np.repeat(np.arange(len(A)), n)
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / (n[owner] - 1)
+    return A[owner] + t[:, None] * (B - A)[owner], owner
+
+
 def _segment_distance(P, A, B):
     """Distance of each point ``P (k,3)`` to the segment ``A (k,3)``–``B (k,3)``."""
     d = B - A
@@ -495,10 +504,7 @@ def sharp_edge_share(V_in, F_in, V, F, within, angle_deg=30.0):
     P, W = A[e] + t[:, None] * (B - A)[e], (L / n)[e]
     E = np.unique(np.sort(face_edges(F), axis=1), axis=0)
     A, B = V[E[:, 0]], V[E[:, 1]]
-    n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step)).astype(np.int64) + 1
-    seg = np.repeat(np.arange(len(E)), n)              # the result's edges, sampled as finely
-    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / (n[seg] - 1)
-    Q = A[seg] + t[:, None] * (B - A)[seg]
+    Q, seg = segment_points(A, B, step)                # the result's edges, sampled as finely
     _, near = cKDTree(Q).query(P, k=min(8, len(Q)))
     near = near.reshape(len(P), -1)
     d = np.min([_segment_distance(P, A[seg[near[:, j]]], B[seg[near[:, j]]]) for j in range(near.shape[1])],

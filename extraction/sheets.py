@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import _face_normals, face_edges, lone_edges
+from .metrics import _face_normals, face_edges, lone_edges, segment_points
 
 #: a face belongs to a sheet's shell when its centre lies within this many voxels (of the
 #: extraction's grid) of the sheet: the shell stands one voxel off it, large faces of a
@@ -65,10 +65,7 @@ def _rim_distance(surface, P) -> np.ndarray:
         Fs = surface.F[surface.sheet]
         rim = face_edges(Fs)[lone_edges(Fs).ravel()]
         a, b = surface.V[rim[:, 0]], surface.V[rim[:, 1]]
-        steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / 0.1)).astype(np.int64)
-        t = np.concatenate([np.arange(k + 1) / k for k in steps]) if len(a) else np.zeros(0)
-        owner = np.repeat(np.arange(len(a)), steps + 1)
-        pts = a[owner] + t[:, None] * (b - a)[owner] if len(a) else np.full((1, 3), np.inf)
+        pts = segment_points(a, b, 0.1)[0] if len(a) else np.full((1, 3), np.inf)
         tree = surface._rim_tree = cKDTree(pts)
     return tree.query(P)[0]
 

@@ -93,15 +93,20 @@ def pyramid(coords: np.ndarray, R: int, levels: int) -> list[Level]:
     out = [Level(coords, R)]
     for _ in range(levels):
         fine = out[-1]
-        R2 = (fine.R + 1) // 2
-        uk, parent = np.unique(_keys(fine.coords // 2, R2), return_inverse=True)
-        parent = parent.reshape(-1)
-        count = np.bincount(parent, minlength=len(uk)).astype(np.float32)
+        coords2, R2, parent = _parents(fine.coords, fine.R)
+        count = np.bincount(parent, minlength=len(coords2)).astype(np.float32)
         pool = _sp.csr_matrix((1.0 / count[parent], (parent, np.arange(len(parent)))),
-                              shape=(len(uk), len(parent)), dtype=np.float32)
-        coords2 = np.stack([uk // R2 ** 2, (uk // R2) % R2, uk % R2], 1)
+                              shape=(len(coords2), len(parent)), dtype=np.float32)
         out.append(Level(coords2, R2, parent, pool))
     return out
+
+
+def _parents(coords: np.ndarray, R: int):
+    """``(coords2, R2, parent)``: the sorted stride-2 parents of ``coords`` on grid ``R2``
+    and the row there of each voxel."""
+    R2 = (R + 1) // 2
+    uk, parent = np.unique(_keys(coords // 2, R2), return_inverse=True)
+    return np.stack([uk // R2 ** 2, (uk // R2) % R2, uk % R2], 1), R2, parent.reshape(-1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -260,10 +265,8 @@ class WindowedBand:
     def __init__(self, coords: np.ndarray, R: int, levels: int, window: int, size: int, margin: int):
         self.coords, self.R, self.levels, self.size, self.margin = coords, R, levels, size, margin
         c, r = coords, R
-        for _ in range(levels):
-            r = (r + 1) // 2
-            uk = np.unique(_keys(c // 2, r))
-            c = np.stack([uk // r ** 2, (uk // r) % r, uk % r], 1)
+        for _ in range(levels):                    # the latent level alone: no finer maps
+            c, r, _ = _parents(c, r)
         lat = Level(c, r)
         self.pyr = [lat]
         self.windows = (Windows(lat.coords, lat.R, window, 0), Windows(lat.coords, lat.R, window, window // 2))

@@ -144,10 +144,8 @@ def assign_materials(obj, src, src_V, src_F, src_mat) -> None:
         obj.data.materials.append(slot.material)
     if len(src.material_slots) < 2:
         return
-    c = np.empty(3 * len(obj.data.polygons), np.float64)
-    obj.data.polygons.foreach_get("center", c)
-    M = _matrix(src.matrix_world)
-    _, near = cKDTree(src_V[src_F].mean(axis=1)).query(c.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3])
+    _, _, C = _world_polygons(obj, src)
+    _, near = cKDTree(src_V[src_F].mean(axis=1)).query(C)
     obj.data.polygons.foreach_set("material_index", src_mat[near].astype(np.int32))
 
 
@@ -159,21 +157,29 @@ def write_uvs(obj, like, V, F, uvs: dict) -> None:
     me = obj.data
     if not uvs or not len(me.polygons):
         return
+    X, poly, C = _world_polygons(obj, like)
+    for name, uv in uvs.items():
+        layer = me.uv_layers.new(name=name)
+        layer.data.foreach_set("uv", transfer_uvs(V, F, uv, C, X, poly).astype(np.float32).ravel())
+
+
+def _world_polygons(obj, like):
+    """``(X (l,3), poly (l,), C (p,3))`` of mesh object ``obj`` placed like the object
+    ``like`` (``None``: in world space): its face corners' world positions, the polygon
+    each belongs to, and the polygons' centres (the mean of their corners, as Blender's)."""
+    me = obj.data
     M = _matrix(like.matrix_world) if like is not None else np.eye(4)
     co = np.empty(3 * len(me.vertices), np.float64)
     me.vertices.foreach_get("co", co)
-    Vw = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
     lv = np.empty(len(me.loops), np.int64)
     me.loops.foreach_get("vertex_index", lv)
+    X = (co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3])[lv]
     total = np.empty(len(me.polygons), np.int64)
     me.polygons.foreach_get("loop_total", total)
     poly = np.repeat(np.arange(len(total)), total)
     C = np.zeros((len(total), 3))
-    np.add.at(C, poly, Vw[lv])
-    C /= total[:, None]
-    for name, uv in uvs.items():
-        layer = me.uv_layers.new(name=name)
-        layer.data.foreach_set("uv", transfer_uvs(V, F, uv, C, Vw[lv], poly).astype(np.float32).ravel())
+    np.add.at(C, poly, X)
+    return X, poly, C / np.maximum(total, 1)[:, None]
 
 
 def _transfer_layers(mod, obj, src) -> bool:
