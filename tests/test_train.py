@@ -82,6 +82,45 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert cfg4["steps"] == 39 and cfg4["trained_from"] == f"{tmp_path / 'out'}/ae at 37 steps ({tmp_path / 'out'}/ae at 35 steps)"
 
 
+def test_the_flow_trains_on_latent_files_encoded_once(tmp_path):
+    """Latents encoded to disk once (as for 256³ bands) are the frozen encoders' own to
+    float16, are kept by a second run and encoded again for other encoders, and the flow
+    trains and resumes on them without the samples in memory."""
+    import numpy as np
+    from triflow.training import latents
+    pack = _pack(tmp_path)
+    train(_cfg(tmp_path, pack, 3))
+    train(_cfg(tmp_path, pack, 3, name="vae", model="NVFVAE"))
+    enc = [[str(tmp_path / "out"), "ae"], [str(tmp_path / "out"), "vae"]]
+    flow = _cfg(tmp_path, pack, 30, name="lflow", model="LatentFlow", lr=2e-3, latents=str(tmp_path / "lat"),
+                args={"latent_channels": 4, "sdf_channels": 4, "width": 32, "depth": 2, "heads": 2, "window": 4},
+                sdf_model=enc[0], nvf_model=enc[1])
+    with pytest.raises(ValueError, match="run python -m triflow.training.latents"):
+        train(flow)
+    counts = latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)
+    assert counts["encoded"] >= 2 and counts["kept"] == 0
+    assert latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)["kept"] == counts["encoded"]
+    samples, _ = data.materialise(pack, 32, flow["cache"], None)
+    ae, _ = weights.load(*enc[0])
+    vae, _ = weights.load(*enc[1])
+    z, c = encode_latents(ae, vae, *batch(samples, [0], "NVFVAE", 32)[:2])
+    name = sorted(os.listdir(flow["cache"]))[0]
+    files = latents.LatentSet(flow["latents"])
+    (zf, cf), = files.pairs([files.files.index(latents.latent_path(flow["latents"], name))])
+    assert torch.equal(zf.coords, z.coords)
+    assert torch.allclose(zf.feats, z.feats, atol=2e-3, rtol=2e-3) and torch.allclose(cf, c, atol=2e-3, rtol=2e-3)
+    fl = train(flow)
+    assert fl["step"] == 30 and sum(fl["losses"][-8:]) < 0.9 * sum(fl["losses"][:8])
+    again = train({**flow, "steps": 32})
+    assert again["losses"][:30] == fl["losses"] and len(again["losses"]) == 32
+    _, cfg = weights.load(str(tmp_path / "out"), "lflow")
+    assert cfg["samples"] == len(files) and len(cfg["args"]["latent_std"]) == 4
+    train(_cfg(tmp_path, pack, 4, name="vae", model="NVFVAE"))      # new encoder weights: a new key
+    assert latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)["encoded"] == counts["encoded"]
+    with pytest.raises(ValueError, match="neither augmented"):
+        train({**flow, "augment": 0.5})
+
+
 def test_decoded_loss_falls_as_the_latent_fits_and_checks_its_rows(tmp_path):
     pack = _pack(tmp_path)
     train(_cfg(tmp_path, pack, 1))

@@ -11,7 +11,9 @@ of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``work
 frozen autoencoders), ``decoded`` (weight of the decoded loss below, default 0) and
 ``near_weight`` (default 2), ``root_weight`` (default 0); ``temperature``, ``sampling_steps`` and ``views``
 (mirrored views averaged, :mod:`.generate`), when given, are recorded with the flow weights as the
-sampler's defaults. Out: ``out/name.safetensors`` + ``name.json`` (the
+sampler's defaults; ``latents`` (a directory of :mod:`.latents` files, encoded once by
+``python -m triflow.training.latents CONFIG``): the flow reads whole latent bands from there
+instead of holding the samples in memory and encoding them (the 256³ flow; not augmented). Out: ``out/name.safetensors`` + ``name.json`` (the
 bundled-weights format), ``name.loss.png`` and a resumable ``out/name.ckpt.pt`` (model,
 optimiser, step and loss history; loaded with ``weights_only=True``). A run whose
 checkpoint is missing continues, with a fresh optimiser, from ``init`` (``[directory,
@@ -216,6 +218,26 @@ def _crop_set(cfg, name_cls: str, resolution: int):
     return CropSet(cfg["cache"], resolution, int(cfg["crop"]["size"]), int(cfg["crop"]["margin"]), names)
 
 
+def _latent_set(cfg):
+    """The :class:`~.latents.LatentSet` of a flow config's ``latents`` directory, the
+    pack's ``split`` meshes encoded by its ``sdf_model`` and ``nvf_model``
+    (``python -m triflow.training.latents CONFIG``)."""
+    from .data import read_pack
+    from .latents import LatentSet, encoder_key
+    if cfg["model"] != "LatentFlow":
+        raise ValueError("latent files train the flow only")
+    if cfg.get("augment", 0.0) or cfg.get("decoded", 0.0):
+        raise ValueError("the flow on latent files is neither augmented nor decoded (both need the fine band)")
+    pk = read_pack(cfg["pack"])
+    split = cfg.get("split", "train")
+    names = [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
+    out = LatentSet(cfg["latents"], names, encoder_key(cfg["sdf_model"], cfg["nvf_model"]))
+    if not len(out):
+        raise ValueError(f"no latents of these encoders in {cfg['latents']}: "
+                         f"run python -m triflow.training.latents on this config first")
+    return out
+
+
 def _to(x: SparseVoxels | None, device) -> SparseVoxels | None:
     return None if x is None else SparseVoxels(x.coords.to(device), x.feats.to(device), x.resolution)
 
@@ -226,16 +248,19 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
                                              rank=rank, world_size=world)
-    cfg = {**cfg, **{k: os.path.expanduser(cfg[k]) for k in ("pack", "cache") if k in cfg}}
+    cfg = {**cfg, **{k: os.path.expanduser(cfg[k]) for k in ("pack", "cache", "latents") if k in cfg}}
     resolution = int(cfg["resolution"])
     name_cls = cfg["model"]
     crops = _crop_set(cfg, name_cls, resolution) if cfg.get("crop") else None
+    latents = _latent_set(cfg) if cfg.get("latents") else None
     if crops is not None:
         samples, report = None, {"kept": len(crops.files), "dropped": crops.dropped()}
+    elif latents is not None:
+        samples, report = None, {"kept": len(latents), "dropped": {}}
     else:
         samples, report = materialise(cfg["pack"], resolution, cfg["cache"], cfg.get("split", "train"),
                                       workers=cfg.get("workers", 1), limit=cfg.get("limit"))
-    if not (samples or (crops is not None and crops.files)):
+    if not (samples or (crops is not None and crops.files) or (latents is not None and len(latents))):
         raise ValueError(f"no training samples in {cfg['pack']} ({report})")
     args = dict(cfg.get("args", {}))
     frozen = None
@@ -251,17 +276,19 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         for m in (sdf_ae, vae):
             m.requires_grad_(False)
         frozen = (sdf_ae, vae)
-        # the un-augmented latents of every sample, once; augmented ones are encoded on the fly
-        cache = []
+        # the un-augmented latents of every sample, once (or read from the latent files);
+        # augmented ones are encoded on the fly
+        cache = [] if latents is None else latents
         if finished and "latent_mean" not in args:
             args["latent_mean"] = state["model"]["latent_mean"].tolist()
             args["latent_std"] = state["model"]["latent_std"].tolist()
-        for k in range(0 if finished else len(samples)):
+        for k in range(0 if finished or latents is not None else len(samples)):
             xs, xn, _ = batch(samples, [k], name_cls, resolution)
             z, c = encode_latents(sdf_ae, vae, _to(xs, device), _to(xn, device))
             cache.append((SparseVoxels(z.coords.cpu(), z.feats.cpu(), z.resolution), c.cpu()))
         if "latent_mean" not in args:
-            args["latent_mean"], args["latent_std"] = latent_stats(cache)
+            args["latent_mean"], args["latent_std"] = latent_stats(
+                cache if latents is None else latents.pairs(range(min(32, len(latents)))))
     torch.manual_seed(cfg.get("seed", 0))      # identical initial weights on every rank
     model = REGISTRY[name_cls](**args).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.get("lr", 1e-3))
@@ -308,6 +335,12 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
             x_sdf, x_nvf, labels = batch(samples, idx, name_cls, resolution, rng, cfg.get("augment", 0.0))
             x_sdf, x_nvf = _to(x_sdf, device), _to(x_nvf, device)
             lat = None
+        elif latents is not None:         # whole latent bands read from disk, not augmented
+            idx = rng.integers(0, len(latents), cfg.get("batch", 1)).tolist()
+            x_sdf = x_nvf = None
+            labels = {"faces": torch.tensor([float(latents[i]["faces"]) for i in idx]),
+                      "quad": torch.tensor([float(latents[i]["quad_ratio"]) for i in idx])}
+            lat = _latent_batch(latents.pairs(idx), list(range(len(idx))), device)
         else:
             idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
             x_sdf = x_nvf = None
@@ -347,10 +380,11 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         if losses:
             loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
         faces = np.array([float(s["faces"]) for s in samples] if samples is not None
-                         else [float(crops.faces[p]) for p in crops.files])
+                         else [float(crops.faces[p]) for p in crops.files] if crops is not None
+                         else [float(latents[i]["faces"]) for i in range(len(latents))])
         save(model, out, name, args, resolution=resolution, steps=step, train_seconds=round(seconds, 1),
              data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
-             samples=len(samples) if samples is not None else len(crops.files), filtered=report["dropped"],
+             samples=len(samples) if samples is not None else report["kept"], filtered=report["dropped"],
              augment=cfg.get("augment", 0.0),
              **({"crop": cfg["crop"]} if crops is not None else {}),
              batch=cfg.get("batch", 1), world=world,
