@@ -54,24 +54,9 @@ TAU = 0.5
 #: planes leave it wherever the last collapse did). 0 for the *sampled* field (its rough
 #: targets pull vertices off the surface)…
 SETTLE = 0.0
-#: ... 100 for an exact one (a guide's, the evaluation's ceiling): its targets are the
-#: guide's own vertices, so each such vertex goes to its target, the planes breaking ties
-#: only (a merged quadric is a mean over a whole region, which on a curved part pulls the
-#: vertex inwards by several voxels; measured in docs/experiments.md).
-EXACT_SETTLE = 100.0
-#: ... but 1.0 in a topology transfer, whose targets are the guide's vertices *snapped*
-#: onto the new surface: a guide off it snaps to points up to a voxel beside its corners,
-#: where the planes place the vertex better (a guide pushed 1.5 voxels out: 96 % of its
-#: vertices back at 1.0, 88 % with the exact field's settle and anchor; docs/experiments.md).
-TRANSFER_SETTLE = 1.0
-#: The surface fit's pull (:func:`~triflow.extraction.fit.fit_surface`'s ``w_anchor``) of
-#: each vertex towards where the extraction left it: 0 for the *sampled* field (the fit
-#: is what places its vertices)…
-ANCHOR = 0.0
-#: ... 1.0 for an exact one (the evaluation's ceiling, the recovery diagnosis), whose
-#: settled vertices stand on the artist's own: the fit mends the faces between them
-#: without sliding them off (docs/experiments.md). A transfer keeps 0, as the sampled field.
-EXACT_ANCHOR = 1.0
+#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling: more of its vertices come
+#: back, and closer; both measured in docs/experiments.md).
+EXACT_SETTLE = 1.0
 #: How far (‖t‖∞, voxels) a local minimum of ‖t‖ on the proxy may stand from its target and
 #: still become a root (:func:`~triflow.extraction.watershed.watershed`): 3τ for the
 #: sampled field (further, its noise makes roots of its own)…
@@ -160,8 +145,6 @@ def _check_common(o, resolution: bool = True) -> None:
         raise TriflowError(f"settle must be a number >= 0 (per voxel²), got {o.settle!r}")
     if not _is_number(o.reach) or not 0.0 <= o.reach < np.inf:
         raise TriflowError(f"reach must be a number of voxels >= 0, got {o.reach!r}")
-    if not _is_number(o.anchor) or not 0.0 <= o.anchor < np.inf:
-        raise TriflowError(f"anchor must be a number >= 0, got {o.anchor!r}")
     check_faces("max_faces", o.max_faces, optional=True)
 
 
@@ -217,7 +200,6 @@ class RetopoOptions:
     up: str = "y"
     settle: float = SETTLE
     reach: float = REACH
-    anchor: float = ANCHOR
     one_sheet: bool = True
     count: str = "triangles"
     condition: int | None = None
@@ -271,8 +253,7 @@ class RetopoOptions:
     def exact(self) -> "RetopoOptions":
         """These options with the extraction trusting the targets as an exact field's
         (a guide's, the evaluation's ceiling): as topology transfer does."""
-        return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, reach=EXACT_REACH,
-                            anchor=EXACT_ANCHOR)
+        return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, reach=EXACT_REACH)
 
     def as_budget(self) -> "RetopoOptions":
         """These options in the panel's mode (:meth:`budget`) for their own ``faces``."""
@@ -296,17 +277,15 @@ class RetopoOptions:
 class TransferOptions:
     """What topology transfer can be told: the extraction grid, the root threshold, the
     pull towards the guide's vertices, a hard cap, and how far the guide's exact targets
-    are trusted (``settle``, ``reach``, ``anchor``: :data:`TRANSFER_SETTLE`, :data:`EXACT_REACH`,
-    :data:`ANCHOR`), and
+    are trusted (``settle``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_REACH`), and
     whether open sheets come back as one sheet (``one_sheet``)."""
 
     resolution: int = 256
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
     max_faces: int | None = None
-    settle: float = TRANSFER_SETTLE
+    settle: float = EXACT_SETTLE
     reach: float = EXACT_REACH
-    anchor: float = ANCHOR
     one_sheet: bool = True
 
     def __post_init__(self):
@@ -335,8 +314,7 @@ class ExtractOptions:
     ``cap_finish`` the cap's finishing passes' facing cosine; ``smooth`` the bilateral
     filter; ``fit`` the surface fit; ``settle`` the final placement's pull to the targets
     (:data:`SETTLE`; 0: where the collapses left each vertex); ``reach`` the watershed's
-    farthest extra root (:data:`REACH`); ``anchor`` the fit's pull towards where the
-    extraction left each vertex (:data:`ANCHOR`)."""
+    farthest extra root (:data:`REACH`)."""
 
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
@@ -348,7 +326,6 @@ class ExtractOptions:
     fit: bool = True
     settle: float = SETTLE
     reach: float = REACH
-    anchor: float = ANCHOR
 
     def __post_init__(self):
         _check_common(self, resolution=False)

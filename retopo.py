@@ -203,7 +203,7 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
     def fitted(e):
         t = {}
-        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface, w_anchor=o.anchor).V
+        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface).V
         spent.append(t["fit"])
         return Ve
 

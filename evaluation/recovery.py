@@ -44,7 +44,7 @@ from ..extraction.pipeline import densify, proxy_parts
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.watershed import watershed
-from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
+from ..options import EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
 
 #: an artist vertex is resolvable when all its edges are at least this long (voxels)
 MIN_EDGE = 2.0
@@ -91,11 +91,10 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
              lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None, fit: bool = True,
-             dense=None, settle: float = EXACT_SETTLE, reach: float = EXACT_REACH,
-             anchor: float = EXACT_ANCHOR) -> Recovery:
+             dense=None, settle: float = EXACT_SETTLE, reach: float = EXACT_REACH) -> Recovery:
     """Follow each vertex of the artist mesh ``V, F`` through the extraction of its exact
-    field at ``resolution``³ (module doc), trusting its targets as an exact field's
-    (``lambda_t``, ``settle``, ``reach``, ``anchor``); ``max_faces`` a cap (``None``: the field alone);
+    field at ``resolution``³ (module doc), with topology transfer's trust in the targets
+    (``lambda_t``, ``settle``, ``reach``); ``max_faces`` a cap (``None``: the field alone);
     ``dense`` an already densified ``(Vd, Fd)``."""
     V, F = check_mesh(V, F)
     Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
@@ -126,7 +125,7 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     placed = _near(Vv, Vc)
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
     surface = input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.sheet_faces, one_sheet=False)
-    Vo = fit_surface(Vc, Fc, surface, w_anchor=anchor).V if fit else Vc
+    Vo = fit_surface(Vc, Fc, surface).V if fit else Vc
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     todo = resolvable & ~recovered

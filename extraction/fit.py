@@ -234,7 +234,7 @@ def _open_part(F, part) -> np.ndarray:
 
 def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: int = 10,
                 w_detail: float = 0.3, w_flat: float = 0.0, max_dihedral: float = 20.0,
-                flat_tolerance: float | None = 0.1, w_anchor: float = 0.0, seed: int = 0) -> Fitted:
+                flat_tolerance: float | None = 0.1, seed: int = 0) -> Fitted:
     """Fit ``V (n,3)`` (faces ``F (m,3)``) to the :class:`Surface` ``surface``.
 
     ``rounds`` Gauss–Newton steps with ``samples_per_face · m`` samples each way;
@@ -242,8 +242,7 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     distance in voxels²), ``w_flat`` keeps the pairs within ``max_dihedral`` degrees
     flat (per radian of fold) — with ``flat_tolerance`` (voxels) only those under which
     the surface itself is that flat (:meth:`Surface.flat_under`; ``None``: all of them);
-    ``w_anchor`` keeps each vertex near where it started (per vertex, as ``w_detail``: for
-    an exact field, whose settled vertices stand on the guide's own); ``seed`` fixes the samples. Unused vertices stay put.
+    ``seed`` fixes the samples. Unused vertices stay put.
 
     A coarse sphere inside a fine one (radius 20 voxels) moves out onto it, its faces'
     centres from 18.8 to 19.7 voxels from the middle:
@@ -260,7 +259,7 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     F = np.asarray(F, np.int64)
     if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 0:
         raise TriflowError(f"rounds must be an integer >= 0, got {rounds!r}")
-    if not (samples_per_face >= 1 and w_detail >= 0 and w_flat >= 0 and w_anchor >= 0):
+    if not (samples_per_face >= 1 and w_detail >= 0 and w_flat >= 0):
         raise TriflowError("samples_per_face must be >= 1 and the weights >= 0")
     if not 0.0 < max_dihedral < 90.0:
         raise TriflowError(f"max_dihedral must lie in (0, 90) degrees, got {max_dihedral}")
@@ -284,8 +283,7 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     rows_q = np.repeat(np.arange(len(Q)), 12)
     cols_q = (3 * Q[:, :, None] + np.arange(3)[None, None, :]).reshape(-1)
     wf = w_flat / np.sqrt(max(len(Q), 1))
-    wd2, wa2 = w_detail ** 2 / n, w_anchor ** 2 / n
-    start = V.copy()
+    wd2 = w_detail ** 2 / n
     done = 0
     for done in range(1, rounds + 1):
         mesh = igl.AABB()
@@ -303,8 +301,8 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
                            (rows, np.r_[F[p_face].ravel(), F[s_face].ravel()])), shape=(2 * k, n))
         B = B / np.sqrt(2 * k)
         target = np.r_[P, S_to] / np.sqrt(2 * k)
-        H1 = (B.T @ B + wd2 * (L.T @ L) + (wa2 + 1e-9) * sp.eye(n)).tocsr()
-        g1 = B.T @ (B @ V - target) + wd2 * (L.T @ (L @ V - detail)) + wa2 * (V - start)
+        H1 = (B.T @ B + wd2 * (L.T @ L) + 1e-9 * sp.eye(n)).tocsr()
+        g1 = B.T @ (B @ V - target) + wd2 * (L.T @ (L @ V - detail))
         H, g = sp.kron(H1, sp.eye(3), format="csr"), g1.ravel()
         if len(Q):
             r, G = flatness(V, Q, scale)

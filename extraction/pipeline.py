@@ -134,8 +134,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
         src = src[kept]
     if o.fit:
-        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface,
-                   w_anchor=o.anchor).V
+        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
@@ -255,7 +254,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     t_proxy = time.perf_counter() - t0
     progress("proxy", 1.0)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,
-                                           settle=options.settle, reach=options.reach, anchor=options.anchor),
+                                           settle=options.settle, reach=options.reach),
                  progress=progress, proxy=proxy, surface=surface)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)

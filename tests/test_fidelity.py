@@ -102,36 +102,6 @@ def test_fit_to_the_input_keeps_the_edge_the_proxy_rounds():
     assert chamfer_hausdorff(to_input, F, Vv, F)[0] < 0.5 * chamfer_hausdorff(to_proxy, F, Vv, F)[0]
 
 
-def test_an_exact_fields_anchor_keeps_the_fit_from_sliding_vertices():
-    """A coarse irregular mesh whose vertices stand on a sphere (radius 20 voxels), as an
-    exact field's settled vertices stand on the guide's: the plain fit slides them along
-    the surface towards an even sampling (measured: 1.78 voxels at most, median 0.42), the
-    exact field's anchor holds them to a third of that (0.55, median 0.09) while the faces
-    between still move out (their centres 18.93 → 19.39 voxels from the middle, 19.83 free)."""
-    from scipy.spatial import ConvexHull
-    from triflow.options import EXACT_ANCHOR
-    rng = np.random.default_rng(3)
-    P = rng.normal(size=(60, 3))
-    P *= 20.0 / np.linalg.norm(P, axis=1, keepdims=True)
-    F = ConvexHull(P).simplices.copy()
-    n = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-    inward = np.einsum("ij,ij->i", n, P[F].mean(axis=1)) < 0
-    F[inward] = F[inward][:, ::-1]
-    fine = trimesh.creation.icosphere(subdivisions=5, radius=20.0)
-    sphere = fit.Surface(fine.vertices, fine.faces)
-    free = fit.fit_surface(P, F, sphere).V
-    held = fit.fit_surface(P, F, sphere, w_anchor=EXACT_ANCHOR).V
-    u = P / 20.0
-
-    def along(W):                                           # each vertex's move along the sphere
-        d = W - P
-        return np.linalg.norm(d - np.einsum("ij,ij->i", d, u)[:, None] * u, axis=1)
-    assert along(free).max() > 1.5 and along(held).max() < 0.7
-    assert np.median(along(held)) < 0.4 * np.median(along(free))
-    mid = lambda V: np.linalg.norm(V[F].mean(axis=1), axis=1).mean()
-    assert mid(P) < mid(held) < mid(free)
-
-
 @pytest.fixture(scope="module")
 def rhino():
     return check_mesh(*read_mesh(RHINO))
@@ -147,17 +117,6 @@ def test_recovery_diagnosis_on_an_artist_mesh(rhino):
     lost = r.resolvable & ~r.recovered
     assert set(r.lost_at[lost]) <= set(recovery.STAGES) and (r.lost_at[~lost] == "").all()
     assert sum(r.counts[s] for s in recovery.STAGES) == lost.sum()
-
-
-def test_an_exact_fields_vertices_stay_on_the_artists_through_the_fit():
-    """The lion's own field at 128³: its vertices settled on their targets and anchored
-    through the fit come back (measured 95.8 %, 2 lost at the fit); with a sampled field's
-    trust in the fit (settle 1, no anchor) the fit slides 29 of them off (84.5 %)."""
-    V, F = check_mesh(*read_mesh(os.path.join(os.path.dirname(RHINO), "0ad__props_ashoka_lion.ply")))
-    r = recovery.diagnose(V, F, resolution=128, densify_res=128)
-    assert r.share >= 0.93 and r.counts["fit"] <= 5, r.counts
-    loose = recovery.diagnose(V, F, resolution=128, densify_res=128, settle=1.0, anchor=0.0)
-    assert loose.counts["fit"] >= 20 and loose.share < r.share - 0.05, loose.counts
 
 
 def test_recovery_diagnosis_names_the_cap(rhino):
