@@ -2,9 +2,9 @@
 
 Data form: ``V (n,3) float64``, ``F (m,3) int64`` triangles in; ``pairs (k,2) int64``
 (the two face ids of each joined pair) out. :func:`polygons` turns ``F`` and ``pairs``
-into polygons as Blender stores them: ``loops (l,) int64`` vertex ids, ``starts (p,)``
-and ``sizes (p,)`` (3 or 4) per polygon, and ``face (p,)``, a triangle of each (for its
-material). The polygon count — what Blender's statistics show — is ``m − k``.
+into polygons as Blender stores them: ``loops (l,) int64`` vertex ids and ``starts (p,)``,
+each polygon's first loop (its size is the gap to the next: 3 or 4). The polygon count —
+what Blender's statistics show — is ``m − k``.
 
 >>> V = np.array([[0., 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
 >>> F = np.array([[0, 1, 2], [0, 2, 3]])
@@ -39,7 +39,7 @@ def join_quads(V, F, face_angle: float = FACE_ANGLE, shape_angle: float = SHAPE_
 
 
 def polygons(F, pairs):
-    """``(loops, starts, sizes, face)`` of the mesh ``F`` with ``pairs`` joined (module
+    """``(loops, starts)`` of the mesh ``F`` with ``pairs`` joined (module
     doc): the unjoined triangles first, in their order, then the quads ``a d b c`` (wound
     as their first triangle ``a b c``)."""
     F, pairs = np.asarray(F, np.int64).reshape(-1, 3), np.asarray(pairs, np.int64).reshape(-1, 2)
@@ -50,4 +50,4 @@ def polygons(F, pairs):
     loops = np.concatenate([F[tri].ravel(), Q.ravel()])
     sizes = np.concatenate([np.full(len(tri), 3), np.full(len(Q), 4)]).astype(np.int64)
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64) if len(sizes) else sizes
-    return loops, starts, sizes, np.concatenate([tri, pairs[:, 0]]).astype(np.int64)
+    return loops, starts

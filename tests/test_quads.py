@@ -31,15 +31,17 @@ def test_a_grid_of_squares_joins_whole_and_polygons_keep_the_winding():
     V, F = _grid()
     pairs = join_quads(V, F)
     assert len(pairs) == len(F) // 2
-    loops, starts, sizes, face = polygons(F, pairs)
-    assert len(sizes) == len(F) - len(pairs) and set(sizes) == {4}
-    assert starts.tolist() == list(range(0, 4 * len(sizes), 4)) and len(loops) == sizes.sum()
+    loops, starts = polygons(F, pairs)
+    assert len(starts) == len(F) - len(pairs)
+    assert starts.tolist() == list(range(0, 4 * len(starts), 4)) and len(loops) == 4 * len(starts)
     # every side of every quad is a directed edge of its triangles: the winding is theirs
     directed = {(int(a), int(b)) for f in F for a, b in zip(f, np.roll(f, -1))}
     for s in starts:
         q = loops[s:s + 4]
         assert all((int(a), int(b)) in directed for a, b in zip(q, np.roll(q, -1)))
-    assert np.array_equal(np.sort(face), np.sort(pairs[:, 0]))
+    # unjoined triangles come first, as they were
+    loops, starts = polygons(F, pairs[1:])
+    assert starts[:3].tolist() == [0, 3, 6] and loops[:6].tolist() == F[np.sort(pairs[0])].ravel().tolist()
 
 
 def test_the_thresholds_are_blenders():

@@ -65,40 +65,41 @@ def sdf_features(sdf: torch.Tensor) -> torch.Tensor:
     return (sdf / SDF_SCALE)[:, None]
 
 
-def batch(samples, indices, model_name: str, resolution: int, rng: np.random.Generator | None = None,
-          augment_p: float = 0.0) -> tuple[SparseVoxels, SparseVoxels | None, dict]:
-    """The sparse batch of ``samples[indices]``: SDF features, NVF-VAE features (or
-    ``None``) on the same sorted voxels, and labels ``faces``/``quad (B,)``."""
-    coords, sdfs, nvfs, faces, quads = [], [], [], [], []
-    for b, i in enumerate(indices):
-        s = samples[i]
-        if rng is not None and augment_p > 0 and rng.random() < augment_p:
-            s = augment(s, rng)
+def _stacked(samples, extra: str | None = None):
+    """Coordinates ``(N,4)`` (a batch column first), SDF ``(N,)`` and NVF ``(N,3)`` of
+    ``samples`` one after another, and their per-voxel ``extra`` key (or ``None``)."""
+    coords, sdfs, nvfs, more = [], [], [], []
+    for b, s in enumerate(samples):
         c = torch.from_numpy(s["coords"].astype(np.int64))
         coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.long), c], 1))
         sdfs.append(torch.from_numpy(s["sdf"].astype(np.float32)))
         nvfs.append(torch.from_numpy(s["nvf"].astype(np.float32)))
-        faces.append(float(s["faces"]))
-        quads.append(float(s["quad_ratio"]))
-    coords, sdf, nvf = torch.cat(coords), torch.cat(sdfs), torch.cat(nvfs)
+        if extra is not None:
+            more.append(torch.from_numpy(s[extra].astype(np.float32)))
+    return torch.cat(coords), torch.cat(sdfs), torch.cat(nvfs), torch.cat(more) if extra else None
+
+
+def batch(samples, indices, model_name: str, resolution: int, rng: np.random.Generator | None = None,
+          augment_p: float = 0.0) -> tuple[SparseVoxels, SparseVoxels | None, dict]:
+    """The sparse batch of ``samples[indices]``: SDF features, NVF-VAE features (or
+    ``None``) on the same sorted voxels, and labels ``faces``/``quad (B,)``."""
+    drawn = [samples[i] for i in indices]
+    if rng is not None and augment_p > 0:
+        drawn = [augment(s, rng) if rng.random() < augment_p else s for s in drawn]
+    coords, sdf, nvf, _ = _stacked(drawn)
     x_sdf = SparseVoxels.create(coords, sdf_features(sdf), resolution)
     x_nvf = None
     if model_name != "SDFAutoencoder":
         x_nvf = SparseVoxels.create(coords, nets.NVFVAE.features(nvf, sdf), resolution)
-    return x_sdf, x_nvf, {"faces": torch.tensor(faces), "quad": torch.tensor(quads)}
+    labels = {"faces": torch.tensor([float(s["faces"]) for s in drawn]),
+              "quad": torch.tensor([float(s["quad_ratio"]) for s in drawn])}
+    return x_sdf, x_nvf, labels
 
 
 def crop_batch(crops, model_name: str, resolution: int):
     """The sparse batch of ``crops`` (:func:`.crops.crop`: global coordinates): as
     :func:`batch`, plus the core mask ``(N,) bool`` on the same sorted rows."""
-    coords, sdfs, nvfs, cores = [], [], [], []
-    for b, s in enumerate(crops):
-        c = torch.from_numpy(s["coords"].astype(np.int64))
-        coords.append(torch.cat([torch.full((len(c), 1), b, dtype=torch.long), c], 1))
-        sdfs.append(torch.from_numpy(s["sdf"].astype(np.float32)))
-        nvfs.append(torch.from_numpy(s["nvf"].astype(np.float32)))
-        cores.append(torch.from_numpy(s["core"].astype(np.float32)))
-    coords, sdf, nvf, core = torch.cat(coords), torch.cat(sdfs), torch.cat(nvfs), torch.cat(cores)
+    coords, sdf, nvf, core = _stacked(crops, "core")
     feats = nets.NVFVAE.features(nvf, sdf) if model_name != "SDFAutoencoder" else sdf_features(sdf)
     x = SparseVoxels.create(coords, torch.cat([feats, core[:, None]], 1), resolution)   # rows sorted alike
     mask = x.feats[:, -1] > 0.5

@@ -79,7 +79,7 @@ def write_mesh(me, V_local, F, pairs=None) -> None:
     ``F``, the triangle pairs ``pairs (k,2)`` joined into quads
     (:func:`~triflow.extraction.quads.polygons`)."""
     from ..extraction.quads import polygons
-    loops, starts, _, _ = polygons(F, np.zeros((0, 2), np.int64) if pairs is None else pairs)
+    loops, starts = polygons(F, np.zeros((0, 2), np.int64) if pairs is None else pairs)
     me.vertices.add(len(V_local))
     me.vertices.foreach_set("co", np.ascontiguousarray(V_local, np.float32).ravel())
     me.loops.add(len(loops))
