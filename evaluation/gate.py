@@ -62,7 +62,7 @@ def reconstruct(vae, coords, sdf, nvf, resolution: int, size: int, margin: int) 
 
     from ..extraction.sdf import linear_keys
     from ..training.crops import crop, windows
-    from ..training.train import crop_batch
+    from ..training.batches import crop_batch
 
     s = {"coords": np.asarray(coords), "sdf": np.asarray(sdf, np.float32), "nvf": np.asarray(nvf, np.float32)}
     R = int(resolution)

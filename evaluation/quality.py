@@ -107,7 +107,7 @@ def network_quality(models, samples, steps: int | None = None, seed: int = 0,
     over ``samples`` (module doc); the flow's noise for sample k from ``seed + k``."""
     from ..model.generate import reorder, sample_offsets
     from ..model.sparse import SparseVoxels
-    from ..training.train import SDF_SCALE, batch
+    from ..training.batches import SDF_SCALE, batch
     tn = models.torch_networks()
     dev = tn.device
     per = {p: [] for p in PREDICTORS}

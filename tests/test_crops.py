@@ -13,7 +13,8 @@ import trimesh
 from triflow.model import nets
 from triflow.training.crops import ALIGN, CropSet, crop, windows
 from triflow.training.data import prepare_sample
-from triflow.training.train import crop_batch, train
+from triflow.training.batches import crop_batch
+from triflow.training.train import train
 
 
 @pytest.fixture(scope="module")

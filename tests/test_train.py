@@ -13,7 +13,8 @@ from test_data import tiny_data
 from triflow.model import weights
 from triflow.training import data
 from triflow.model.nets import pyramid
-from triflow.training.train import batch, decoded_loss, encode_latents, train
+from triflow.training.batches import batch, encode_latents
+from triflow.training.train import decoded_loss, train
 
 FILES = ["meshes/0ad__gaia_bamboo_1.ply", "meshes/0ad__gaia_banana.ply"]
 

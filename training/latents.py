@@ -56,10 +56,10 @@ def encode_sample(sample: dict, sdf_ae, vae, resolution: int, device="cpu") -> d
     """The latent file's arrays (module doc, without ``key``) of one prepared sample,
     encoded on the whole band by the torch ``sdf_ae`` and ``vae`` (frozen, same levels)."""
     import torch
-    from .train import _to, batch, encode_latents
+    from .batches import batch, encode_latents, to_device
     with torch.no_grad():
         x_sdf, x_nvf, _ = batch([sample], [0], "NVFVAE", resolution)
-        z, c = encode_latents(sdf_ae, vae, _to(x_sdf, device), _to(x_nvf, device))
+        z, c = encode_latents(sdf_ae, vae, to_device(x_sdf, device), to_device(x_nvf, device))
     return {"coords": z.coords[:, 1:].cpu().numpy().astype(np.int16),
             "z": z.feats.cpu().numpy().astype(np.float16), "c": c.cpu().numpy().astype(np.float16),
             "faces": int(sample["faces"]), "quad_ratio": float(sample["quad_ratio"]),
@@ -144,7 +144,7 @@ class LatentSet:
         return s
 
     def pairs(self, indices):
-        """``[(z, c), …]`` of the files ``indices`` as :func:`~.train.encode_latents` gives
+        """``[(z, c), …]`` of the files ``indices`` as :func:`~.batches.encode_latents` gives
         them (``z`` SparseVoxels with a batch column 0, ``c (n,Cs)``; float32 tensors)."""
         import torch
         from ..model.sparse import SparseVoxels
