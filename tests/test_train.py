@@ -83,7 +83,7 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert cfg4["steps"] == 39 and cfg4["trained_from"] == f"{tmp_path / 'out'}/ae at 37 steps ({tmp_path / 'out'}/ae at 35 steps)"
 
 
-def test_the_flow_trains_on_latent_files_encoded_once(tmp_path):
+def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     """Latents encoded to disk once (as for 256³ bands) are the frozen encoders' own to
     float16, are kept by a second run and encoded again for other encoders, and the flow
     trains and resumes on them without the samples in memory."""
@@ -101,6 +101,10 @@ def test_the_flow_trains_on_latent_files_encoded_once(tmp_path):
     counts = latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)
     assert counts["encoded"] >= 2 and counts["kept"] == 0
     assert latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)["kept"] == counts["encoded"]
+    cfg_path = tmp_path / "flow.json"                       # the command a run is started with
+    cfg_path.write_text(__import__("json").dumps(flow))
+    assert latents.main([str(cfg_path)]) == 0
+    assert f"'kept': {counts['encoded']}" in capsys.readouterr().out
     samples, _ = data.materialise(pack, 32, flow["cache"], None)
     ae, _ = weights.load(*enc[0])
     vae, _ = weights.load(*enc[1])

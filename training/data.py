@@ -132,6 +132,13 @@ def read_pack(path: str) -> dict:
         return {k: z[k] for k in z.files}
 
 
+def split_names(pack_path: str, split: str | None = "train") -> list[str]:
+    """The names of the pack's meshes in ``split`` (``None``: all), as the cache files
+    are named."""
+    pk = read_pack(os.path.expanduser(pack_path))
+    return [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
+
+
 def pack_mesh(pack: dict, i: int):
     """Mesh ``i`` of a pack: ``V (n,3) float64``, ``F (m,3) int64``."""
     a, b = pack["voff"][i], pack["voff"][i + 1]

@@ -159,18 +159,16 @@ class LatentSet:
 
 
 def main(argv=None) -> int:
-    from .data import read_pack
+    from .data import split_names
     p = argparse.ArgumentParser(prog="python -m triflow.training.latents", description=__doc__.splitlines()[0])
     p.add_argument("config", help="a flow config with cache, latents, sdf_model and nvf_model")
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
     with open(a.config) as fh:
         cfg = json.load(fh)
-    pk = read_pack(os.path.expanduser(cfg["pack"]))
-    split = cfg.get("split", "train")
-    names = [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
     counts = encode_cache(cfg["cache"], cfg["latents"], int(cfg["resolution"]), cfg["sdf_model"],
-                          cfg["nvf_model"], names, a.device, progress=lambda m: print(m, flush=True))
+                          cfg["nvf_model"], split_names(cfg["pack"], cfg.get("split", "train")), a.device,
+                          progress=lambda m: print(m, flush=True))
     print(f"latents in {cfg['latents']}: {counts}")
     return 0
 

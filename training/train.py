@@ -55,7 +55,7 @@ from torch import nn
 from ..model import flow, flownet, nets  # noqa: F401  (registers the model classes)
 from .batches import batch, crop_batch, encode_latents
 from .batches import to_device as _to
-from .data import augment, materialise
+from .data import augment, materialise, split_names
 from .plot import loss_curve
 from ..model.sparse import SparseVoxels, gradient
 from ..model.weights import REGISTRY, load, save
@@ -152,29 +152,23 @@ def _crop_set(cfg, name_cls: str, resolution: int):
     """The :class:`~.crops.CropSet` of ``cfg["crop"]`` (``{"size", "margin"}``) over the
     pack's ``split`` meshes, prepared in ``cfg["cache"]`` (by ``data prepare``)."""
     from .crops import CropSet
-    from .data import read_pack
     if name_cls == "LatentFlow":
-        raise ValueError("crops train the autoencoders; the flow on cached latent crops is not built yet")
-    pk = read_pack(cfg["pack"])
-    split = cfg.get("split", "train")
-    names = [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
-    return CropSet(cfg["cache"], resolution, int(cfg["crop"]["size"]), int(cfg["crop"]["margin"]), names)
+        raise ValueError("crops train the autoencoders; the flow trains on whole latent bands ('latents')")
+    return CropSet(cfg["cache"], resolution, int(cfg["crop"]["size"]), int(cfg["crop"]["margin"]),
+                   split_names(cfg["pack"], cfg.get("split", "train")))
 
 
 def _latent_set(cfg):
     """The :class:`~.latents.LatentSet` of a flow config's ``latents`` directory, the
     pack's ``split`` meshes encoded by its ``sdf_model`` and ``nvf_model``
     (``python -m triflow.training.latents CONFIG``)."""
-    from .data import read_pack
     from .latents import LatentSet, encoder_key
     if cfg["model"] != "LatentFlow":
         raise ValueError("latent files train the flow only")
     if cfg.get("augment", 0.0) or cfg.get("decoded", 0.0):
         raise ValueError("the flow on latent files is neither augmented nor decoded (both need the fine band)")
-    pk = read_pack(cfg["pack"])
-    split = cfg.get("split", "train")
-    names = [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
-    out = LatentSet(cfg["latents"], names, encoder_key(cfg["sdf_model"], cfg["nvf_model"]))
+    out = LatentSet(cfg["latents"], split_names(cfg["pack"], cfg.get("split", "train")),
+                    encoder_key(cfg["sdf_model"], cfg["nvf_model"]))
     if not len(out):
         raise ValueError(f"no latents of these encoders in {cfg['latents']}: "
                          f"run python -m triflow.training.latents on this config first")
