@@ -571,6 +571,29 @@ def test_uvs_stay_on_one_island_and_groups_and_colours_come_over(scene):
     assert red[x > 0.5].min() > 0.6 and red[x < -0.5].max() < 0.4
 
 
+def test_each_polygon_takes_the_material_of_the_source_under_it(scene):
+    """A subdivided cube whose top is one material and whose sides another: the result has
+    both slots, its polygons facing up take the top's (measured 34 of 35 at 64³), those on
+    the sides' middle never (0 of 103)."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    ob = bpy.context.active_object
+    for name in ("side", "top"):
+        ob.data.materials.append(bpy.data.materials.new(name))
+    for p in ob.data.polygons:
+        p.material_index = int(p.normal.z > 0.5)
+    sub = ob.modifiers.new("sub", "SUBSURF")
+    sub.subdivision_type, sub.levels = "SIMPLE", 4
+    _select(ob)
+    assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+    me = bpy.data.objects["Cube_retopo"].data
+    assert [m.name for m in me.materials] == ["side", "top"]
+    up = np.array([p.normal.z for p in me.polygons])
+    z = np.array([p.center.z for p in me.polygons])
+    mat = np.array([p.material_index for p in me.polygons])
+    assert (up > 0.9).sum() >= 10 and np.mean(mat[up > 0.9] == 1) >= 0.9
+    assert (np.abs(z) < 0.5).sum() >= 10 and not mat[np.abs(z) < 0.5].any()
+
+
 def test_symmetry_x_is_in_the_objects_local_space(scene):
     """A turned, moved Suzanne bent out of symmetry: its result is mirror-symmetric across
     its own YZ plane to 1e-6 of its box, quads and all (at 64³)."""
