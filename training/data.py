@@ -135,8 +135,9 @@ def read_pack(path: str) -> dict:
 def split_names(pack_path: str, split: str | None = "train") -> list[str]:
     """The names of the pack's meshes in ``split`` (``None``: all), as the cache files
     are named."""
-    pk = read_pack(os.path.expanduser(pack_path))
-    return [str(n) for n, sp in zip(pk["names"], pk["split"]) if split is None or sp == split]
+    with np.load(os.path.expanduser(pack_path)) as z:            # two members, not the meshes
+        names, splits = z["names"], z["split"]
+    return [str(n) for n, sp in zip(names, splits) if split is None or sp == split]
 
 
 def pack_mesh(pack: dict, i: int):

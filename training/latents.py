@@ -117,16 +117,26 @@ def _key(path: str) -> str | None:
 
 class LatentSet:
     """The latent files in ``latent_dir`` whose samples are ``names`` (``None``: all)
-    and whose key is ``key`` (``None``: any), read lazily (the last :data:`KEEP` in memory)."""
+    and whose key is ``key`` (``None``: any), read lazily (the last :data:`KEEP` in memory);
+    ``labels[i]``, file ``i``'s ``{"faces", "quad_ratio"}``, read once with its key."""
 
     def __init__(self, latent_dir: str, names=None, key: str | None = None):
         self.latent_dir = os.path.expanduser(latent_dir)
         wanted = None if names is None else set(names)
-        self.files = []
+        self.files, self.labels = [], []
         for p in sorted(glob.glob(os.path.join(self.latent_dir, "*.lat.npz"))):
             name = os.path.basename(p)[: -len(".lat.npz")].rsplit(".r", 1)[0]
-            if (wanted is None or name in wanted) and (key is None or _key(p) == key):
-                self.files.append(p)
+            if wanted is not None and name not in wanted:
+                continue
+            try:
+                with np.load(p) as z:
+                    if key is not None and str(z["key"]) != key:
+                        continue
+                    labels = {"faces": int(z["faces"]), "quad_ratio": float(z["quad_ratio"])}
+            except (OSError, ValueError, KeyError):             # a file being written
+                continue
+            self.files.append(p)
+            self.labels.append(labels)
         self._loaded: OrderedDict = OrderedDict()
 
     def __len__(self) -> int:

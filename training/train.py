@@ -209,9 +209,9 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         for m in (sdf_ae, vae):
             m.requires_grad_(False)
         frozen = (sdf_ae, vae)
-        # the un-augmented latents of every sample, once (or read from the latent files);
-        # augmented ones are encoded on the fly
-        cache = [] if latents is None else latents
+        # the un-augmented latents of every sample, once (unless read from the latent
+        # files); augmented ones are encoded on the fly
+        cache = []
         if finished and "latent_mean" not in args:
             args["latent_mean"] = state["model"]["latent_mean"].tolist()
             args["latent_std"] = state["model"]["latent_std"].tolist()
@@ -271,8 +271,8 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         elif latents is not None:         # whole latent bands read from disk, not augmented
             idx = rng.integers(0, len(latents), cfg.get("batch", 1)).tolist()
             x_sdf = x_nvf = None
-            labels = {"faces": torch.tensor([float(latents[i]["faces"]) for i in idx]),
-                      "quad": torch.tensor([float(latents[i]["quad_ratio"]) for i in idx])}
+            labels = {"faces": torch.tensor([float(latents.labels[i]["faces"]) for i in idx]),
+                      "quad": torch.tensor([float(latents.labels[i]["quad_ratio"]) for i in idx])}
             lat = _latent_batch(latents.pairs(idx), list(range(len(idx))), device)
         else:
             idx = rng.integers(0, len(samples), cfg.get("batch", 1)).tolist()
@@ -314,7 +314,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
             loss_curve(losses, os.path.join(out, f"{name}.loss.png"))
         faces = np.array([float(s["faces"]) for s in samples] if samples is not None
                          else [float(crops.faces[p]) for p in crops.files] if crops is not None
-                         else [float(latents[i]["faces"]) for i in range(len(latents))])
+                         else [float(lb["faces"]) for lb in latents.labels])
         save(model, out, name, args, resolution=resolution, steps=step, train_seconds=round(seconds, 1),
              data=f"{os.path.basename(cfg['pack'])} split={cfg.get('split', 'train')}",
              samples=len(samples) if samples is not None else report["kept"], filtered=report["dropped"],

@@ -72,14 +72,17 @@ def _merged(objs):
     """``(V, F, uvs)``: the objects' geometry merged in world space, and the UVs at its
     triangles' corners where it is one object (else none)."""
     dg = bpy.context.evaluated_depsgraph_get()
-    Vs, Fs, off, uvs = [], [], 0, {}
+    if len(objs) == 1:
+        V, F, _, uvs = bridge.mesh_arrays(objs[0], dg, uvs=True)
+        return V, F, uvs
+    Vs, Fs, off = [], [], 0
     for o in objs:
-        V, F, _, uvs = bridge.mesh_arrays(o, dg, uvs=True)
+        V, F, _ = bridge.mesh_arrays(o, dg)
         Vs.append(V)
         Fs.append(F + off)
         off += len(V)
     import numpy as np
-    return np.concatenate(Vs), np.concatenate(Fs), (uvs if len(objs) == 1 else {})
+    return np.concatenate(Vs), np.concatenate(Fs), {}
 
 
 def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
