@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
-from triflow.evaluation.evaluate import (FAITHFUL_DENSE, RATIO_FACE_ERROR, RATIO_PEER, exact_field,  # noqa: E402
+from triflow.evaluation.evaluate import (FAITHFUL_DENSE, RATIO_PEER, chamfer_ratios, exact_field,  # noqa: E402
                                          mesh_metrics, one_closed_part)
 from triflow.extraction.meshfile import read_mesh  # noqa: E402
 from triflow.extraction.meshin import check_mesh  # noqa: E402
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     with open(a.against) as fh:
         ref = {(r["input"], r["method"]): r for r in csv.DictReader(fh)}
     models = load_models(None, "cpu")
-    out = {m: [] for m in ROWS}
+    rows = [r for (_, meth), r in ref.items() if meth == RATIO_PEER]     # what chamfer_ratios divides by
     for path in validation_files(DEFAULT_DATA, a.limit, a.seed):
         name = os.path.splitext(os.path.basename(path))[0]
         V, F = check_mesh(*read_mesh(path))
@@ -51,30 +51,26 @@ def main(argv=None) -> int:
         Vd, Fd = densify(V, F, 256)
         base = RetopoOptions(faces=budget, resolution=256, seed=0).exact()
         faithful = one_closed_part(V, F) and float(ref[(name, "dense input")]["chamfer"]) < FAITHFUL_DENSE
-        dec = ref.get((name, RATIO_PEER))
         line, reuse = [f"{name[:40]:40}"], {}
         for method, cap in zip(ROWS, ({}, {"max_faces": budget, "match_faces": True})):
             r = retopo(Vd, Fd, base.replace(**cap), models=models, reuse=reuse, nvf=exact_field(V, F, 256))
-            m = mesh_metrics(r.V, r.F, V, F, budget)
-            ok = dec is not None and abs(float(dec["face_error"])) <= RATIO_FACE_ERROR
-            m.update(ratio=m["chamfer"] / float(dec["chamfer"]) if ok else np.nan, faithful=faithful,
-                     before=float(ref[(name, method)]["chamfer"]))
-            out[method].append(m)
+            m = {"method": method, "input": name, "faithful": faithful, **mesh_metrics(r.V, r.F, V, F, budget),
+                 "before": float(ref[(name, method)]["chamfer"])}
+            rows.append(m)
             line.append(f"{m['faces']:6d} f ch {m['chamfer']:.5f} (was {m['before']:.5f}) q {m['quad_ratio']:.2f}")
         print(" | ".join(line), flush=True)
     artist = [float(r["quad_ratio"]) for (n, meth), r in ref.items() if meth == "artist mesh"]
-    for method, ms in out.items():
+    for method in ROWS:
+        ms = [m for m in rows if m["method"] == method]
         ch = np.array([m["chamfer"] for m in ms])
         was = np.array([m["before"] for m in ms])
-        ratio = np.array([m["ratio"] for m in ms])
-        fa = np.array([m["faithful"] for m in ms])
         q = np.array([m["quad_ratio"] for m in ms])
+        ratio, fa = chamfer_ratios(rows, method), chamfer_ratios(rows, method, faithful_only=True)
         print(f"{method}: Chamfer {ch.mean():.5f} / {np.median(ch):.5f} (before {was.mean():.5f} / "
               f"{np.median(was):.5f}; lower on {(ch < was).sum()} of {len(ch)}); ÷ Decimate median "
-              f"{np.nanmedian(ratio):.2f} ({np.isfinite(ratio).sum()}), faithful "
-              f"{np.nanmedian(ratio[fa]) if np.isfinite(ratio[fa]).any() else float('nan'):.2f} "
-              f"({np.isfinite(ratio[fa]).sum()}); quad ratio {q.mean():.3f} / {np.median(q):.3f} (artist "
-              f"{np.mean(artist):.3f} / {np.median(artist):.3f}); non-manifold on "
+              f"{np.median(ratio) if len(ratio) else float('nan'):.2f} ({len(ratio)}), faithful "
+              f"{np.median(fa) if len(fa) else float('nan'):.2f} ({len(fa)}); quad ratio {q.mean():.3f} / "
+              f"{np.median(q):.3f} (artist {np.mean(artist):.3f} / {np.median(artist):.3f}); non-manifold on "
               f"{sum(not m['manifold'] for m in ms)}", flush=True)
     return 0
 
