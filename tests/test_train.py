@@ -1,5 +1,6 @@
 """The training loop: loss falls, resume continues, two gloo processes stay in sync (CPU)."""
 
+import json
 import os
 import socket
 import struct
@@ -102,7 +103,7 @@ def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     assert counts["encoded"] >= 2 and counts["kept"] == 0
     assert latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)["kept"] == counts["encoded"]
     cfg_path = tmp_path / "flow.json"                       # the command a run is started with
-    cfg_path.write_text(__import__("json").dumps(flow))
+    cfg_path.write_text(json.dumps(flow))
     assert latents.main([str(cfg_path)]) == 0
     assert f"'kept': {counts['encoded']}" in capsys.readouterr().out
     samples, _ = data.materialise(pack, 32, flow["cache"], None)
