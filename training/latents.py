@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import hashlib
 import json
 import os
 import sys
@@ -72,6 +73,7 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
     ``None``: all) into ``latent_dir`` with the encoders ``sdf_model``, ``nvf_model``
     (``[directory, name]``); files already there with the same key are left. Written
     atomically, so an interrupted run resumes. Returns ``{"encoded", "kept", "skipped"}``."""
+    from ..model import nets  # noqa: F401  (registers the encoders' classes for load)
     from ..model.weights import load
     cache_dir, latent_dir = os.path.expanduser(cache_dir), os.path.expanduser(latent_dir)
     os.makedirs(latent_dir, exist_ok=True)
@@ -82,7 +84,7 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
         raise ValueError("the SDF autoencoder and the NVF VAE must share their latent grid")
     counts = {"encoded": 0, "kept": 0, "skipped": 0}
     wanted = None if names is None else set(names)
-    for path in sorted(glob.glob(os.path.join(cache_dir, f"*.r{resolution}.npz"))):
+    for path in _spread(glob.glob(os.path.join(cache_dir, f"*.r{resolution}.npz"))):
         name = os.path.basename(path)[: -len(f".r{resolution}.npz")]
         if wanted is not None and name not in wanted:
             continue
@@ -105,6 +107,13 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
         if progress:
             progress(f"{name}: {len(arrays['coords'])} latent rows")
     return counts
+
+
+def _spread(paths) -> list:
+    """``paths`` in a fixed order that mixes the sources (by a hash of the name, not the
+    name itself, whose prefix is the game): a run stopped part way leaves a sample of the
+    whole split encoded, which a flow may already train on."""
+    return sorted(paths, key=lambda p: hashlib.sha1(os.path.basename(p).encode()).hexdigest())
 
 
 def _key(path: str) -> str | None:
