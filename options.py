@@ -54,9 +54,23 @@ TAU = 0.5
 #: planes leave it wherever the last collapse did). 0 for the *sampled* field (its rough
 #: targets pull vertices off the surface)…
 SETTLE = 0.0
-#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling: more of its vertices come
-#: back, and closer; both measured in docs/experiments.md).
-EXACT_SETTLE = 1.0
+#: ... 100 for an exact one (a guide's, the evaluation's ceiling): the vertex at its target,
+#: the planes only breaking ties (a merged quadric's minimiser on a rounded part lies
+#: inwards); held there by the fit (:data:`EXACT_ANCHOR`). Measured in docs/experiments.md.
+EXACT_SETTLE = 100.0
+#: A guide vertex farther than this (voxels) from the surface it is transferred onto gives a
+#: target that is not where its vertex stood (a previous LOD on changed geometry): its
+#: region is settled with the weight below and not held by the fit.
+EXACT_SNAP = 0.5
+#: ... the settle of such regions: the planes and the target together (96 % of a guide
+#: pushed 1.5 voxels off the surface recovered, against 88 % at :data:`EXACT_SETTLE`).
+OFF_SURFACE_SETTLE = 1.0
+#: How strongly the surface fit holds each settled vertex where the settle put it (per
+#: vertex, as the fit's detail term): 0 for the sampled field (nothing is settled)…
+ANCHOR = 0.0
+#: ... 3.0 for an exact one: the fit's point-to-point terms otherwise slide the vertices
+#: the settle put on the artist's off it again (docs/experiments.md).
+EXACT_ANCHOR = 3.0
 #: How far (‖t‖∞, voxels) a local minimum of ‖t‖ on the proxy may stand from its target and
 #: still become a root (:func:`~triflow.extraction.watershed.watershed`): 3τ for the
 #: sampled field (further, its noise makes roots of its own)…
@@ -143,6 +157,8 @@ def _check_common(o, resolution: bool = True) -> None:
         raise TriflowError(f"lambda_t must be >= 0, got {o.lambda_t!r}")
     if not _is_number(o.settle) or not 0.0 <= o.settle < np.inf:
         raise TriflowError(f"settle must be a number >= 0 (per voxel²), got {o.settle!r}")
+    if not _is_number(o.anchor) or not 0.0 <= o.anchor < np.inf:
+        raise TriflowError(f"anchor must be a number >= 0, got {o.anchor!r}")
     if not _is_number(o.reach) or not 0.0 <= o.reach < np.inf:
         raise TriflowError(f"reach must be a number of voxels >= 0, got {o.reach!r}")
     check_faces("max_faces", o.max_faces, optional=True)
@@ -170,7 +186,7 @@ class RetopoOptions:
     cap and ``match_faces`` adds vertices where the field implies fewer than 90 % of
     ``faces`` (:meth:`budget`: both, the Blender panel's mode); ``steps``,
     ``temperature`` and ``views`` (``None``: what the weights record) steer the sampler;
-    ``tau``, ``lambda_t``, ``tolerance``, ``settle`` and ``reach`` the extraction (how far
+    ``tau``, ``lambda_t``, ``tolerance``, ``settle``, ``anchor`` and ``reach`` the extraction (how far
     it trusts the field's targets: :data:`SETTLE`, :data:`REACH`; :meth:`exact` for an exact
     field); ``up`` is the input's up axis; ``one_sheet``: open parts of the input (a leaf,
     a cloth, a card), which the band thickens into shells, come back as one sheet with a
@@ -199,6 +215,7 @@ class RetopoOptions:
     tolerance: float | None = TOLERANCE
     up: str = "y"
     settle: float = SETTLE
+    anchor: float = ANCHOR
     reach: float = REACH
     one_sheet: bool = True
     count: str = "triangles"
@@ -253,7 +270,8 @@ class RetopoOptions:
     def exact(self) -> "RetopoOptions":
         """These options with the extraction trusting the targets as an exact field's
         (a guide's, the evaluation's ceiling): as topology transfer does."""
-        return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, reach=EXACT_REACH)
+        return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, anchor=EXACT_ANCHOR,
+                            reach=EXACT_REACH)
 
     def as_budget(self) -> "RetopoOptions":
         """These options in the panel's mode (:meth:`budget`) for their own ``faces``."""
@@ -277,7 +295,8 @@ class RetopoOptions:
 class TransferOptions:
     """What topology transfer can be told: the extraction grid, the root threshold, the
     pull towards the guide's vertices, a hard cap, and how far the guide's exact targets
-    are trusted (``settle``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_REACH`), and
+    are trusted (``settle``, ``anchor``, ``reach``: :data:`EXACT_SETTLE`, :data:`EXACT_ANCHOR`,
+    :data:`EXACT_REACH`), and
     whether open sheets come back as one sheet (``one_sheet``)."""
 
     resolution: int = 256
@@ -285,6 +304,7 @@ class TransferOptions:
     lambda_t: float = TRANSFER_LAMBDA_T
     max_faces: int | None = None
     settle: float = EXACT_SETTLE
+    anchor: float = EXACT_ANCHOR
     reach: float = EXACT_REACH
     one_sheet: bool = True
 
@@ -313,7 +333,8 @@ class ExtractOptions:
     ``max_error`` (voxel², mean square) the costliest region collapse allowed;
     ``cap_finish`` the cap's finishing passes' facing cosine; ``smooth`` the bilateral
     filter; ``fit`` the surface fit; ``settle`` the final placement's pull to the targets
-    (:data:`SETTLE`; 0: where the collapses left each vertex); ``reach`` the watershed's
+    (:data:`SETTLE`; 0: where the collapses left each vertex); ``anchor`` how strongly the fit
+    holds the settled vertices there (:data:`ANCHOR`); ``reach`` the watershed's
     farthest extra root (:data:`REACH`)."""
 
     tau: float = TAU
@@ -325,6 +346,7 @@ class ExtractOptions:
     smooth: bool = True
     fit: bool = True
     settle: float = SETTLE
+    anchor: float = ANCHOR
     reach: float = REACH
 
     def __post_init__(self):

@@ -133,7 +133,8 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
     the one nearest ``faces`` kept."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
-                        max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, reach=o.reach)
+                        max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, anchor=o.anchor,
+                        reach=o.reach)
     best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy, surface=surface)
     t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
@@ -203,7 +204,9 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
     def fitted(e):
         t = {}
-        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface).V
+        held = None if e.settled is None else np.flatnonzero(e.settled)
+        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface,
+                                 anchor=held, w_anchor=o.anchor).V
         spent.append(t["fit"])
         return Ve
 

@@ -44,7 +44,7 @@ from ..extraction.pipeline import densify, proxy_parts
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.watershed import watershed
-from ..options import EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
+from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
 
 #: an artist vertex is resolvable when all its edges are at least this long (voxels)
 MIN_EDGE = 2.0
@@ -91,10 +91,11 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
              lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None, fit: bool = True,
-             dense=None, settle: float = EXACT_SETTLE, reach: float = EXACT_REACH) -> Recovery:
+             dense=None, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
+             reach: float = EXACT_REACH) -> Recovery:
     """Follow each vertex of the artist mesh ``V, F`` through the extraction of its exact
     field at ``resolution``³ (module doc), with topology transfer's trust in the targets
-    (``lambda_t``, ``settle``, ``reach``); ``max_faces`` a cap (``None``: the field alone);
+    (``lambda_t``, ``settle``, ``anchor``, ``reach``); ``max_faces`` a cap (``None``: the field alone);
     ``dense`` an already densified ``(Vd, Fd)``."""
     V, F = check_mesh(V, F)
     Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
@@ -112,10 +113,10 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     had_region = np.zeros(n, bool)
     had_region[reg.ids[reg.ids >= 0]] = True
     qem = dict(lambda_t=lambda_t, settle=settle)
-    Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
+    Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
     after_regions = _regions_of(reg.ids, lab, n)
     if max_faces is not None:        # the same run, on to the cap
-        Vq, Fq, lab, _ = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, max_faces=max_faces, **qem)
+        Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, max_faces=max_faces, **qem)
     after_cap = _regions_of(reg.ids, lab, n)
     Vc, Fc, src = clean_mesh(Vq, Fq)
     if max_faces is not None and len(Fc) > max_faces:
@@ -125,7 +126,8 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     placed = _near(Vv, Vc)
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
     surface = input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.sheet_faces, one_sheet=False)
-    Vo = fit_surface(Vc, Fc, surface).V if fit else Vc
+    held = np.flatnonzero(rep.settled[src])
+    Vo = fit_surface(Vc, Fc, surface, anchor=held, w_anchor=anchor).V if fit else Vc
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     todo = resolvable & ~recovered

@@ -28,6 +28,8 @@ class NVFGrid:
     targets: np.ndarray    # (k,3) float64, target positions in `frame` voxel units
     frame: Frame
     ids: np.ndarray | None = None  # (k,) int64 guide-vertex ids or None
+    exact: np.ndarray | None = None  # (g,) bool per guide vertex: its target is where it
+    #                                  stands (a guide off the new surface: not; None: all)
 
 
 def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float = 1.0,
@@ -50,7 +52,7 @@ def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float =
         X = _bilateral(sk, coords, X, R, radius, sigma_space, sigma_range)
     out = np.empty_like(X)
     out[order] = X
-    return NVFGrid(grid.coords, out, grid.frame, grid.ids)
+    return NVFGrid(grid.coords, out, grid.frame, grid.ids, grid.exact)
 
 
 @nb.njit(parallel=True, cache=True)

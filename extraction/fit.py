@@ -234,7 +234,8 @@ def _open_part(F, part) -> np.ndarray:
 
 def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: int = 10,
                 w_detail: float = 0.3, w_flat: float = 0.0, max_dihedral: float = 20.0,
-                flat_tolerance: float | None = 0.1, seed: int = 0) -> Fitted:
+                flat_tolerance: float | None = 0.1, seed: int = 0, anchor=None,
+                w_anchor: float = 0.0) -> Fitted:
     """Fit ``V (n,3)`` (faces ``F (m,3)``) to the :class:`Surface` ``surface``.
 
     ``rounds`` Gauss–Newton steps with ``samples_per_face · m`` samples each way;
@@ -242,7 +243,8 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     distance in voxels²), ``w_flat`` keeps the pairs within ``max_dihedral`` degrees
     flat (per radian of fold) — with ``flat_tolerance`` (voxels) only those under which
     the surface itself is that flat (:meth:`Surface.flat_under`; ``None``: all of them);
-    ``seed`` fixes the samples. Unused vertices stay put.
+    ``seed`` fixes the samples; ``anchor`` (vertex indices) are held near where they
+    start with ``w_anchor`` (per vertex, as ``w_detail``). Unused vertices stay put.
 
     A coarse sphere inside a fine one (radius 20 voxels) moves out onto it, its faces'
     centres from 18.8 to 19.7 voxels from the middle:
@@ -284,6 +286,10 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     cols_q = (3 * Q[:, :, None] + np.arange(3)[None, None, :]).reshape(-1)
     wf = w_flat / np.sqrt(max(len(Q), 1))
     wd2 = w_detail ** 2 / n
+    held = np.zeros(n)
+    if anchor is not None and w_anchor > 0:
+        held[np.asarray(anchor, np.int64)] = w_anchor ** 2 / n
+    V0, Hold = V.copy(), sp.diags(held)
     done = 0
     for done in range(1, rounds + 1):
         mesh = igl.AABB()
@@ -301,8 +307,8 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
                            (rows, np.r_[F[p_face].ravel(), F[s_face].ravel()])), shape=(2 * k, n))
         B = B / np.sqrt(2 * k)
         target = np.r_[P, S_to] / np.sqrt(2 * k)
-        H1 = (B.T @ B + wd2 * (L.T @ L) + 1e-9 * sp.eye(n)).tocsr()
-        g1 = B.T @ (B @ V - target) + wd2 * (L.T @ (L @ V - detail))
+        H1 = (B.T @ B + wd2 * (L.T @ L) + Hold + 1e-9 * sp.eye(n)).tocsr()
+        g1 = B.T @ (B @ V - target) + wd2 * (L.T @ (L @ V - detail)) + held[:, None] * (V - V0)
         H, g = sp.kron(H1, sp.eye(3), format="csr"), g1.ravel()
         if len(Q):
             r, G = flatness(V, Q, scale)

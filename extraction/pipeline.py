@@ -14,7 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
-from ..options import ExtractOptions, TransferOptions
+from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .fit import Surface, fit_surface, input_surface
@@ -61,6 +61,7 @@ class Extraction:
     dropped_parts: int            # output parts dropped to meet max_faces (every part needs ≥ 4)
     thickened: int                # input components thickened as open sheets
     back_faces: int = 0           # faces of the shells' back layers cut away (one sheet)
+    settled: np.ndarray | None = None   # (n,) bool, vertices settled on exact targets (the fit holds them)
     timings: dict = field(default_factory=dict)
 
 
@@ -128,20 +129,34 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
             grid = stage("smoothing", smooth_targets, grid)
         X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach)
-    Vc, Fc, src, lab, rep, back = _collapse(stage, Vp, Fp, reg, o, sdf.frame, surface)
+    settle, trusted = _settle_weights(reg, grid, o.settle)
+    Vc, Fc, src, lab, rep, back = _collapse(stage, Vp, Fp, reg, o, sdf.frame, surface, settle)
     dropped = 0
     if o.max_faces is not None and len(Fc) > o.max_faces:
         Vc, Fc, kept, dropped = keep_largest_parts(Vc, Fc, int(o.max_faces))
         src = src[kept]
+    settled = rep.settled[src] & trusted[lab[src]]
     if o.fit:
-        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface).V
+        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface,
+                   anchor=np.flatnonzero(settled), w_anchor=o.anchor).V
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
-                      thickened=sdf.thickened, back_faces=back, timings=timings)
+                      thickened=sdf.thickened, back_faces=back, settled=settled, timings=timings)
 
 
-def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
+def _settle_weights(reg, grid, settle: float):
+    """``(per-region settle weight, per-region bool: its target is exact)``: the regions of
+    guide vertices off the surface (``grid.exact``) settle at :data:`OFF_SURFACE_SETTLE`
+    at most and are not held by the fit."""
+    trusted = np.ones(len(reg.target), bool)
+    if grid is not None and grid.exact is not None:
+        known = reg.ids >= 0
+        trusted[known] = np.asarray(grid.exact, bool)[reg.ids[known]]
+    return np.where(trusted, settle, min(settle, OFF_SURFACE_SETTLE)), trusted
+
+
+def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
     """The QEM, the clean-up and, where ``surface`` marks open sheets, the cut to one sheet
     (:func:`~.sheets.one_sheet`); the QEM's face counts are raised by the share of the
     proxy's area the cut will drop and, where the cut leaves more than ``max_faces`` (or,
@@ -164,7 +179,7 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface):
     def collapse(cap, least):
         Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
-                                 max_error=o.max_error, cap_finish=o.cap_finish, settle=o.settle)
+                                 max_error=o.max_error, cap_finish=o.cap_finish, settle=settle)
         return (*stage("cleanup", clean_mesh, Vq, Fq), lab, rep)
 
     cap, least = scaled(o.max_faces), scaled(o.min_faces)
@@ -239,13 +254,17 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     _, vid = mesh_nvf(gVv, gF, P)
     # each guide vertex is snapped onto the target surface: regions come from the
     # guide, positions from the new geometry (identity when guide = target)
-    _, _, snapped = igl.point_mesh_squared_distance(gVv, tVv, tF)
+    d2, _, snapped = igl.point_mesh_squared_distance(gVv, tVv, tF)
     targets = snapped[vid]
+    exact = _on_surface(gF, np.sqrt(d2))
     if sdf.thickened:
         targets = offset_to_shell(targets, P, tVv, tF, sdf.closest_face, sdf.sheet)
+        # a shell's targets stand a voxel off the sheet its vertices lie on: the fit, not
+        # the anchor, brings those back onto it
+        exact[vid[np.linalg.norm(targets - snapped[vid], axis=1) > EXACT_SNAP]] = False
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
-    grid = NVFGrid(sdf.coords, targets, frame, vid)
+    grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact)
     progress("proxy", 0.0)
     t0 = time.perf_counter()
     proxy = proxy_parts(sdf)
@@ -254,10 +273,21 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     t_proxy = time.perf_counter() - t0
     progress("proxy", 1.0)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,
-                                           settle=options.settle, reach=options.reach),
+                                           settle=options.settle, anchor=options.anchor,
+                                           reach=options.reach),
                  progress=progress, proxy=proxy, surface=surface)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)
+
+
+def _on_surface(gF, snap) -> np.ndarray:
+    """``(g,) bool``: the guide vertices that, with every neighbour, stand within
+    :data:`EXACT_SNAP` of the new surface (a vertex of a guide off it may land beside
+    another part of it: its neighbours are still off)."""
+    far = np.zeros(len(snap), bool)
+    e = np.concatenate([gF[:, [0, 1]], gF[:, [1, 2]], gF[:, [2, 0]]])
+    np.logical_or.at(far, e.ravel(), (snap[e] > EXACT_SNAP).any(axis=1).repeat(2))
+    return ~far & (snap <= EXACT_SNAP)
 
 
 def _match_guide(gV, gF, ex: Extraction) -> Transfer:

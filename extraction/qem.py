@@ -40,9 +40,11 @@ or until no valid collapse is left (the topological floor); the report says whic
 finishing passes whose facing test refuses only faces whose normal's cosine to their
 surface's is at most this (−0.5: turned more than 120°); the link, tetrahedron and area
 tests still hold, so the genus and the winding do not change. ``settle`` (per voxel²):
-afterwards, each vertex alone in a region with a target is placed at the minimiser of its
-merged quadric plus ``settle`` times the squared distance to the target
-(:func:`settle_vertices`).
+afterwards, each vertex alone in a region with a target, where the cap merged no other
+region into it, is placed at the minimiser of its merged quadric plus ``settle`` times
+the squared distance to the target (:func:`settle_vertices`); the report's ``settled``
+names them. (A merged vertex stands for several targets: pulled to one, it would stand
+at a corner of what it now covers.)
 """
 
 from __future__ import annotations
@@ -66,12 +68,13 @@ class QEMReport:
     relaxed_collapses: int     # cross-region collapses of short edges
     rejected: dict             # popped collapses refused, by reason
     passes: tuple              # passes run in the region phase and the cap phase
+    settled: np.ndarray | None = None   # (n',) bool: the output vertices the settle placed
 
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
-                    cap_finish: float | None = None, settle: float = 0.0):
+                    cap_finish: float | None = None, settle=0.0):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -89,6 +92,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     V = np.array(V, np.float64, copy=True)
     F = np.array(F, np.int64, copy=True)
     label = np.array(label, np.int64, copy=True)
+    V0, F0, label0 = V.copy(), F.copy(), label.copy()
     target = np.ascontiguousarray(target, np.float64)
     root = (np.ones(len(V), bool) if is_root is None
             else np.array(is_root, dtype=np.bool_, copy=True))
@@ -99,8 +103,10 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
                                 least, float(max_error), int(max_passes), float(flip_cos),
                                 np.nan if cap_finish is None else float(cap_finish), stats)
     Fo = F[falive]
-    if settle > 0:
-        V = settle_vertices(V, Fo, Q, A, label, target, root, settle)
+    settled = np.zeros(len(V), bool)
+    if np.any(np.asarray(settle) > 0):
+        own = _region_areas(V0, F0, label0, len(target))
+        V, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -116,28 +122,43 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
         reached = ("field" if faces_regions <= max_faces
                    else "cap" if faces_final <= max_faces else "floor")
     rep = QEMReport(faces_regions, faces_final, max_faces, reached, collapses, relaxed,
-                    rejected, (int(stats[PASSES_REGIONS]), int(stats[PASSES_CAP])))
+                    rejected, (int(stats[PASSES_REGIONS]), int(stats[PASSES_CAP])), settled[used])
     return V[used], remap[Fo], label[used], rep
 
 
-def settle_vertices(V, F, Q, A, label, target, root, weight: float):
+def _region_areas(V, F, label, n) -> np.ndarray:
+    """``(n,)`` each region's own area on the proxy (a third of each face to each corner)."""
+    a = 0.5 * np.linalg.norm(_normals(V, F), axis=1) / 3.0
+    return np.bincount(label[F].reshape(-1), np.repeat(a, 3), minlength=n)
+
+
+def settle_vertices(V, F, Q, A, label, target, root, weight, own=None):
     """Each vertex that alone stands for a region with a target moved to the minimiser of
     its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
     times the squared distance to the target. The collapses place a vertex on an edge
     of the shape they pass through; where the planes leave a direction free (along a
     flat or gently curved patch, along a crease) that leaves it wherever the last
     collapse did — this puts it at the target there, and keeps it on the planes across.
-    A move that would turn a face by more than 90° is undone. ``V`` is not modified."""
+    ``weight``: one number or one per region (0: not settled). A move that would turn a
+    face by more than 90° is undone. With ``own`` (each region's
+    own area), only the vertices whose merged area is within 5 % of their region's: those
+    the cap merged nothing into. Returns the new ``V`` (``V`` is not modified) and
+    ``(n,) bool``, the vertices moved."""
     V = np.array(V, np.float64, copy=True)
     used = np.unique(F)
     lab = label[used]
     alone = np.bincount(lab, minlength=len(target))[lab] == 1
     v = used[alone & root[used]]
+    if own is not None:
+        v = v[A[v] <= 1.05 * own[label[v]]]
+    w = np.broadcast_to(np.asarray(weight, np.float64), (len(target),))
+    v = v[w[label[v]] > 0]
     if len(v) == 0:
-        return V
+        return V, np.zeros(len(V), bool)
+    w = w[label[v]]
     q = Q[v] / np.maximum(A[v], 1e-300)[:, None]
-    M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + weight * np.eye(3)
-    rhs = weight * target[label[v]] - q[:, [3, 6, 8]]
+    M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + w[:, None, None] * np.eye(3)
+    rhs = w[:, None] * target[label[v]] - q[:, [3, 6, 8]]
     x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
     N0 = _normals(V, F)
     moved = np.zeros(len(V), bool)
@@ -152,7 +173,7 @@ def settle_vertices(V, F, Q, A, label, target, root, weight: float):
         pos = np.searchsorted(v, back)
         V[back] = old[pos]
         moved[back] = False
-    return V
+    return V, moved
 
 
 def _normals(V, F):

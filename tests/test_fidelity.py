@@ -131,8 +131,10 @@ def test_recovery_diagnosis_names_the_cap(rhino):
 def test_transfer_from_a_guide_off_the_surface(rhino, offset):
     """A guide pushed 1.5 voxels (at 256³) along its normals, or pulled as far in, still
     gives its resolvable vertices back on the new surface: ≥ 95 % within 1 voxel, the
-    result's vertices within 0.5 voxel RMS of the surface (measured: 96.2 % / 96.5 %,
-    0.34 / 0.32 voxel)."""
+    result's vertices within 0.5 voxel RMS of the surface (measured: 95.9 % / 96.5 %,
+    0.32 / 0.28 voxel). Its vertices are off the new surface, so their targets are not
+    trusted as exact ones (settled as the planes allow, not held by the fit): trusted,
+    88 % came back."""
     V, F = rhino
     Vd, Fd = densify(V, F, 256)
     frame = Frame.fit(Vd[np.unique(Fd)], 256)
@@ -163,15 +165,39 @@ def test_settle_moves_a_vertex_along_the_free_directions_only():
     target = V.copy()
     target[0] = [2.0, 3.0, 1.0]
     Q[0] = plane
-    flat = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    flat, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    assert moved.tolist() == [True, False, False, False]
     assert np.allclose(flat[0], [2.0, 3.0, 0.5])       # along the plane: the target; across: halfway at weight 1
-    assert np.allclose(settle_vertices(V, F, Q, A, label, target, root, 100.0)[0], [2, 3, 1], atol=0.01)
+    assert np.allclose(settle_vertices(V, F, Q, A, label, target, root, 100.0)[0][0], [2, 3, 1], atol=0.01)
+    # the cap merged another region's area into it: it stands for more than its target
+    merged, moved = settle_vertices(V, F, Q, A * [2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4))
+    assert np.array_equal(merged, V) and not moved.any()
     Q[0] = corner
-    held = settle_vertices(V, F, Q, A, label, target, root, 0.1)
+    held = settle_vertices(V, F, Q, A, label, target, root, 0.1)[0]
     assert np.linalg.norm(held[0]) < 0.25 * np.linalg.norm(target[0])
     target[0] = [20.0, 20.0, 20.0]                       # past the opposite face: it would turn over
     Q[0] = plane
-    assert np.array_equal(settle_vertices(V, F, Q, A, label, target, root, 1.0), V)
+    back, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    assert np.array_equal(back, V) and not moved.any()
+
+
+def test_the_fit_holds_the_anchored_vertices():
+    """A coarse irregular sphere on a fine one: the free fit slides its vertices up to ~1.5
+    voxels along the surface (towards an even sampling); anchored (weight 3), a third of
+    them stay within 0.2 voxel of where they were and the rest still move."""
+    import trimesh
+    from triflow.extraction.fit import Surface, fit_surface
+    fine = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    coarse = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    V = coarse.vertices + np.random.default_rng(0).normal(0, 2.0, coarse.vertices.shape)
+    V = 20 * V / np.linalg.norm(V, axis=1)[:, None]
+    held = np.arange(0, len(V), 3)
+    surface = Surface(fine.vertices, fine.faces)
+    free = np.linalg.norm(fit_surface(V, coarse.faces, surface).V - V, axis=1)
+    moved = np.linalg.norm(fit_surface(V, coarse.faces, surface, anchor=held, w_anchor=3.0).V - V, axis=1)
+    assert free[held].max() > 1.0
+    assert moved[held].max() < 0.2
+    assert np.delete(moved, held).max() > 1.0
 
 
 def test_a_tip_the_proxy_rounds_off_still_gets_its_root():
