@@ -204,9 +204,8 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
     def fitted(e):
         t = {}
-        held = None if e.settled is None else np.flatnonzero(e.settled)
         Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface,
-                                 anchor=held, w_anchor=o.anchor).V
+                                 anchor=np.flatnonzero(e.settled), w_anchor=o.anchor).V
         spent.append(t["fit"])
         return Ve
 

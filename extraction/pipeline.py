@@ -60,8 +60,8 @@ class Extraction:
     specks: int                   # proxy parts dropped as smaller than the grid resolves
     dropped_parts: int            # output parts dropped to meet max_faces (every part needs ≥ 4)
     thickened: int                # input components thickened as open sheets
+    settled: np.ndarray           # (n,) bool, vertices settled on exact targets (the fit holds them)
     back_faces: int = 0           # faces of the shells' back layers cut away (one sheet)
-    settled: np.ndarray | None = None   # (n,) bool, vertices settled on exact targets (the fit holds them)
     timings: dict = field(default_factory=dict)
 
 
@@ -284,10 +284,9 @@ def _on_surface(gF, snap) -> np.ndarray:
     """``(g,) bool``: the guide vertices that, with every neighbour, stand within
     :data:`EXACT_SNAP` of the new surface (a vertex of a guide off it may land beside
     another part of it: its neighbours are still off)."""
-    far = np.zeros(len(snap), bool)
-    e = np.concatenate([gF[:, [0, 1]], gF[:, [1, 2]], gF[:, [2, 0]]])
-    np.logical_or.at(far, e.ravel(), (snap[e] > EXACT_SNAP).any(axis=1).repeat(2))
-    return ~far & (snap <= EXACT_SNAP)
+    near = snap <= EXACT_SNAP
+    near[gF[~near[gF].all(axis=1)]] = False      # every corner of a face with a far one
+    return near
 
 
 def _match_guide(gV, gF, ex: Extraction) -> Transfer:

@@ -68,7 +68,7 @@ class QEMReport:
     relaxed_collapses: int     # cross-region collapses of short edges
     rejected: dict             # popped collapses refused, by reason
     passes: tuple              # passes run in the region phase and the cap phase
-    settled: np.ndarray | None = None   # (n',) bool: the output vertices the settle placed
+    settled: np.ndarray        # (n',) bool: the output vertices the settle placed
 
 
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
@@ -92,20 +92,20 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     V = np.array(V, np.float64, copy=True)
     F = np.array(F, np.int64, copy=True)
     label = np.array(label, np.int64, copy=True)
-    V0, F0, label0 = V.copy(), F.copy(), label.copy()
     target = np.ascontiguousarray(target, np.float64)
     root = (np.ones(len(V), bool) if is_root is None
             else np.array(is_root, dtype=np.bool_, copy=True))
     cap = -1 if max_faces is None else int(max_faces)
     least = 0 if min_faces is None else int(min_faces)
     stats = np.zeros(PASSES_CAP + 1, np.int64)
+    # each region's own area, on the proxy as given (the collapses below rewrite V, F, label)
+    own = _region_areas(V, F, label, len(target)) if np.any(np.asarray(settle) > 0) else None
     falive, valive, Q, A = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
                                 least, float(max_error), int(max_passes), float(flip_cos),
                                 np.nan if cap_finish is None else float(cap_finish), stats)
     Fo = F[falive]
     settled = np.zeros(len(V), bool)
-    if np.any(np.asarray(settle) > 0):
-        own = _region_areas(V0, F0, label0, len(target))
+    if own is not None:
         V, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
