@@ -106,6 +106,14 @@ def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     cfg_path.write_text(json.dumps(flow))
     assert latents.main([str(cfg_path)]) == 0
     assert f"'kept': {counts['encoded']}" in capsys.readouterr().out
+    fresh = {**flow, "cache": str(tmp_path / "fresh"), "latents": str(tmp_path / "lat2")}   # a new machine: the pack
+    (tmp_path / "fresh.json").write_text(json.dumps(fresh))
+    assert latents.main([str(tmp_path / "fresh.json"), "--prepare"]) == 0
+    assert f"'encoded': {counts['encoded']}" in capsys.readouterr().out
+    assert sorted(os.listdir(fresh["latents"])) == sorted(os.listdir(flow["latents"]))
+    for f in os.listdir(flow["latents"]):
+        with np.load(os.path.join(flow["latents"], f)) as a, np.load(os.path.join(fresh["latents"], f)) as b:
+            assert np.array_equal(a["z"], b["z"]) and np.array_equal(a["coords"], b["coords"])
     samples, _ = data.materialise(pack, 32, flow["cache"], None)
     ae, _ = weights.load(*enc[0])
     vae, _ = weights.load(*enc[1])

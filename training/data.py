@@ -184,7 +184,13 @@ def _prepare_one(args):
         pk = _PACKS.get(pack_path) or _PACKS.setdefault(pack_path, read_pack(pack_path))
     else:
         pk = pack_path
-    return _cached(name, cache_dir, resolution, lambda: pack_mesh(pk, i))
+    return prepare_packed(pk, i, cache_dir, resolution)
+
+
+def prepare_packed(pack: dict, i: int, cache_dir: str, resolution: int) -> str:
+    """Prepare mesh ``i`` of a read pack into ``cache_dir`` (skipped when there); returns
+    the cache path."""
+    return _cached(str(pack["names"][i]), cache_dir, resolution, lambda: pack_mesh(pack, i))
 
 
 def prepare_cache(pack_path: str, resolution: int, cache_dir: str, split: str | None = "train",

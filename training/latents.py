@@ -35,7 +35,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from .data import keep, load_sample, sample_labels
+from .data import keep, load_sample, prepare_packed, read_pack, sample_labels
 
 #: latent files held in memory by a :class:`LatentSet` (one is ~0.5 MB)
 KEEP = 512
@@ -68,11 +68,14 @@ def encode_sample(sample: dict, sdf_ae, vae, resolution: int, device="cpu") -> d
 
 
 def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nvf_model, names=None,
-                 device="cpu", progress=None) -> dict:
+                 device="cpu", progress=None, pack: str | None = None) -> dict:
     """Encode the kept samples ``cache_dir/*.r{resolution}.npz`` (those named ``names``,
     ``None``: all) into ``latent_dir`` with the encoders ``sdf_model``, ``nvf_model``
     (``[directory, name]``); files already there with the same key are left. Written
-    atomically, so an interrupted run resumes. Returns ``{"encoded", "kept", "skipped"}``."""
+    atomically, so an interrupted run resumes. With ``pack`` (a mesh pack holding
+    ``names``), a sample not yet prepared is prepared first, one mesh at a time in the
+    same order, so one job on one core turns a fresh machine's pack into latents.
+    Returns ``{"encoded", "kept", "skipped"}``."""
     from ..model import nets  # noqa: F401  (registers the encoders' classes for load)
     from ..model.weights import load
     cache_dir, latent_dir = os.path.expanduser(cache_dir), os.path.expanduser(latent_dir)
@@ -83,11 +86,15 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
     if sdf_ae.levels != vae.levels:
         raise ValueError("the SDF autoencoder and the NVF VAE must share their latent grid")
     counts = {"encoded": 0, "kept": 0, "skipped": 0}
-    wanted = None if names is None else set(names)
-    for path in _spread(glob.glob(os.path.join(cache_dir, f"*.r{resolution}.npz"))):
+    if pack is not None:
+        if names is None:
+            raise ValueError("encode_cache(pack=...) needs the names to prepare")
+        pack = read_pack(pack)
+        pack_index = {str(n): i for i, n in enumerate(pack["names"])}
+    for path in _spread(_sample_paths(cache_dir, resolution, names, pack)):
         name = os.path.basename(path)[: -len(f".r{resolution}.npz")]
-        if wanted is not None and name not in wanted:
-            continue
+        if pack is not None:
+            path = prepare_packed(pack, pack_index[name], cache_dir, resolution)
         try:
             labels = sample_labels(path)
         except (OSError, ValueError, KeyError):              # a file still being written
@@ -107,6 +114,17 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
         if progress:
             progress(f"{name}: {len(arrays['coords'])} latent rows")
     return counts
+
+
+def _sample_paths(cache_dir, resolution, names, pack) -> list:
+    """The sample files to encode: with a pack, one per name (prepared or not); else the
+    prepared ones, those named ``names`` (``None``: all)."""
+    if pack is not None:
+        return [os.path.join(cache_dir, f"{n}.r{resolution}.npz") for n in names]
+    wanted = None if names is None else set(names)
+    paths = glob.glob(os.path.join(cache_dir, f"*.r{resolution}.npz"))
+    return [p for p in paths if wanted is None
+            or os.path.basename(p)[: -len(f".r{resolution}.npz")] in wanted]
 
 
 def _spread(paths) -> list:
@@ -182,12 +200,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.training.latents", description=__doc__.splitlines()[0])
     p.add_argument("config", help="a flow config with cache, latents, sdf_model and nvf_model")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--prepare", action="store_true",
+                   help="prepare the samples not yet in the cache from the config's pack first")
     a = p.parse_args(argv)
     with open(a.config) as fh:
         cfg = json.load(fh)
     counts = encode_cache(cfg["cache"], cfg["latents"], int(cfg["resolution"]), cfg["sdf_model"],
                           cfg["nvf_model"], split_names(cfg["pack"], cfg.get("split", "train")), a.device,
-                          progress=lambda m: print(m, flush=True))
+                          progress=lambda m: print(m, flush=True),
+                          pack=cfg["pack"] if a.prepare else None)
     print(f"latents in {cfg['latents']}: {counts}")
     return 0
 
