@@ -51,7 +51,8 @@ def _cmd_retopo(a) -> int:
     o = RetopoOptions(faces=a.faces, max_faces=a.max_faces, match_faces=a.match_faces, quad_ratio=a.quad_ratio,
                       resolution=a.resolution, seed=a.seed, device=a.device, weights=a.weights, steps=a.steps,
                       temperature=a.temperature, views=a.views, tau=a.tau, lambda_t=a.lambda_t,
-                      tolerance=a.tolerance, up=a.up, one_sheet=a.sheets == "one", symmetry=a.symmetry)
+                      tolerance=a.tolerance, up=a.up, one_sheet=a.sheets == "one", symmetry=a.symmetry,
+                      hard_edges=a.hard_edges)
     V, F = read_mesh(a.input)
     print(f"retopo: {a.input} ({len(F):,} tris) → {o.faces:,} faces, quad ratio {o.quad_ratio}, "
           f"extraction at {o.resolution}³, seed {o.seed}, {o.steps or 'the weights’ own'} sampling steps",
@@ -150,6 +151,9 @@ def main(argv=None) -> int:
     r.add_argument("--symmetry", choices=list(SYMMETRY), default=None,
                    help="make the result mirror-symmetric across the plane where this coordinate of "
                         "the input is 0 (the side above it is kept and mirrored)")
+    r.add_argument("--hard-edges", type=float, default=R.hard_edges, metavar="DEGREES",
+                   help="lay the result's edges along the input's creases sharper than this angle "
+                        "(e.g. 30; default 0: off; creases the input shows flat on both sides)")
     r.set_defaults(fn=_cmd_retopo)
     t = sub.add_parser("transfer", help="re-fit a guide mesh's topology onto new geometry")
     t.add_argument("--guide", required=True, help="the existing low-poly mesh")

@@ -78,6 +78,17 @@ REACH = 1.5
 #: ... 2.5 for an exact one: a sharp tip that marching cubes rounds twice (the dense input,
 #: then the proxy of it) leaves the proxy up to ~2 voxels short of its vertex.
 EXACT_REACH = 2.5
+#: Hard edges (:mod:`~.extraction.creases`): a crease of the input counts where the input is
+#: flat on both hands this many voxels from it (a marching-cubes step is one voxel wide)…
+CREASE_PROBE = 1.5
+#: ... its chains at least this long (voxels), cut where they turn by more than this (degrees)…
+CREASE_MIN_LENGTH = 3.0
+CREASE_TURN = 45.0
+#: ... and a result vertex moves onto one within this share of its edges' mean length
+#: (about the farthest a crease passes from every vertex of the faces it crosses)…
+CREASE_SNAP = 0.45
+#: ... where the surface fit holds it (per vertex, as the fit's detail term).
+CREASE_ANCHOR = 10.0
 #: What ``faces`` and ``max_faces`` count: triangles (the networks' and the CLI's unit), or
 #: the polygons once triangle pairs are joined into quads (:mod:`~.extraction.quads`; what
 #: Blender's statistics show with the panel's *Join Triangles into Quads* on).
@@ -197,7 +208,9 @@ class RetopoOptions:
     the asked quad ratio, and the cap and the match hold for the joined result (each
     re-extraction of the one field, :func:`~.retopo.retopo`). ``condition``: the triangle
     count the model is conditioned on instead (``None``: from ``faces``), so that a redo
-    with a new budget re-extracts the field already sampled."""
+    with a new budget re-extracts the field already sampled. ``hard_edges`` (degrees; 0: off):
+    the input's creases sharper than that are followed by the result's edges
+    (:mod:`~.extraction.creases`)."""
 
     faces: int = 2000
     max_faces: int | None = None
@@ -222,6 +235,7 @@ class RetopoOptions:
     condition: int | None = None
     symmetry: str | None = None
     local_frame: tuple | None = None
+    hard_edges: float = 0.0
 
     def __post_init__(self):
         if self.symmetry is not None and self.symmetry not in SYMMETRY:
@@ -231,6 +245,8 @@ class RetopoOptions:
             if M is None or M.shape != (16,) or not np.isfinite(M).all() or abs(np.linalg.det(M.reshape(4, 4))) < 1e-12:
                 raise TriflowError("local_frame must be 16 finite numbers, an invertible 4×4 matrix by rows")
             object.__setattr__(self, "local_frame", tuple(float(v) for v in M))
+        if not _is_number(self.hard_edges) or not 0.0 <= self.hard_edges < 180.0:
+            raise TriflowError(f"hard_edges must be an angle in [0, 180) degrees (0: off), got {self.hard_edges!r}")
         check_faces("faces", self.faces)
         check_faces("condition", self.condition, optional=True)
         if not isinstance(self.count, str) or self.count not in COUNTS:

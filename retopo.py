@@ -14,13 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import TriflowError
+from .extraction.creases import follow_creases, surface_creases
 from .extraction.meshin import Frame, check_mesh
 from .extraction.fit import fit_surface, input_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
 from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .extraction.symmetry import mirror_half
-from .options import ExtractOptions, RetopoOptions, check_faces
+from .options import CREASE_ANCHOR, ExtractOptions, RetopoOptions, check_faces
 
 
 @dataclass
@@ -204,9 +205,14 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
     def fitted(e):
         t = {}
-        Ve = stager(t, progress)("fit", fit_surface, sdf_e.frame.to_voxel(e.V), e.F, surface,
-                                 anchor=np.flatnonzero(e.settled), w_anchor=o.anchor).V
-        spent.append(t["fit"])
+        Ve, held = sdf_e.frame.to_voxel(e.V), e.settled * o.anchor
+        if o.hard_edges:
+            creases = surface_creases(surface, o.hard_edges)
+            Ve, e.F, on = stager(t, progress)("hard edges", follow_creases, Ve, e.F, creases, surface)
+            held = np.where(on, np.maximum(held, CREASE_ANCHOR), held)
+        Ve = stager(t, progress)("fit", fit_surface, Ve, e.F, surface, anchor=np.flatnonzero(held),
+                                 w_anchor=held[held > 0]).V
+        spent.append(sum(t.values()))
         return Ve
 
     within = [(e, q) for e, q in cands if len(e.F) <= max_faces] if len(cands) > 1 else []

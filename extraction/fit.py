@@ -135,6 +135,7 @@ class Surface:
         self.sheet_part = None if part is None or not (part >= 0).any() else part.astype(np.int64)
         self.sheet = None if self.sheet_part is None else self.sheet_part >= 0
         self.frame = frame
+        self.creases = {}             # angle → its Creases (:func:`~.creases.surface_creases`)
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
 
@@ -235,7 +236,7 @@ def _open_part(F, part) -> np.ndarray:
 def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: int = 10,
                 w_detail: float = 0.3, w_flat: float = 0.0, max_dihedral: float = 20.0,
                 flat_tolerance: float | None = 0.1, seed: int = 0, anchor=None,
-                w_anchor: float = 0.0) -> Fitted:
+                w_anchor=0.0) -> Fitted:
     """Fit ``V (n,3)`` (faces ``F (m,3)``) to the :class:`Surface` ``surface``.
 
     ``rounds`` Gauss–Newton steps with ``samples_per_face · m`` samples each way;
@@ -244,7 +245,8 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     flat (per radian of fold) — with ``flat_tolerance`` (voxels) only those under which
     the surface itself is that flat (:meth:`Surface.flat_under`; ``None``: all of them);
     ``seed`` fixes the samples; ``anchor`` (vertex indices) are held near where they
-    start with ``w_anchor`` (per vertex, as ``w_detail``). Unused vertices stay put.
+    start with ``w_anchor`` (one weight or one per anchor; per vertex, as ``w_detail``).
+    Unused vertices stay put.
 
     A coarse sphere inside a fine one (radius 20 voxels) moves out onto it, its faces'
     centres from 18.8 to 19.7 voxels from the middle:
@@ -287,8 +289,9 @@ def fit_surface(V, F, surface: Surface, *, rounds: int = 10, samples_per_face: i
     wf = w_flat / np.sqrt(max(len(Q), 1))
     wd2 = w_detail ** 2 / n
     held = np.zeros(n)
-    if anchor is not None and w_anchor > 0:
-        held[np.asarray(anchor, np.int64)] = w_anchor ** 2 / n
+    if anchor is not None:
+        anchor = np.asarray(anchor, np.int64)
+        held[anchor] = np.broadcast_to(np.asarray(w_anchor, np.float64), anchor.shape) ** 2 / n
     V0, Hold = V.copy(), sp.diags(held)
     done = 0
     for done in range(1, rounds + 1):

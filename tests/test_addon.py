@@ -612,3 +612,33 @@ def test_symmetry_x_is_in_the_objects_local_space(scene):
     quads = np.array([co[list(p.vertices)].mean(0) for p in new.data.polygons if p.loop_total == 4])
     assert len(quads) and cKDTree(quads).query(quads * (-1.0, 1.0, 1.0))[0].max() < 1e-6 * size
     assert 0.95 * 300 <= len(new.data.polygons) <= 300
+
+
+def test_follow_hard_edges_lays_the_result_along_the_helmets_rim(scene):
+    """The panel's Follow Hard Edges (at its 30°) on an artist's helmet subdivided flat: the
+    result follows more of its hard edges' length within one 256³ voxel than without."""
+    import trimesh
+    from test_creases import HELMET
+    from triflow.extraction import metrics
+    from triflow.extraction.meshfile import read_mesh
+    Va, Fa = read_mesh(str(HELMET))
+    m = trimesh.Trimesh(Va, Fa, process=False)
+    while len(m.faces) < 20000:
+        m = m.subdivide()
+    me = bpy.data.meshes.new("helmet")
+    me.from_pydata(m.vertices.tolist(), [], m.faces.tolist())
+    ob = bpy.data.objects.new("helmet", me)
+    scene.collection.objects.link(ob)
+    scene.triflow.faces, scene.triflow.join_quads = len(Fa), False
+    shares = []
+    for on in (False, True):
+        scene.triflow.hard_edges = on
+        _select(ob)
+        assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+        new = bpy.data.objects["helmet_retopo"]
+        _valid(new)
+        V = np.array([v.co for v in new.data.vertices])
+        F = np.array([p.vertices[:] for p in new.data.polygons])
+        shares.append(metrics.sharp_edge_share(Va, Fa, V, F, np.ptp(Va, axis=0).max() / 256))
+        bpy.data.objects.remove(new)
+    assert shares[1] > shares[0] + 0.03, shares              # measured 0.287 → 0.337

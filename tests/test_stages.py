@@ -10,7 +10,7 @@ import trimesh
 import meshes
 from triflow import options
 from triflow.options import ExtractOptions, TransferOptions
-from triflow.extraction import (cleanup, field, fit, heap, meshin, metrics, nvf, pipeline, proxy, qem, quads,
+from triflow.extraction import (cleanup, creases, field, fit, heap, meshin, metrics, nvf, pipeline, proxy, qem, quads,
                                 sdf, symmetry, uvs, watershed)
 from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
 from triflow.errors import TriflowError
@@ -23,7 +23,7 @@ from triflow.extraction.watershed import watershed as run_watershed
 
 
 @pytest.mark.parametrize("mod", [meshin, nvf, sdf, proxy, field, watershed, qem, cleanup,
-                                 fit, pipeline, metrics, heap, options, quads, symmetry, uvs])
+                                 fit, pipeline, metrics, heap, options, quads, symmetry, uvs, creases])
 def test_docstring_examples(mod):
     """Each stage's docstring example runs as written; a module without one fails."""
     res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)

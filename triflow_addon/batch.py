@@ -99,7 +99,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
                              up="z", one_sheet=a.sheets == "one",   # Blender's world is z-up
                              count="polygons" if a.count == "polygons" and a.join_quads else "triangles",
-                             symmetry=a.symmetry, local_frame=(tuple(v for row in objs[0].matrix_world for v in row)
+                             symmetry=a.symmetry, hard_edges=a.hard_edges, local_frame=(tuple(v for row in objs[0].matrix_world for v in row)
                                                                if a.symmetry and len(objs) == 1 else None))
     if a.max_faces:
         o = o.replace(max_faces=a.max_faces)
@@ -157,6 +157,8 @@ def main(argv=None) -> int:
     p.add_argument("--symmetry", choices=["x", "y", "z"], default=None,
                    help="mirror-symmetric results, in the object's local space (one-object assets; "
                         "else in world space)")
+    p.add_argument("--hard-edges", type=float, default=R.hard_edges, metavar="DEGREES",
+                   help="lay the results' edges along the inputs' creases sharper than this (0: off)")
     p.add_argument("--per-object", action="store_true",
                    help="each geometry object of a file (or the scene) is an asset of its own: "
                         "<stem>_<object>_retopo.<ext>")

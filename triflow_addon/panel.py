@@ -33,6 +33,11 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         col.prop(context.window_manager.triflow, "device")
         col.prop(s, "seed")
         col.prop(s, "symmetry", expand=True)
+        row = col.row()
+        row.prop(s, "hard_edges")
+        sub = row.row()
+        sub.active = s.hard_edges
+        sub.prop(s, "hard_angle", text="")
         # open or closed per region and window, not saved in the user's .blend
         header, body = col.panel("TRIFLOW_PT_advanced", default_closed=True)
         header.label(text="Advanced")

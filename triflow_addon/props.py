@@ -68,6 +68,13 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                   ("Z", "Z", "Mirror-symmetric across the object's local XY plane", 3)],
                            description="Make the result mirror-symmetric in the object's local space "
                                        "(the side of the axis above its origin is kept and mirrored)")
+    hard_edges: BoolProperty(name="Follow Hard Edges", default=False,
+                             description="Lay the result's edges along the source's creases sharper than "
+                                         "the angle (where the source is flat on both sides: a voxel "
+                                         "remesh's steps are no creases)")
+    hard_angle: FloatProperty(name="Angle", default=math.radians(30.0), min=math.radians(1.0),
+                              max=math.radians(179.0), subtype="ANGLE",
+                              description="Creases whose faces meet above this angle are followed")
     one_sheet: BoolProperty(name="Open Parts as One Sheet", default=DEFAULTS["one_sheet"],
                             description="Open parts with no inside (leaves, cloth, cards) come back as "
                                         "one sheet with a boundary, facing as the input; off: as the "
@@ -99,7 +106,8 @@ def options(s: TriflowSettings, session: TriflowSession | None = None):
                          lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
                          up="z",                                  # Blender's world is z-up
                          tolerance=float(s.tolerance) or None, one_sheet=bool(s.one_sheet),
-                         symmetry=None if s.symmetry == "NONE" else s.symmetry.lower())
+                         symmetry=None if s.symmetry == "NONE" else s.symmetry.lower(),
+                         hard_edges=math.degrees(s.hard_angle) if s.hard_edges else 0.0)
 
 
 def budgets(text: str) -> list[int]:

@@ -1,0 +1,416 @@
+"""Hard edges: the input's creases, and the result's edges laid along them (issue 25).
+
+Data form: voxel-unit meshes ``V (n,3) float64``, ``F (m,3) int64``; the creases as
+:class:`Creases` (segments ``A, B (s,3)`` of polylines, each segment's chain and arc length).
+
+The field's vertices are on the voxel grid's scale, so a crease of the input is followed
+only where vertices happen to lie on it; rounded by the field and the fit, the faces
+beside it cut across (docs/experiments.md, "Hard edges, measured"). :func:`find_creases`
+finds the input's creases: edges whose faces meet at more than the angle, kept only where
+the input is flat on both hands for :data:`~..options.CREASE_PROBE` voxels (so the
+one-voxel steps that marching cubes leaves on a scan or a voxel remesh are no creases,
+while a chamfer narrower than that, which the grid cannot resolve, is none either), joined
+into chains cut at junctions and at turns. :func:`follow_creases` moves the result's
+vertices that lie near a chain onto it (within :data:`~..options.CREASE_SNAP` of their
+edges' mean length, the nearest one where two would land together, a chain's ends to
+the vertex nearest them) and flips the edges between consecutive ones, so that edges run
+along the crease. The face count does not change; the surface fit then holds the moved
+vertices where they are (:func:`~.fit.fit_surface`'s anchor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import TriflowError
+from ..options import CREASE_MIN_LENGTH, CREASE_PROBE, CREASE_SNAP, CREASE_TURN
+from .metrics import _Edges, _face_normals
+
+
+@dataclass
+class Creases:
+    """Crease chains as segments ``A (s,3)`` → ``B (s,3)`` (voxel units); ``chain (s,)``
+    each segment's chain, ``t0 (s,)`` the arc length at ``A`` along it, ``ends (c,2)`` each
+    chain's end nodes (input vertex ids: chains meeting at a junction share one)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    chain: np.ndarray
+    t0: np.ndarray
+    ends: np.ndarray
+    end_points: np.ndarray         # (c,2,3) the ends' positions
+
+    def __len__(self) -> int:
+        return len(self.ends)
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.B - self.A, axis=1).sum())
+
+
+def find_creases(V, F, angle: float = 30.0, *, surface=None, probe: float = CREASE_PROBE,
+                 min_length: float = CREASE_MIN_LENGTH, turn: float = CREASE_TURN) -> Creases:
+    """The creases of ``V (n,3)``, ``F (m,3)`` (voxel units): manifold edges whose faces'
+    normals are more than ``angle`` degrees apart and whose two sides each stay within half
+    that angle (at most 20°) of their face's plane ``probe`` voxels away (probed on
+    ``surface``, a :class:`~.fit.Surface` of the same mesh, built when ``None``), joined into
+    chains cut where three or more meet and where a chain turns by more than ``turn``
+    degrees; chains shorter than ``min_length`` voxels are dropped.
+
+    A box 20 voxels a side, subdivided flat, has its 12 edges as creases, 240 voxels in all:
+
+    >>> import trimesh
+    >>> box = trimesh.creation.box((20, 20, 20)).subdivide().subdivide()
+    >>> c = find_creases(box.vertices, box.faces)
+    >>> len(c), round(c.length, 6)
+    (12, 240.0)
+    """
+    from .fit import Surface
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    if not 0.0 < angle < 180.0:
+        raise TriflowError(f"the crease angle must be between 0 and 180 degrees, got {angle}")
+    N, _ = _face_normals(V, F)
+    E = _Edges(F)
+    h1, h2 = E.pairs()
+    f, g = E.face[h1], E.face[h2]
+    a, b = E.frm[h1], E.to[h1]
+    cos = np.einsum("ij,ij->i", N[f], N[g])
+    ok = (np.linalg.norm(N[f], axis=1) > 0) & (np.linalg.norm(N[g], axis=1) > 0) & (E.frm[h2] != a)
+    sharp = ok & (cos < np.cos(np.radians(angle)))
+    a, b, f, g, cos = a[sharp], b[sharp], f[sharp], g[sharp], cos[sharp]
+    if len(a):
+        surface = surface if surface is not None else Surface(V, F)
+        tol = np.minimum(0.5 * np.degrees(np.arccos(np.clip(cos, -1, 1))), 20.0)
+        flat = _flat_side(V, F, N, a, b, f, E.opp[h1][sharp], surface, probe, tol)
+        flat &= _flat_side(V, F, N, a, b, g, E.opp[h2][sharp], surface, probe, tol)
+        a, b = a[flat], b[flat]
+    return _chains(V, a, b, min_length, turn)
+
+
+def surface_creases(surface, angle: float) -> Creases:
+    """:func:`find_creases` of a :class:`~.fit.Surface`'s mesh, found once per angle."""
+    if angle not in surface.creases:
+        surface.creases[angle] = find_creases(surface.V, surface.F, angle, surface=surface)
+    return surface.creases[angle]
+
+
+def _flat_side(V, F, N, a, b, face, opp, surface, probe, tol_deg):
+    """Whether the input, ``probe`` voxels from edge ``a b`` across ``face`` (whose third
+    corner is ``opp``), lies on ``face``'s plane within ``probe / 4`` and faces as it does
+    within ``tol_deg``."""
+    d = V[b] - V[a]
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-300)[:, None]
+    u = V[opp] - V[a]
+    u -= np.einsum("ij,ij->i", u, d)[:, None] * d
+    u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
+    P = 0.5 * (V[a] + V[b]) + probe * u
+    C, hit = surface.project(P)
+    near = np.linalg.norm(C - P, axis=1) <= 0.25 * probe
+    return near & (np.einsum("ij,ij->i", N[hit], N[face]) >= np.cos(np.radians(tol_deg)))
+
+
+def _chains(V, a, b, min_length, turn) -> Creases:
+    """The crease edges ``a–b`` joined into chains (cut at nodes of degree ≠ 2 and at
+    turns sharper than ``turn`` degrees), those at least ``min_length`` long."""
+    n = len(V)
+    deg = np.bincount(np.concatenate([a, b]), minlength=n) if len(a) else np.zeros(n, np.int64)
+    nbr = {}
+    for x, y in zip(a.tolist(), b.tolist()):
+        nbr.setdefault(x, []).append(y)
+        nbr.setdefault(y, []).append(x)
+    cut = deg != 2
+    cos_turn = np.cos(np.radians(turn))
+    for v, (p, q) in ((v, ns) for v, ns in nbr.items() if len(ns) == 2):
+        e1, e2 = V[v] - V[p], V[q] - V[v]
+        if np.dot(e1, e2) < cos_turn * np.linalg.norm(e1) * np.linalg.norm(e2):
+            cut[v] = True
+    used, chains = set(), []
+    starts = [v for v in nbr if cut[v]] + list(nbr)          # open chains first, then loops
+    for s in starts:
+        for nxt in nbr[s]:
+            if (min(s, nxt), max(s, nxt)) in used:
+                continue
+            path, prev, cur = [s], s, nxt
+            while True:
+                used.add((min(prev, cur), max(prev, cur)))
+                path.append(cur)
+                if cut[cur] or cur == s:
+                    break
+                step = [w for w in nbr[cur] if (min(cur, w), max(cur, w)) not in used]
+                if not step:
+                    break
+                prev, cur = cur, step[0]
+            chains.append(path)
+    A, B, ch, t0, ends = [], [], [], [], []
+    for path in chains:
+        P = V[np.asarray(path)]
+        L = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        if L.sum() < min_length:
+            continue
+        k = len(ends)
+        A.append(P[:-1]), B.append(P[1:]), ch.append(np.full(len(L), k))
+        t0.append(np.concatenate([[0.0], np.cumsum(L)[:-1]]))
+        ends.append((path[0], path[-1]))
+    if not ends:
+        z3 = np.zeros((0, 3))
+        return Creases(z3, z3, np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2), np.int64),
+                       np.zeros((0, 2, 3)))
+    ends = np.asarray(ends, np.int64)
+    return Creases(np.concatenate(A), np.concatenate(B), np.concatenate(ch), np.concatenate(t0), ends,
+                   V[ends])
+
+
+def follow_creases(V, F, creases: Creases, surface=None, *, snap: float = CREASE_SNAP):
+    """Lay edges of ``V (n,3)``, ``F (m,3)`` (voxel units) along ``creases``: the vertices
+    within ``snap`` of their edges' mean length from a chain move onto it (where two would
+    land within a third of that, the nearer; a chain's end takes the vertex nearest it),
+    a move kept only where its faces come no farther from ``surface`` (a
+    :class:`~.fit.Surface` of the input; ``None``: every move) and undone where it would
+    turn a face over, then the edge between two faces
+    whose far corners are consecutive on a chain is flipped onto them.
+    Returns ``(V', F', on)``: the moved vertices, the faces (as many) and ``on (n,) bool``,
+    the vertices on a crease. ``V``, ``F`` are not modified.
+
+    A flat-shaded box's coarse mesh, its vertices pushed off the edges, comes back onto them:
+
+    >>> import trimesh
+    >>> box = trimesh.creation.box((20, 20, 20)).subdivide().subdivide()
+    >>> c = find_creases(box.vertices, box.faces)
+    >>> m = trimesh.creation.box((20, 20, 20)).subdivide()
+    >>> P = m.vertices + np.where(np.abs(m.vertices) == 10, 0.0, 1.5)
+    >>> V2, F2, on = follow_creases(P, m.faces, c)
+    >>> int(on.sum()), bool(np.allclose(np.abs(V2[on]).max(axis=1), 10))
+    (20, True)
+    """
+    V = np.array(V, np.float64, copy=True)
+    F = np.array(F, np.int64, copy=True)
+    on = np.zeros(len(V), bool)
+    if len(creases) == 0 or len(F) == 0:
+        return V, F, on
+    h = _edge_length(V, F)
+    v, q, ch, t, node = _snap_points(V, np.unique(F), creases, snap * h, h)
+    if len(v) == 0:
+        return V, F, on
+    if surface is not None:
+        better = _closer(V, F, v, q, surface)
+        v, q, ch, t, node = v[better], q[better], ch[better], t[better], node[better]
+    N0, _ = _face_normals(V, F)
+    old = V[v].copy()
+    V[v] = q
+    moved = np.zeros(len(V), bool)
+    moved[v] = True
+    for _ in range(len(v)):                   # undo the moves around faces that would turn over
+        N1, _ = _face_normals(V, F)
+        bad = np.einsum("ij,ij->i", N1, N0) <= 0
+        back = np.unique(F[bad][moved[F[bad]]])
+        if len(back) == 0:
+            break
+        V[back] = old[np.searchsorted(v, back)]
+        moved[back] = False
+    keep = moved[v]
+    members = _chain_members(v[keep], ch[keep], t[keep], node[keep], creases)
+    F = _flip_onto(V, F, members, h, surface)
+    on[v[keep]] = True
+    return V, F, on
+
+
+#: a chain's inside takes vertices within this share of the snap radius (its ends the whole)
+INSIDE = 0.5
+
+#: barycentric points on each face where a move's distance to the surface is measured
+_BARY = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4]], np.float64) / np.array([[3], [6], [6], [6]])
+
+
+def _closer(V, F, v, q, surface) -> np.ndarray:
+    """``(k,) bool``: moving vertex ``v[i]`` alone to ``q[i]`` leaves its faces' points
+    (:data:`_BARY`) no farther from ``surface`` on average (within 5 %, or 0.05 voxel)."""
+    order = np.argsort(F.reshape(-1), kind="stable")
+    corner = F.reshape(-1)[order]
+    lo, hi = np.searchsorted(corner, v), np.searchsorted(corner, v, side="right")
+    owner = np.repeat(np.arange(len(v)), hi - lo)
+    fc = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)]) if len(v) else np.zeros(0, np.int64)]
+    f, k = fc // 3, fc % 3
+    T = V[F[f]]
+    err = []
+    for moved in (False, True):
+        if moved:
+            T = T.copy()
+            T[np.arange(len(f)), k] = q[owner]
+        P = np.einsum("pk,fkd->fpd", _BARY, T).reshape(-1, 3)
+        C, _ = surface.project(P)
+        d = np.linalg.norm(C - P, axis=1).reshape(len(f), -1).mean(axis=1)
+        err.append(np.bincount(owner, d, minlength=len(v)) / np.maximum(np.bincount(owner, minlength=len(v)), 1))
+    return err[1] <= 1.05 * err[0] + 0.05
+
+
+def _edge_length(V, F) -> np.ndarray:
+    """``(n,)`` each vertex's mean edge length (0 for unused vertices)."""
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    L = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    s = np.bincount(E.reshape(-1), np.repeat(L, 2), minlength=len(V))
+    c = np.bincount(E.reshape(-1), minlength=len(V))
+    return s / np.maximum(c, 1)
+
+
+def _snap_points(V, used, creases: Creases, radius, h):
+    """The vertices of ``used`` that move and where: ``(v, q (k,3), chain, t, node)`` sorted
+    by vertex, ``node`` the end node a vertex takes (−1 for none). The chains' ends first,
+    each to the nearest free vertex within ``radius``; then the chains' insides, each vertex
+    to its nearest point there within half of ``radius`` (and not within a third of its
+    edge length of a vertex already placed on that chain)."""
+    from scipy.spatial import cKDTree
+    from .metrics import segment_points
+    P = V[used]
+    tree = cKDTree(P)
+    nodes, first = np.unique(creases.ends.reshape(-1), return_index=True)
+    node_xyz = creases.end_points.reshape(-1, 3)[first]
+    length = np.bincount(creases.chain, np.linalg.norm(creases.B - creases.A, axis=1), minlength=len(creases))
+    cand = []
+    for k, near in enumerate(tree.query_ball_point(node_xyz, float(radius[used].max()))):
+        for i in near:
+            d = float(np.linalg.norm(P[i] - node_xyz[k]))
+            if d <= radius[used[i]]:
+                cand.append((d, i, k))
+    taken_v, taken_n, out = set(), set(), []
+    for d, i, k in sorted(cand):
+        if i in taken_v or k in taken_n:
+            continue
+        taken_v.add(i), taken_n.add(k)
+        c = int(np.flatnonzero((creases.ends == nodes[k]).any(axis=1))[0])
+        e = 0 if creases.ends[c, 0] == nodes[k] else 1
+        out.append((used[i], node_xyz[k], c, 0.0 if e == 0 else float(length[c]), int(nodes[k])))
+    spots = {}
+    for v, q, c, t, nd in out:
+        for c2 in np.flatnonzero((creases.ends == nd).any(axis=1)).tolist():
+            for e in (0, 1):
+                if creases.ends[c2, e] == nd:
+                    spots.setdefault(c2, []).append((0.0 if e == 0 else float(length[c2]), h[v]))
+    S, owner = segment_points(creases.A, creases.B, 0.5)
+    free = np.array([i for i in range(len(used)) if i not in taken_v], np.int64)
+    if len(free):
+        k = min(8, len(S))
+        _, near = cKDTree(S).query(P[free], k=k)
+        near = owner[near.reshape(len(free), k)]
+        best_d, best_s, best_q = np.full(len(free), np.inf), np.zeros(len(free), np.int64), np.zeros((len(free), 3))
+        for j in range(k):
+            sg = near[:, j]
+            A, B = creases.A[sg], creases.B[sg]
+            d = B - A
+            u = np.clip(np.einsum("ij,ij->i", P[free] - A, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0, 1)
+            q = A + u[:, None] * d
+            dist = np.linalg.norm(P[free] - q, axis=1)
+            better = dist < best_d
+            best_d[better], best_s[better], best_q[better] = dist[better], sg[better], q[better]
+        ch = creases.chain[best_s]
+        t = creases.t0[best_s] + np.linalg.norm(best_q - creases.A[best_s], axis=1)
+        for i in np.argsort(best_d, kind="stable"):
+            v = used[free[i]]
+            if best_d[i] > INSIDE * radius[v]:
+                break
+            spot = spots.setdefault(int(ch[i]), [])
+            if any(abs(t[i] - tj) < 1.0 / 3.0 * min(h[v], hj) for tj, hj in spot):
+                continue
+            spot.append((t[i], h[v]))
+            out.append((v, best_q[i], int(ch[i]), float(t[i]), -1))
+    out.sort(key=lambda r: r[0])
+    if not out:
+        return (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
+    v, q, c, t, nd = zip(*out)
+    return (np.asarray(v, np.int64), np.asarray(q, np.float64), np.asarray(c, np.int64), np.asarray(t),
+            np.asarray(nd, np.int64))
+
+
+def _chain_members(v, ch, t, node, creases: Creases) -> list:
+    """``[vertices along chain c in arc-length order for each chain c]``: a vertex on an end
+    node belongs to every chain that ends there."""
+    length = np.bincount(creases.chain, np.linalg.norm(creases.B - creases.A, axis=1), minlength=len(creases))
+    rows = [[] for _ in range(len(creases))]
+    for vi, c, ti, nd in zip(v.tolist(), ch.tolist(), t.tolist(), node.tolist()):
+        if nd < 0:
+            rows[c].append((ti, vi))
+            continue
+        for c2 in np.flatnonzero((creases.ends == nd).any(axis=1)).tolist():
+            for e in (0, 1):
+                if creases.ends[c2, e] == nd:
+                    rows[c2].append((0.0 if e == 0 else float(length[c2]), vi))
+    return [[vi for _, vi in sorted(set(r))] for r in rows]
+
+
+def _flip_onto(V, F, members, h, surface):
+    """``F`` with the edge between each two faces whose far corners ``i, j`` are consecutive
+    in a chain's ``members`` (and less than three edge lengths apart) flipped onto ``i j``,
+    where the two new faces keep facing the way the old ones did; edges already on a chain
+    are not flipped away. Two rounds: a flip can open the way for another."""
+    F = F.copy()
+    faces_of: dict = {}
+    edge_faces: dict = {}
+    for f, tri in enumerate(F.tolist()):
+        for k in range(3):
+            faces_of.setdefault(tri[k], set()).add(f)
+            a, b = tri[k], tri[(k + 1) % 3]
+            edge_faces.setdefault((min(a, b), max(a, b)), []).append(f)
+    pairs = [(i, j) for row in members for i, j in zip(row[:-1], row[1:])
+             if i != j and np.linalg.norm(V[i] - V[j]) < 3.0 * max(h[i], h[j])]
+    locked = {(min(i, j), max(i, j)) for i, j in pairs if (min(i, j), max(i, j)) in edge_faces}
+    for _ in range(2):
+        for i, j in pairs:
+            key = (min(i, j), max(i, j))
+            if key not in edge_faces and _flip(V, F, i, j, faces_of, edge_faces, locked, surface):
+                locked.add(key)
+    return F
+
+
+def _flip(V, F, i, j, faces_of, edge_faces, locked, surface) -> bool:
+    """Flip the edge ``a b`` of faces ``(i, a, b)`` and ``(b, a, j)`` onto ``i j`` when the new
+    faces ``(i, a, j)``, ``(i, j, b)`` face the way the surface does under them
+    (:func:`_faces_out`); updates the maps."""
+    for f in list(faces_of.get(i, ())):
+        tri = F[f].tolist()
+        k = tri.index(i)
+        a, b = tri[(k + 1) % 3], tri[(k + 2) % 3]
+        key = (min(a, b), max(a, b))
+        fs = edge_faces.get(key, [])
+        if key in locked or len(fs) != 2:
+            continue
+        g = fs[0] if fs[1] == f else fs[1]
+        if j not in F[g].tolist() or len(set(F[g].tolist()) | {i}) != 4:
+            continue
+        if not (_faces_out(V, (i, a, j), a, surface) and _faces_out(V, (i, j, b), b, surface)):
+            continue
+        F[f], F[g] = (i, a, j), (i, j, b)
+        del edge_faces[key]
+        edge_faces[(min(i, j), max(i, j))] = [f, g]
+        for x, y, old, new in ((a, j, g, f), (j, b, g, g), (b, i, f, g)):
+            lst = edge_faces[(min(x, y), max(x, y))]
+            lst[lst.index(old)] = new
+        faces_of[b].discard(f)
+        faces_of[a].discard(g)
+        faces_of[i].add(g)
+        faces_of[j].add(f)
+        return True
+    return False
+
+
+def _faces_out(V, tri, far, surface) -> bool:
+    """Whether face ``tri`` (two corners on a crease, ``far`` the third) faces within 75° of
+    the surface two thirds of the way from the crease to ``far`` (with no surface: is not
+    degenerate). The two faces a flip makes across a crease meet at its angle, so each is
+    tested on its own side, not against the other."""
+    n = np.cross(V[tri[1]] - V[tri[0]], V[tri[2]] - V[tri[0]])
+    if not np.linalg.norm(n) > 0:
+        return False
+    if surface is None:
+        return True
+    crease = [x for x in tri if x != far]
+    _, f = surface.project(((V[crease[0]] + V[crease[1]]) / 6.0 + V[far] * 2.0 / 3.0)[None])
+    S = surface.V[surface.F[f[0]]]
+    m = np.cross(S[1] - S[0], S[2] - S[0])
+    return float(np.dot(n, m)) > np.cos(np.radians(75.0)) * np.linalg.norm(n) * np.linalg.norm(m)
+
+
+def _normal(V, a, b, c) -> np.ndarray:
+    n = np.cross(V[b] - V[a], V[c] - V[a])
+    return n / max(np.linalg.norm(n), 1e-300)
