@@ -108,8 +108,11 @@ def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     assert f"'kept': {counts['encoded']}" in capsys.readouterr().out
     fresh = {**flow, "cache": str(tmp_path / "fresh"), "latents": str(tmp_path / "lat2")}   # a new machine: the pack
     (tmp_path / "fresh.json").write_text(json.dumps(fresh))
-    assert latents.main([str(tmp_path / "fresh.json"), "--prepare"]) == 0
-    assert f"'encoded': {counts['encoded']}" in capsys.readouterr().out
+    assert latents.main([str(tmp_path / "fresh.json"), "--prepare", "--start", "1"]) == 0
+    out = capsys.readouterr().out
+    assert f"'encoded': {counts['encoded']}" in out
+    order = latents._spread(os.listdir(fresh["cache"]))              # begun at the second
+    assert out.splitlines()[0].split(":")[0] == order[1][: -len(".r32.npz")]
     assert sorted(os.listdir(fresh["latents"])) == sorted(os.listdir(flow["latents"]))
     for f in os.listdir(flow["latents"]):
         with np.load(os.path.join(flow["latents"], f)) as a, np.load(os.path.join(fresh["latents"], f)) as b:

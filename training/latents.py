@@ -68,13 +68,15 @@ def encode_sample(sample: dict, sdf_ae, vae, resolution: int, device="cpu") -> d
 
 
 def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nvf_model, names=None,
-                 device="cpu", progress=None, pack: str | None = None) -> dict:
+                 device="cpu", progress=None, pack: str | None = None, start: int = 0) -> dict:
     """Encode the kept samples ``cache_dir/*.r{resolution}.npz`` (those named ``names``,
     ``None``: all) into ``latent_dir`` with the encoders ``sdf_model``, ``nvf_model``
     (``[directory, name]``); files already there with the same key are left. Written
     atomically, so an interrupted run resumes. With ``pack`` (a mesh pack holding
     ``names``), a sample not yet prepared is prepared first, one mesh at a time in the
     same order, so one job on one core turns a fresh machine's pack into latents.
+    ``start``: begin that order at its ``start``-th sample (and wrap round), so a machine
+    whose cache did not survive encodes the samples the last one did not reach first.
     Returns ``{"encoded", "kept", "skipped"}``."""
     from ..model import nets  # noqa: F401  (registers the encoders' classes for load)
     from ..model.weights import load
@@ -91,7 +93,9 @@ def encode_cache(cache_dir: str, latent_dir: str, resolution: int, sdf_model, nv
             raise ValueError("encode_cache(pack=...) needs the names to prepare")
         pack = read_pack(pack)
         pack_index = {str(n): i for i, n in enumerate(pack["names"])}
-    for path in _spread(_sample_paths(cache_dir, resolution, names, pack)):
+    order = _spread(_sample_paths(cache_dir, resolution, names, pack))
+    start = start % len(order) if order else 0
+    for path in order[start:] + order[:start]:
         name = os.path.basename(path)[: -len(f".r{resolution}.npz")]
         if pack is not None:
             path = prepare_packed(pack, pack_index[name], cache_dir, resolution)
@@ -202,13 +206,15 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--prepare", action="store_true",
                    help="prepare the samples not yet in the cache from the config's pack first")
+    p.add_argument("--start", type=int, default=0,
+                   help="begin the hashed order at this sample (the ones an earlier machine did not reach)")
     a = p.parse_args(argv)
     with open(a.config) as fh:
         cfg = json.load(fh)
     counts = encode_cache(cfg["cache"], cfg["latents"], int(cfg["resolution"]), cfg["sdf_model"],
                           cfg["nvf_model"], split_names(cfg["pack"], cfg.get("split", "train")), a.device,
                           progress=lambda m: print(m, flush=True),
-                          pack=cfg["pack"] if a.prepare else None)
+                          pack=cfg["pack"] if a.prepare else None, start=a.start)
     print(f"latents in {cfg['latents']}: {counts}")
     return 0
 
