@@ -259,62 +259,27 @@ def _snap_points(V, used, creases: Creases, radius, h):
     """The vertices of ``used`` that move and where: ``(v, q (k,3), chain, t, node)`` sorted
     by vertex, ``node`` the end node a vertex takes (−1 for none). The chains' ends first,
     each to the nearest free vertex within ``radius``; then the chains' insides, each vertex
-    to its nearest point there within half of ``radius`` (and not within a third of its
-    edge length of a vertex already placed on that chain)."""
-    from scipy.spatial import cKDTree
-    from .metrics import segment_points
-    P = V[used]
-    tree = cKDTree(P)
-    nodes, first = np.unique(creases.ends.reshape(-1), return_index=True)
-    node_xyz = creases.end_points.reshape(-1, 3)[first]
-    length = np.bincount(creases.chain, np.linalg.norm(creases.B - creases.A, axis=1), minlength=len(creases))
-    cand = []
-    for k, near in enumerate(tree.query_ball_point(node_xyz, float(radius[used].max()))):
-        for i in near:
-            d = float(np.linalg.norm(P[i] - node_xyz[k]))
-            if d <= radius[used[i]]:
-                cand.append((d, i, k))
-    taken_v, taken_n, out = set(), set(), []
-    for d, i, k in sorted(cand):
-        if i in taken_v or k in taken_n:
+    to its nearest point there within :data:`INSIDE` of ``radius`` (and not within a third
+    of its edge length of a vertex already placed on that chain)."""
+    length = _chain_lengths(creases)
+    out = _snap_ends(V, used, creases, radius)
+    spots: dict = {}
+    for v, _, _, _, nd in out:
+        for c, t in _ends_at(creases, nd, length):
+            spots.setdefault(c, []).append((t, h[v]))
+    free = np.setdiff1d(used, [r[0] for r in out])
+    d, seg, q = _nearest_on_chains(V[free], creases)
+    ch = creases.chain[seg]
+    t = creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+    for i in np.argsort(d, kind="stable"):
+        v = free[i]
+        if d[i] > INSIDE * radius[v]:
             continue
-        taken_v.add(i), taken_n.add(k)
-        c = int(np.flatnonzero((creases.ends == nodes[k]).any(axis=1))[0])
-        e = 0 if creases.ends[c, 0] == nodes[k] else 1
-        out.append((used[i], node_xyz[k], c, 0.0 if e == 0 else float(length[c]), int(nodes[k])))
-    spots = {}
-    for v, q, c, t, nd in out:
-        for c2 in np.flatnonzero((creases.ends == nd).any(axis=1)).tolist():
-            for e in (0, 1):
-                if creases.ends[c2, e] == nd:
-                    spots.setdefault(c2, []).append((0.0 if e == 0 else float(length[c2]), h[v]))
-    S, owner = segment_points(creases.A, creases.B, 0.5)
-    free = np.array([i for i in range(len(used)) if i not in taken_v], np.int64)
-    if len(free):
-        k = min(8, len(S))
-        _, near = cKDTree(S).query(P[free], k=k)
-        near = owner[near.reshape(len(free), k)]
-        best_d, best_s, best_q = np.full(len(free), np.inf), np.zeros(len(free), np.int64), np.zeros((len(free), 3))
-        for j in range(k):
-            sg = near[:, j]
-            A, B = creases.A[sg], creases.B[sg]
-            d = B - A
-            u = np.clip(np.einsum("ij,ij->i", P[free] - A, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0, 1)
-            q = A + u[:, None] * d
-            dist = np.linalg.norm(P[free] - q, axis=1)
-            better = dist < best_d
-            best_d[better], best_s[better], best_q[better] = dist[better], sg[better], q[better]
-        ch = creases.chain[best_s]
-        t = creases.t0[best_s] + np.linalg.norm(best_q - creases.A[best_s], axis=1)
-        for i in np.argsort(best_d, kind="stable"):
-            v = used[free[i]]
-            if best_d[i] > INSIDE * radius[v]:
-                break
-            spot = spots.setdefault(int(ch[i]), [])
-            if any(abs(t[i] - tj) < 1.0 / 3.0 * min(h[v], hj) for tj, hj in spot):
-                continue
-            spot.append((t[i], h[v]))
-            out.append((v, best_q[i], int(ch[i]), float(t[i]), -1))
+        spot = spots.setdefault(int(ch[i]), [])
+        if any(abs(t[i] - tj) < 1.0 / 3.0 * min(h[v], hj) for tj, hj in spot):
+            continue
+        spot.append((t[i], h[v]))
+        out.append((v, q[i], int(ch[i]), float(t[i]), -1))
     out.sort(key=lambda r: r[0])
     if not out:
         return (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
@@ -323,19 +288,69 @@ def _snap_points(V, used, creases: Creases, radius, h):
             np.asarray(nd, np.int64))
 
 
+def _snap_ends(V, used, creases: Creases, radius) -> list:
+    """``[(vertex, point, chain, t, node), …]``: each end node of the chains with the
+    nearest vertex of ``used`` within its ``radius`` (one node a vertex)."""
+    from scipy.spatial import cKDTree
+    nodes, first = np.unique(creases.ends.reshape(-1), return_index=True)
+    xyz = creases.end_points.reshape(-1, 3)[first]
+    length = _chain_lengths(creases)
+    cand = []
+    for k, near in enumerate(cKDTree(V[used]).query_ball_point(xyz, float(radius[used].max()))):
+        for i in near:
+            d = float(np.linalg.norm(V[used[i]] - xyz[k]))
+            if d <= radius[used[i]]:
+                cand.append((d, int(used[i]), k))
+    taken_v, taken_n, out = set(), set(), []
+    for d, v, k in sorted(cand):
+        if v in taken_v or k in taken_n:
+            continue
+        taken_v.add(v), taken_n.add(k)
+        c, t = _ends_at(creases, int(nodes[k]), length)[0]
+        out.append((v, xyz[k], c, t, int(nodes[k])))
+    return out
+
+
+def _nearest_on_chains(P, creases: Creases):
+    """``(distance (k,), segment (k,), point (k,3))``: each point's nearest point on the
+    chains (among the segments of its 8 nearest samples, 0.5 voxel apart)."""
+    from scipy.spatial import cKDTree
+    from .metrics import segment_points
+    S, owner = segment_points(creases.A, creases.B, 0.5)
+    best_d, best_s, best_q = np.full(len(P), np.inf), np.zeros(len(P), np.int64), np.zeros((len(P), 3))
+    if len(P) == 0:
+        return best_d, best_s, best_q
+    k = min(8, len(S))
+    _, near = cKDTree(S).query(P, k=k)
+    near = owner[near.reshape(len(P), k)]
+    for j in range(k):
+        sg = near[:, j]
+        A, d = creases.A[sg], creases.B[sg] - creases.A[sg]
+        u = np.clip(np.einsum("ij,ij->i", P - A, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0, 1)
+        q = A + u[:, None] * d
+        dist = np.linalg.norm(P - q, axis=1)
+        better = dist < best_d
+        best_d[better], best_s[better], best_q[better] = dist[better], sg[better], q[better]
+    return best_d, best_s, best_q
+
+
+def _chain_lengths(creases: Creases) -> np.ndarray:
+    return np.bincount(creases.chain, np.linalg.norm(creases.B - creases.A, axis=1), minlength=len(creases))
+
+
+def _ends_at(creases: Creases, node: int, length) -> list:
+    """``[(chain, t), …]``: the chains that end at ``node`` and the arc length there."""
+    return [(int(c), 0.0 if e == 0 else float(length[c])) for c, e in zip(*np.nonzero(creases.ends == node))]
+
+
 def _chain_members(v, ch, t, node, creases: Creases) -> list:
     """``[vertices along chain c in arc-length order for each chain c]``: a vertex on an end
     node belongs to every chain that ends there."""
-    length = np.bincount(creases.chain, np.linalg.norm(creases.B - creases.A, axis=1), minlength=len(creases))
+    length = _chain_lengths(creases)
     rows = [[] for _ in range(len(creases))]
     for vi, c, ti, nd in zip(v.tolist(), ch.tolist(), t.tolist(), node.tolist()):
-        if nd < 0:
-            rows[c].append((ti, vi))
-            continue
-        for c2 in np.flatnonzero((creases.ends == nd).any(axis=1)).tolist():
-            for e in (0, 1):
-                if creases.ends[c2, e] == nd:
-                    rows[c2].append((0.0 if e == 0 else float(length[c2]), vi))
+        for c2, t2 in ([(c, ti)] if nd < 0 else _ends_at(creases, nd, length)):
+            rows[c2].append((t2, vi))
     return [[vi for _, vi in sorted(set(r))] for r in rows]
 
 
@@ -409,8 +424,3 @@ def _faces_out(V, tri, far, surface) -> bool:
     S = surface.V[surface.F[f[0]]]
     m = np.cross(S[1] - S[0], S[2] - S[0])
     return float(np.dot(n, m)) > np.cos(np.radians(75.0)) * np.linalg.norm(n) * np.linalg.norm(m)
-
-
-def _normal(V, a, b, c) -> np.ndarray:
-    n = np.cross(V[b] - V[a], V[c] - V[a])
-    return n / max(np.linalg.norm(n), 1e-300)
