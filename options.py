@@ -87,6 +87,12 @@ CREASE_TURN = 45.0
 #: ... and a result vertex moves onto one within this share of its edges' mean length
 #: (about the farthest a crease passes from every vertex of the faces it crosses)…
 CREASE_SNAP = 0.45
+#: ... (a chain's ends; its insides within this share of that, farther from a marked edge,
+#: whose faces may then stand up to this many voxels from the surface: on a smooth seam the
+#: vertices the fit pushed out to balance their chords move onto the surface)…
+CREASE_INSIDE = 0.5
+CREASE_MARKED_INSIDE = 1.0
+CREASE_MARKED_SLACK = 1.0
 #: ... where the surface fit holds it (per vertex, as the fit's detail term).
 CREASE_ANCHOR = 10.0
 #: What ``faces`` and ``max_faces`` count: triangles (the networks' and the CLI's unit), or

@@ -80,11 +80,11 @@ def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
 
 
 def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None,
-         progress=None) -> list[Retopo]:
+         progress=None, marked=None) -> list[Retopo]:
     """One mesh per budget in ``budgets`` (counting what the options' ``count`` says): each
     sampled for its own face count and capped at it (the options' ``faces``, ``max_faces``,
-    ``match_faces`` and ``condition`` are the budget's; the rest as in :func:`retopo`), all
-    reusing the two band SDFs and the proxy."""
+    ``match_faces`` and ``condition`` are the budget's; the rest, ``marked`` too, as in
+    :func:`retopo`), all reusing the two band SDFs and the proxy."""
     from .model.generate import load_models, predict_nvf
 
     o = options
@@ -92,6 +92,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     if not budgets:
         raise TriflowError("give at least one LOD budget")
     V, F = check_mesh(V, F)
+    marked = check_marked(marked, len(V))
     V = y_up(V, o.up)
     progress = progress or (lambda stage, fraction: None)
     models = models or load_models(o.weights, o.device)
@@ -102,6 +103,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     progress("sdf", 1.0)
     progress("proxy", 0.0)
     proxy, surface = proxy_and_surface(V, F, sdf_e, o.one_sheet)
+    surface.marked = marked
     progress("proxy", 1.0)
     out = []
     for k, b in enumerate(budgets):
@@ -329,7 +331,7 @@ def _counted(V, F, sdf_e, grid, proxy, surface, o: RetopoOptions, progress):
 
 
 def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: dict | None = None,
-           nvf=None) -> Retopo:
+           nvf=None, marked=None) -> Retopo:
     """Retopologise ``V, F``: ``faces`` conditions the model (the extraction keeps what
     the field implies); ``max_faces`` is a hard cap; ``seed`` fixes the sampled field;
     ``steps`` is the flow's Euler steps, ``temperature`` scales its starting noise and
@@ -365,7 +367,10 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
 
     ``up``: the input's up axis, ``"y"`` (the training meshes') or ``"z"`` (Blender's
     world): a z-up input is turned y-up for the whole pipeline (:func:`y_up`) and the
-    result turned back."""
+    result turned back.
+
+    ``marked (k,2) int64``: pairs of ``V``'s vertices (edges) the result follows as hard
+    edges whatever their angle (with ``hard_edges`` on; the edges marked sharp or as seams)."""
     import hashlib
     import json
 
@@ -373,13 +378,15 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
 
     o = options
     V, F = check_mesh(V, F)
+    marked = check_marked(marked, len(V))
     V = y_up(V, o.up)
     timings, warnings = {}, []
     stage = stager(timings, progress)
 
     key = json.dumps([hashlib.sha256(np.ascontiguousarray(V).tobytes() + np.ascontiguousarray(F).tobytes())
                       .hexdigest(), o.conditioned_on, o.quad_ratio, o.steps, o.seed, o.resolution, str(o.weights),
-                      str(o.device), o.temperature, o.views, o.one_sheet, None if nvf is None else id(nvf)])
+                      str(o.device), o.temperature, o.views, o.one_sheet, None if nvf is None else id(nvf),
+                      None if marked is None else hashlib.sha256(marked.tobytes()).hexdigest()])
     cached = reuse is not None and reuse.get("key") == key
     if cached and "sdf_e" in reuse:
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
@@ -404,6 +411,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     if not cached:
         warnings += thin_warning(sdf_e)
     proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet)
+    surface.marked = marked
     ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, o, progress=progress)
     if reuse is not None:
         reuse.clear()
@@ -411,6 +419,18 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     timings.update(ex.timings)
     ex.V = from_y_up(ex.V, o.up)
     return Retopo(ex.V, ex.F, ex, warnings + warn, timings, pairs)
+
+
+def check_marked(marked, n: int):
+    """``marked`` as ``(k,2) int64`` pairs of ``n`` vertices (``None`` stays ``None``)."""
+    if marked is None:
+        return None
+    E = np.asarray(marked)
+    if E.size == 0:
+        return np.zeros((0, 2), np.int64)
+    if E.ndim != 2 or E.shape[1] != 2 or not np.issubdtype(E.dtype, np.integer) or E.min() < 0 or E.max() >= n:
+        raise TriflowError(f"marked edges must be (k,2) integer vertex pairs in [0, {n}), got shape {E.shape}")
+    return E.astype(np.int64)
 
 
 def save_reuse(reuse: dict, path: str) -> None:

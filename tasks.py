@@ -4,10 +4,10 @@ Data form: a ``kind`` ("retopo", "lods" or "transfer"), JSON-able ``params`` and
 dict of arrays in; a dict of arrays out. World-space ``V (n,3) float64``,
 ``F (m,3) int64`` throughout.
 
-* ``retopo``: arrays ``V, F``; params: a :class:`~.options.RetopoOptions` in its JSON
+* ``retopo``: arrays ``V, F`` (and optionally ``E (k,2)``, edges marked as hard edges); params: a :class:`~.options.RetopoOptions` in its JSON
   form (:meth:`~.options.RetopoOptions.params`; keys left out take their defaults) → ``V, F``
   and ``warnings``.
-* ``lods``: arrays ``V, F``; params ``budgets`` (list of ints) and the same options →
+* ``lods``: arrays ``V, F`` (``E``); params ``budgets`` (list of ints) and the same options →
   ``V0, F0, pairs0, V1, F1, pairs1, …`` (and ``warnings``, as for ``retopo``).
 * ``transfer``: arrays ``guide_V, guide_F, V, F``; params: a
   :class:`~.options.TransferOptions` in its JSON form → ``V, F``, ``pairs`` and
@@ -36,14 +36,15 @@ def run_task(kind: str, params: dict, arrays: dict, progress=None, reuse: dict |
         raise TriflowError(f"unknown job kind {kind!r}; expected one of {', '.join(KINDS)}")
     if kind == "retopo":
         from .retopo import retopo
-        r = retopo(arrays["V"], arrays["F"], RetopoOptions.from_params(params), progress=progress, reuse=reuse)
+        r = retopo(arrays["V"], arrays["F"], RetopoOptions.from_params(params), progress=progress, reuse=reuse,
+                   marked=arrays.get("E"))
         return {"V": r.V, "F": r.F, "pairs": _pairs(r), "warnings": np.array(r.warnings, dtype=str)}
     if kind == "lods":
         from .retopo import lods
         rest = {k: v for k, v in params.items() if k != "budgets"}
         out, warn = {}, []
         for k, r in enumerate(lods(arrays["V"], arrays["F"], params["budgets"], RetopoOptions.from_params(rest),
-                                   progress=progress)):
+                                   progress=progress, marked=arrays.get("E"))):
             out[f"V{k}"], out[f"F{k}"], out[f"pairs{k}"] = r.V, r.F, _pairs(r)
             warn += [w for w in r.warnings if w not in warn]
         out["warnings"] = np.array(warn, dtype=str)

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import TriflowError
-from ..options import CREASE_MIN_LENGTH, CREASE_PROBE, CREASE_SNAP, CREASE_TURN
+from ..options import (CREASE_INSIDE, CREASE_MARKED_INSIDE, CREASE_MARKED_SLACK, CREASE_MIN_LENGTH, CREASE_PROBE,
+                       CREASE_SNAP, CREASE_TURN)
 from .metrics import _Edges, _face_normals
 
 
@@ -41,6 +42,7 @@ class Creases:
     t0: np.ndarray
     ends: np.ndarray
     end_points: np.ndarray         # (c,2,3) the ends' positions
+    marked: np.ndarray | None = None   # (s,) bool: segments the user marked (None: none)
 
     def __len__(self) -> int:
         return len(self.ends)
@@ -51,13 +53,14 @@ class Creases:
 
 
 def find_creases(V, F, angle: float = 30.0, *, surface=None, probe: float = CREASE_PROBE,
-                 min_length: float = CREASE_MIN_LENGTH, turn: float = CREASE_TURN) -> Creases:
+                 min_length: float = CREASE_MIN_LENGTH, turn: float = CREASE_TURN, marked=None) -> Creases:
     """The creases of ``V (n,3)``, ``F (m,3)`` (voxel units): manifold edges whose faces'
     normals are more than ``angle`` degrees apart and whose two sides each stay within half
     that angle (at most 20°) of their face's plane ``probe`` voxels away (probed on
     ``surface``, a :class:`~.fit.Surface` of the same mesh, built when ``None``), joined into
     chains cut where three or more meet and where a chain turns by more than ``turn``
-    degrees; chains shorter than ``min_length`` voxels are dropped.
+    degrees; chains shorter than ``min_length`` voxels are dropped. ``marked (k,2)``: vertex
+    pairs that are creases whatever their angle (edges the user marked sharp or as seams).
 
     A box 20 voxels a side, subdivided flat, has its 12 edges as creases, 240 voxels in all:
 
@@ -87,13 +90,22 @@ def find_creases(V, F, angle: float = 30.0, *, surface=None, probe: float = CREA
         flat = _flat_side(V, F, N, a, b, f, E.opp[h1][sharp], surface, probe, tol)
         flat &= _flat_side(V, F, N, a, b, g, E.opp[h2][sharp], surface, probe, tol)
         a, b = a[flat], b[flat]
-    return _chains(V, a, b, min_length, turn)
+    keys = set()
+    if marked is not None and len(marked):
+        M = np.sort(np.asarray(marked, np.int64), axis=1)
+        keys = set(map(tuple, M.tolist()))
+        E = np.unique(np.concatenate([np.sort(np.stack([a, b], 1), axis=1), M]), axis=0)
+        E = E[E[:, 0] != E[:, 1]]
+        a, b = E[:, 0], E[:, 1]
+    return _chains(V, a, b, min_length, turn, keys)
 
 
 def surface_creases(surface, angle: float) -> Creases:
-    """:func:`find_creases` of a :class:`~.fit.Surface`'s mesh, found once per angle."""
+    """:func:`find_creases` of a :class:`~.fit.Surface`'s mesh, found once per angle, with
+    its ``marked`` edges where it is the input's own (:func:`~.fit.input_surface`)."""
     if angle not in surface.creases:
-        surface.creases[angle] = find_creases(surface.V, surface.F, angle, surface=surface)
+        surface.creases[angle] = find_creases(surface.V, surface.F, angle, surface=surface,
+                                              marked=surface.marked if surface.own else None)
     return surface.creases[angle]
 
 
@@ -112,9 +124,10 @@ def _flat_side(V, F, N, a, b, face, opp, surface, probe, tol_deg):
     return near & (np.einsum("ij,ij->i", N[hit], N[face]) >= np.cos(np.radians(tol_deg)))
 
 
-def _chains(V, a, b, min_length, turn) -> Creases:
+def _chains(V, a, b, min_length, turn, marked=frozenset()) -> Creases:
     """The crease edges ``a–b`` joined into chains (cut at nodes of degree ≠ 2 and at
-    turns sharper than ``turn`` degrees), those at least ``min_length`` long."""
+    turns sharper than ``turn`` degrees), those at least ``min_length`` long; ``marked``,
+    the ``(lo, hi)`` vertex pairs the user marked."""
     n = len(V)
     deg = np.bincount(np.concatenate([a, b]), minlength=n) if len(a) else np.zeros(n, np.int64)
     nbr = {}
@@ -144,7 +157,7 @@ def _chains(V, a, b, min_length, turn) -> Creases:
                     break
                 prev, cur = cur, step[0]
             chains.append(path)
-    A, B, ch, t0, ends = [], [], [], [], []
+    A, B, ch, t0, ends, mk = [], [], [], [], [], []
     for path in chains:
         P = V[np.asarray(path)]
         L = np.linalg.norm(np.diff(P, axis=0), axis=1)
@@ -154,13 +167,14 @@ def _chains(V, a, b, min_length, turn) -> Creases:
         A.append(P[:-1]), B.append(P[1:]), ch.append(np.full(len(L), k))
         t0.append(np.concatenate([[0.0], np.cumsum(L)[:-1]]))
         ends.append((path[0], path[-1]))
+        mk.append([(min(x, y), max(x, y)) in marked for x, y in zip(path[:-1], path[1:])])
     if not ends:
         z3 = np.zeros((0, 3))
         return Creases(z3, z3, np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2), np.int64),
                        np.zeros((0, 2, 3)))
     ends = np.asarray(ends, np.int64)
     return Creases(np.concatenate(A), np.concatenate(B), np.concatenate(ch), np.concatenate(t0), ends,
-                   V[ends])
+                   V[ends], np.concatenate(mk).astype(bool))
 
 
 def follow_creases(V, F, creases: Creases, surface=None, *, snap: float = CREASE_SNAP):
@@ -191,11 +205,11 @@ def follow_creases(V, F, creases: Creases, surface=None, *, snap: float = CREASE
     if len(creases) == 0 or len(F) == 0:
         return V, F, on
     h = _edge_length(V, F)
-    v, q, ch, t, node = _snap_points(V, np.unique(F), creases, snap * h, h)
+    v, q, ch, t, node, user = _snap_points(V, np.unique(F), creases, snap * h, h)
     if len(v) == 0:
         return V, F, on
     if surface is not None:
-        better = _closer(V, F, v, q, surface)
+        better = _closer(V, F, v, q, surface, np.where(user, CREASE_MARKED_SLACK, 0.0))
         v, q, ch, t, node = v[better], q[better], ch[better], t[better], node[better]
     N0, _ = _face_normals(V, F)
     old = V[v].copy()
@@ -217,16 +231,14 @@ def follow_creases(V, F, creases: Creases, surface=None, *, snap: float = CREASE
     return V, F, on
 
 
-#: a chain's inside takes vertices within this share of the snap radius (its ends the whole)
-INSIDE = 0.5
-
 #: barycentric points on each face where a move's distance to the surface is measured
 _BARY = np.array([[1, 1, 1], [4, 1, 1], [1, 4, 1], [1, 1, 4]], np.float64) / np.array([[3], [6], [6], [6]])
 
 
-def _closer(V, F, v, q, surface) -> np.ndarray:
+def _closer(V, F, v, q, surface, slack) -> np.ndarray:
     """``(k,) bool``: moving vertex ``v[i]`` alone to ``q[i]`` leaves its faces' points
-    (:data:`_BARY`) no farther from ``surface`` on average (within 5 %, or 0.05 voxel)."""
+    (:data:`_BARY`) no farther from ``surface`` on average (within 5 %, or 0.05 voxel), or
+    within ``slack[i]`` voxels of it."""
     order = np.argsort(F.reshape(-1), kind="stable")
     corner = F.reshape(-1)[order]
     lo, hi = np.searchsorted(corner, v), np.searchsorted(corner, v, side="right")
@@ -243,7 +255,7 @@ def _closer(V, F, v, q, surface) -> np.ndarray:
         C, _ = surface.project(P)
         d = np.linalg.norm(C - P, axis=1).reshape(len(f), -1).mean(axis=1)
         err.append(np.bincount(owner, d, minlength=len(v)) / np.maximum(np.bincount(owner, minlength=len(v)), 1))
-    return err[1] <= 1.05 * err[0] + 0.05
+    return err[1] <= np.maximum(1.05 * err[0] + 0.05, slack)
 
 
 def _edge_length(V, F) -> np.ndarray:
@@ -259,37 +271,42 @@ def _snap_points(V, used, creases: Creases, radius, h):
     """The vertices of ``used`` that move and where: ``(v, q (k,3), chain, t, node)`` sorted
     by vertex, ``node`` the end node a vertex takes (−1 for none). The chains' ends first,
     each to the nearest free vertex within ``radius``; then the chains' insides, each vertex
-    to its nearest point there within :data:`INSIDE` of ``radius`` (and not within a third
-    of its edge length of a vertex already placed on that chain)."""
+    to its nearest point there within :data:`~..options.CREASE_INSIDE` of ``radius``
+    (:data:`~..options.CREASE_MARKED_INSIDE` on a marked segment; and not within a third of
+    its edge length of a vertex already placed on that chain). Also ``user (k,) bool``: the
+    moves onto marked segments."""
     length = _chain_lengths(creases)
     out = _snap_ends(V, used, creases, radius)
     spots: dict = {}
-    for v, _, _, _, nd in out:
+    for v, _, _, _, nd, _ in out:
         for c, t in _ends_at(creases, nd, length):
             spots.setdefault(c, []).append((t, h[v]))
-    free = np.setdiff1d(used, [r[0] for r in out])
+    free = np.setdiff1d(used, [r[0] for r in out]).astype(np.int64)
     d, seg, q = _nearest_on_chains(V[free], creases)
     ch = creases.chain[seg]
     t = creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+    user = np.zeros(len(seg), bool) if creases.marked is None else creases.marked[seg]
+    inside = np.where(user, CREASE_MARKED_INSIDE, CREASE_INSIDE)
     for i in np.argsort(d, kind="stable"):
         v = free[i]
-        if d[i] > INSIDE * radius[v]:
+        if d[i] > inside[i] * radius[v]:
             continue
         spot = spots.setdefault(int(ch[i]), [])
         if any(abs(t[i] - tj) < 1.0 / 3.0 * min(h[v], hj) for tj, hj in spot):
             continue
         spot.append((t[i], h[v]))
-        out.append((v, q[i], int(ch[i]), float(t[i]), -1))
+        out.append((v, q[i], int(ch[i]), float(t[i]), -1, bool(user[i])))
     out.sort(key=lambda r: r[0])
     if not out:
-        return (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
-    v, q, c, t, nd = zip(*out)
+        return (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64),
+                np.zeros(0, bool))
+    v, q, c, t, nd, us = zip(*out)
     return (np.asarray(v, np.int64), np.asarray(q, np.float64), np.asarray(c, np.int64), np.asarray(t),
-            np.asarray(nd, np.int64))
+            np.asarray(nd, np.int64), np.asarray(us, bool))
 
 
 def _snap_ends(V, used, creases: Creases, radius) -> list:
-    """``[(vertex, point, chain, t, node), …]``: each end node of the chains with the
+    """``[(vertex, point, chain, t, node, False), …]``: each end node of the chains with the
     nearest vertex of ``used`` within its ``radius`` (one node a vertex)."""
     from scipy.spatial import cKDTree
     nodes, first = np.unique(creases.ends.reshape(-1), return_index=True)
@@ -307,7 +324,7 @@ def _snap_ends(V, used, creases: Creases, radius) -> list:
             continue
         taken_v.add(v), taken_n.add(k)
         c, t = _ends_at(creases, int(nodes[k]), length)[0]
-        out.append((v, xyz[k], c, t, int(nodes[k])))
+        out.append((v, xyz[k], c, t, int(nodes[k]), False))
     return out
 
 

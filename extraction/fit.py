@@ -136,6 +136,8 @@ class Surface:
         self.sheet = None if self.sheet_part is None else self.sheet_part >= 0
         self.frame = frame
         self.creases = {}             # angle → its Creases (:func:`~.creases.surface_creases`)
+        self.own = False              # the input's own vertices (:func:`input_surface`), not the proxy
+        self.marked = None            # (k,2) of them marked as hard edges (sharp, seams), or None
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
 
@@ -195,7 +197,9 @@ def input_surface(Vv, F, Vp, Fp, sheet_faces=None, *, one_sheet: bool = True, fr
     parts = np.full(len(F), -1, np.int64)
     parts[idx] = np.where(_open_part(F[idx], part), part, -1)
     near &= ~((parts >= 0) & _repeated(Vv, F))
-    return Surface(Vv, F[near], parts[near], frame=frame)
+    out = Surface(Vv, F[near], parts[near], frame=frame)
+    out.own = True
+    return out
 
 
 def _repeated(V, F) -> np.ndarray:

@@ -642,3 +642,29 @@ def test_follow_hard_edges_lays_the_result_along_the_helmets_rim(scene):
         shares.append(metrics.sharp_edge_share(Va, Fa, V, F, np.ptp(Va, axis=0).max() / 256))
         bpy.data.objects.remove(new)
     assert shares[1] > shares[0] + 0.03, shares              # measured 0.287 → 0.337
+
+
+def test_edges_marked_sharp_are_followed(scene):
+    """A smooth UV sphere whose equator is marked sharp (its faces meet there at 5°): with
+    Follow Hard Edges the result follows most of it within one 256³ voxel, without the marks
+    little of it."""
+    from test_creases import _followed
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=64, ring_count=32, radius=1.0)
+    ob = bpy.context.active_object
+    co = np.array([v.co for v in ob.data.vertices])
+    ring = [e for e in ob.data.edges if all(abs(co[i, 2]) < 1e-6 for i in e.vertices)]
+    assert len(ring) == 64
+    A, B = co[[e.vertices[0] for e in ring]], co[[e.vertices[1] for e in ring]]
+    scene.triflow.faces, scene.triflow.join_quads, scene.triflow.hard_edges = 600, False, True
+    shares = []
+    for marked in (False, True):
+        for e in ring:
+            e.use_edge_sharp = marked
+        _select(ob)
+        assert bpy.ops.triflow.retopologize() == {"FINISHED"}
+        new = bpy.data.objects["Sphere_retopo"]
+        _valid(new)
+        V = np.array([v.co for v in new.data.vertices])
+        shares.append(_followed(V, np.array([p.vertices[:] for p in new.data.polygons]), A, B, 2.0 / 256))
+        bpy.data.objects.remove(new)
+    assert shares[0] < 0.35 and shares[1] > 0.6, shares

@@ -99,3 +99,36 @@ def test_hard_edges_is_checked_and_on_the_command_line(tmp_path):
     assert out.returncode == 0, out.stderr
     Vo, Fo = read_mesh(str(tmp_path / "out.obj"))
     assert len(Fo) <= 100 and metrics.sharp_edge_share(m.vertices, m.faces, Vo, Fo, 2.0 / 128) > 0.95
+
+
+def _sphere_and_equator():
+    m = trimesh.creation.uv_sphere(radius=1.0, count=[64, 64])
+    V, F, E = np.asarray(m.vertices), np.asarray(m.faces), m.edges_unique
+    zs = np.unique(np.round(V[:, 2], 9))
+    z0 = zs[np.argmin(np.abs(zs))]                              # the ring nearest the equator
+    return V, F, E[(np.abs(V[E, 2] - z0) < 1e-9).all(axis=1)]
+
+
+def _followed(V, F, A, B, within):
+    """The share of the segments ``A–B``'s length within ``within`` of an edge of ``V, F``."""
+    from scipy.spatial import cKDTree
+    P, _ = metrics.segment_points(A, B, within / 4)
+    E = np.unique(np.sort(metrics.face_edges(F), axis=1), axis=0)
+    Q, _ = metrics.segment_points(V[E[:, 0]], V[E[:, 1]], within / 4)
+    return float((cKDTree(Q).query(P)[0] <= within).mean())
+
+
+def test_marked_edges_are_followed_on_a_smooth_sphere():
+    """A sphere's ring near its equator marked (no angle there at all), 600 faces: the result
+    follows < 30 % of it within one 256³ voxel without the marks, > 60 % with them (measured
+    0.18 and 0.79), at most 25 % farther from the sphere."""
+    V, F, ring = _sphere_and_equator()
+    vox = np.ptp(V, axis=0).max() / 256
+    out = []
+    for marked in (None, ring):
+        r = retopo(V, F, RetopoOptions.budget(600, hard_edges=30.0), marked=marked)
+        out.append((_followed(r.V, r.F, V[ring[:, 0]], V[ring[:, 1]], vox), metrics.chamfer_hausdorff(r.V, r.F, V, F)[0]))
+    (s0, d0), (s1, d1) = out
+    assert s0 < 0.3 and s1 > 0.6 and d1 < 1.25 * d0
+    with pytest.raises(TriflowError, match=r"marked edges must be \(k,2\) integer vertex pairs in \[0, 4\)"):
+        retopo(V[:4], [[0, 1, 2], [0, 2, 3]], RetopoOptions(), marked=[[0, 9]])

@@ -69,20 +69,21 @@ def shard(items: list, text: str | None) -> list:
 
 
 def _merged(objs):
-    """``(V, F, uvs)``: the objects' geometry merged in world space, and the UVs at its
-    triangles' corners where it is one object (else none)."""
+    """``(V, F, E, uvs)``: the objects' geometry merged in world space, its edges marked
+    sharp or as seams, and the UVs at its triangles' corners where it is one object (else none)."""
     dg = bpy.context.evaluated_depsgraph_get()
     if len(objs) == 1:
         V, F, _, uvs = bridge.mesh_arrays(objs[0], dg, uvs=True)
-        return V, F, uvs
-    Vs, Fs, off = [], [], 0
+        return V, F, bridge.marked_edges(objs[0], dg), uvs
+    Vs, Fs, Es, off = [], [], [], 0
     for o in objs:
         V, F, _ = bridge.mesh_arrays(o, dg)
         Vs.append(V)
         Fs.append(F + off)
+        Es.append(bridge.marked_edges(o, dg) + off)
         off += len(V)
     import numpy as np
-    return np.concatenate(Vs), np.concatenate(Fs), {}
+    return np.concatenate(Vs), np.concatenate(Fs), np.concatenate(Es), {}
 
 
 def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
@@ -94,7 +95,7 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
     objs = [o for o in objs if o.type in bridge.GEOMETRY_TYPES]
     if not objs:
         raise TriflowError("no geometry in it")
-    V, F, uvs = _merged(objs)
+    V, F, E, uvs = _merged(objs)
     o = RetopoOptions.budget(a.faces, resolution=a.resolution, steps=a.steps, views=a.views, seed=a.seed,
                              device=a.device, quad_ratio=a.quad_ratio, weights=a.weights,
                              up="z", one_sheet=a.sheets == "one",   # Blender's world is z-up
@@ -105,10 +106,10 @@ def run_asset(objs, stem: str, ext: str, outdir: str, a) -> list[str]:
         o = o.replace(max_faces=a.max_faces)
     if a.lods:
         budgets = [int(x) for x in a.lods.split(",")]
-        res = run_task("lods", {**o.params(), "budgets": budgets}, {"V": V, "F": F})
+        res = run_task("lods", {**o.params(), "budgets": budgets}, {"V": V, "F": F, "E": E})
         meshes = [(f"{stem}_LOD{k}", res[f"V{k}"], res[f"F{k}"], res[f"pairs{k}"]) for k in range(len(budgets))]
     else:                                                     # like the operator: the budget is a cap
-        res = run_task("retopo", o.params(), {"V": V, "F": F})
+        res = run_task("retopo", o.params(), {"V": V, "F": F, "E": E})
         meshes = [(f"{stem}_retopo", res["V"], res["F"], res["pairs"])]
     written = []
     for name, Vo, Fo, pairs in meshes:

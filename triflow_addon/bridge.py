@@ -55,6 +55,25 @@ def mesh_arrays(obj, depsgraph, uvs: bool = False):
     return (V, tri.reshape(-1, 3), mat) + ((layers,) if uvs else ())
 
 
+def marked_edges(obj, depsgraph) -> np.ndarray:
+    """``(k,2) int64``: the vertex pairs of the evaluated object's edges marked sharp or as
+    seams (the vertices of :func:`mesh_arrays`)."""
+    ev = obj.evaluated_get(depsgraph)
+    me = ev.to_mesh()
+    try:
+        if me is None or len(me.edges) == 0:
+            return np.zeros((0, 2), np.int64)
+        k = len(me.edges)
+        sharp, seam = np.zeros(k, bool), np.zeros(k, bool)
+        me.edges.foreach_get("use_edge_sharp", sharp)
+        me.edges.foreach_get("use_seam", seam)
+        E = np.empty(2 * k, np.int64)
+        me.edges.foreach_get("vertices", E)
+    finally:
+        ev.to_mesh_clear()
+    return E.reshape(-1, 2)[sharp | seam]
+
+
 def _corner_uvs(me) -> dict:
     """Each UV layer of mesh ``me`` (its loop triangles computed) at the triangles' corners."""
     if not me.uv_layers:

@@ -74,10 +74,11 @@ def _geometry_selection(context) -> list:
 
 
 def _source(src, dg) -> tuple[dict, dict]:
-    """``(arrays, uvs)`` of ``src``: the job's arrays (world-space ``V``, ``F`` and each
-    triangle's material ``mat``) and its UVs at their corners (kept here, not sent)."""
+    """``(arrays, uvs)`` of ``src``: the job's arrays (world-space ``V``, ``F``, each
+    triangle's material ``mat`` and the edges marked sharp or as seams ``E``) and its UVs at
+    their corners (kept here, not sent)."""
     V, F, mat, uvs = bridge.mesh_arrays(src, dg, uvs=True)
-    return {"V": V, "F": F, "mat": mat}, uvs
+    return {"V": V, "F": F, "mat": mat, "E": bridge.marked_edges(src, dg)}, uvs
 
 
 def _local(o, src):
