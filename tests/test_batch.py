@@ -53,7 +53,8 @@ def test_batch_shards_and_lods(tmp_path):
     d = _folder(tmp_path)
     out = tmp_path / "out"
     r = _run("--input", str(d / "a.obj"), str(d / "b.ply"), str(d / "c.stl"), "--output", str(out),
-             "--lods", "200,60", "--resolution", "64", "--steps", "3", "--shard", "1/2", "--triangles")
+             "--lods", "200,60", "--resolution", "64", "--steps", "3", "--shard", "1/2", "--triangles",
+             "--hard-edges", "30")
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["b_LOD0.ply", "b_LOD1.ply"]
     assert len(read_mesh(str(out / "b_LOD1.ply"))[1]) <= 60
