@@ -102,8 +102,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet)
     progress("sdf", 1.0)
     progress("proxy", 0.0)
-    proxy, surface = proxy_and_surface(V, F, sdf_e, o.one_sheet)
-    surface.marked = marked
+    proxy, surface = proxy_and_surface(V, F, sdf_e, o.one_sheet, marked)
     progress("proxy", 1.0)
     out = []
     for k, b in enumerate(budgets):
@@ -159,15 +158,17 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
 CAP_FINISH = -0.5
 
 
-def proxy_and_surface(V, F, sdf_e, one_sheet: bool = True):
+def proxy_and_surface(V, F, sdf_e, one_sheet: bool = True, marked=None):
     """The proxy of ``sdf_e`` (:func:`~.extraction.pipeline.proxy_parts`) and the surface
     the extractions are fitted to (:func:`~.extraction.fit.input_surface`: the input's own
     triangles, its open sheets marked for ``one_sheet``; without it the proxy where open
-    parts were thickened), made once per input and band: every extraction of it (LODs,
-    redo) re-uses both."""
+    parts were thickened), with the edges ``marked`` as hard edges, made once per input and
+    band: every extraction of it (LODs, redo) re-uses both."""
     proxy = proxy_parts(sdf_e)
-    return proxy, input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.sheet_faces,
-                                one_sheet=one_sheet, frame=sdf_e.frame)
+    surface = input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.sheet_faces,
+                            one_sheet=one_sheet, frame=sdf_e.frame)
+    surface.marked = marked
+    return proxy, surface
 
 
 def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
@@ -410,8 +411,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
              else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet))
     if not cached:
         warnings += thin_warning(sdf_e)
-    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet)
-    surface.marked = marked
+    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet, marked)
     ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, o, progress=progress)
     if reuse is not None:
         reuse.clear()

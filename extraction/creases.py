@@ -27,7 +27,8 @@ import numpy as np
 from ..errors import TriflowError
 from ..options import (CREASE_INSIDE, CREASE_MARKED_INSIDE, CREASE_MARKED_SLACK, CREASE_MIN_LENGTH, CREASE_PROBE,
                        CREASE_SNAP, CREASE_TURN)
-from .metrics import _Edges, _face_normals
+from .metrics import _Edges, _face_normals, face_edges
+from .qem import move_unless_turned
 
 
 @dataclass
@@ -94,9 +95,9 @@ def find_creases(V, F, angle: float = 30.0, *, surface=None, probe: float = CREA
     if marked is not None and len(marked):
         M = np.sort(np.asarray(marked, np.int64), axis=1)
         keys = set(map(tuple, M.tolist()))
-        E = np.unique(np.concatenate([np.sort(np.stack([a, b], 1), axis=1), M]), axis=0)
-        E = E[E[:, 0] != E[:, 1]]
-        a, b = E[:, 0], E[:, 1]
+        both = np.unique(np.concatenate([np.sort(np.stack([a, b], 1), axis=1), M]), axis=0)
+        both = both[both[:, 0] != both[:, 1]]
+        a, b = both[:, 0], both[:, 1]
     return _chains(V, a, b, min_length, turn, keys)
 
 
@@ -211,20 +212,7 @@ def follow_creases(V, F, creases: Creases, surface=None, *, snap: float = CREASE
     if surface is not None:
         better = _closer(V, F, v, q, surface, np.where(user, CREASE_MARKED_SLACK, 0.0))
         v, q, ch, t, node = v[better], q[better], ch[better], t[better], node[better]
-    N0, _ = _face_normals(V, F)
-    old = V[v].copy()
-    V[v] = q
-    moved = np.zeros(len(V), bool)
-    moved[v] = True
-    for _ in range(len(v)):                   # undo the moves around faces that would turn over
-        N1, _ = _face_normals(V, F)
-        bad = np.einsum("ij,ij->i", N1, N0) <= 0
-        back = np.unique(F[bad][moved[F[bad]]])
-        if len(back) == 0:
-            break
-        V[back] = old[np.searchsorted(v, back)]
-        moved[back] = False
-    keep = moved[v]
+    keep = move_unless_turned(V, F, v, q)[v]
     members = _chain_members(v[keep], ch[keep], t[keep], node[keep], creases)
     F = _flip_onto(V, F, members, h, surface)
     on[v[keep]] = True
@@ -260,7 +248,7 @@ def _closer(V, F, v, q, surface, slack) -> np.ndarray:
 
 def _edge_length(V, F) -> np.ndarray:
     """``(n,)`` each vertex's mean edge length (0 for unused vertices)."""
-    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    E = np.unique(np.sort(face_edges(F), axis=1), axis=0)
     L = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
     s = np.bincount(E.reshape(-1), np.repeat(L, 2), minlength=len(V))
     c = np.bincount(E.reshape(-1), minlength=len(V))
@@ -276,7 +264,7 @@ def _snap_points(V, used, creases: Creases, radius, h):
     its edge length of a vertex already placed on that chain). Also ``user (k,) bool``: the
     moves onto marked segments."""
     length = _chain_lengths(creases)
-    out = _snap_ends(V, used, creases, radius)
+    out = _snap_ends(V, used, creases, radius, length)
     spots: dict = {}
     for v, _, _, _, nd, _ in out:
         for c, t in _ends_at(creases, nd, length):
@@ -305,13 +293,13 @@ def _snap_points(V, used, creases: Creases, radius, h):
             np.asarray(nd, np.int64), np.asarray(us, bool))
 
 
-def _snap_ends(V, used, creases: Creases, radius) -> list:
+def _snap_ends(V, used, creases: Creases, radius, length) -> list:
     """``[(vertex, point, chain, t, node, False), …]``: each end node of the chains with the
-    nearest vertex of ``used`` within its ``radius`` (one node a vertex)."""
+    nearest vertex of ``used`` within its ``radius`` (one node a vertex; ``length``, the
+    chains' lengths)."""
     from scipy.spatial import cKDTree
     nodes, first = np.unique(creases.ends.reshape(-1), return_index=True)
     xyz = creases.end_points.reshape(-1, 3)[first]
-    length = _chain_lengths(creases)
     cand = []
     for k, near in enumerate(cKDTree(V[used]).query_ball_point(xyz, float(radius[used].max()))):
         for i in near:
@@ -415,7 +403,7 @@ def _flip(V, F, i, j, faces_of, edge_faces, locked, surface) -> bool:
         F[f], F[g] = (i, a, j), (i, j, b)
         del edge_faces[key]
         edge_faces[(min(i, j), max(i, j))] = [f, g]
-        for x, y, old, new in ((a, j, g, f), (j, b, g, g), (b, i, f, g)):
+        for x, y, old, new in ((a, j, g, f), (b, i, f, g)):       # the edges that change faces
             lst = edge_faces[(min(x, y), max(x, y))]
             lst[lst.index(old)] = new
         faces_of[b].discard(f)

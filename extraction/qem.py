@@ -160,20 +160,26 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None):
     M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + w[:, None, None] * np.eye(3)
     rhs = w[:, None] * target[label[v]] - q[:, [3, 6, 8]]
     x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    return V, move_unless_turned(V, F, v, x)
+
+
+def move_unless_turned(V, F, v, x) -> np.ndarray:
+    """Move the vertices ``v`` (sorted, unique) of ``V`` to ``x (k,3)`` in place, then undo
+    the moves round every face of ``F`` that turned by 90° or more (again until none does).
+    Returns ``(n,) bool``, the vertices that stayed moved."""
     N0 = _normals(V, F)
     moved = np.zeros(len(V), bool)
     moved[v] = True
     old = V[v].copy()
     V[v] = x
-    for _ in range(len(v)):               # undo the moves around faces that would turn over
+    for _ in range(len(v)):
         bad = np.einsum("ij,ij->i", _normals(V, F), N0) <= 0
         back = np.unique(F[bad][moved[F[bad]]])
         if len(back) == 0:
             break
-        pos = np.searchsorted(v, back)
-        V[back] = old[pos]
+        V[back] = old[np.searchsorted(v, back)]
         moved[back] = False
-    return V, moved
+    return moved
 
 
 def _normals(V, F):
