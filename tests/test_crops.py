@@ -26,6 +26,7 @@ def torus128():
 def _outputs(net, name, s):
     xs, xn, mask = crop_batch([s], name, 128)
     x = xs if xn is None else xn
+    x = x.with_feats(x.feats.double())      # float64: summation order differs by window size
     with torch.no_grad():
         if name == "SDFAutoencoder":
             y = net(x)[0].feats
@@ -39,7 +40,7 @@ def _outputs(net, name, s):
 def test_windows_give_the_whole_bands_output_on_their_cores(torus128, name):
     torch.manual_seed(0)
     net = nets.SDFAutoencoder() if name == "SDFAutoencoder" else nets.NVFVAE()
-    net.eval()
+    net.double().eval()     # float32 sums in another order (another CPU, another conv algorithm) differ by ~1e-4
     s = torus128
     coords, whole, _ = _outputs(net, name, dict(s, core=np.ones(len(s["coords"]), bool)))
     row = {tuple(c): i for i, c in enumerate(coords.tolist())}
@@ -50,7 +51,7 @@ def test_windows_give_the_whole_bands_output_on_their_cores(torus128, name):
         c, y, core = _outputs(net, name, crop(s, o, 128, 32))
         rows = np.array([row[tuple(x)] for x in c[core].tolist()])
         seen[rows] += 1
-        assert np.abs(y[core] - whole[rows]).max() < 1e-5
+        assert np.abs(y[core] - whole[rows]).max() < 1e-9
     assert (seen == 1).all()                    # the cores tile the band, each voxel once
 
 
