@@ -285,8 +285,8 @@ def exact_field(V, F, resolution: int | None = None):
     from ..extraction.nvf import mesh_nvf
 
     def nvf(sdf):
-        X, _ = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
-        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, None)
+        X, vid = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
+        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid)
     nvf.resolution = resolution
     return nvf
 

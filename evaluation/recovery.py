@@ -89,6 +89,43 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
     return used & (shortest >= MIN_EDGE) & (np.sqrt(d2) <= NEAR)
 
 
+@dataclass
+class Prepared:
+    """The stages of :func:`diagnose` up to the watershed, for one artist mesh (voxel units):
+    the artist mesh ``Vv, F``, its resolvable vertices, the dense input ``Vd, Fd``, the proxy
+    ``Vp, Fp``, the transferred field's ids and the watershed's regions."""
+
+    Vv: np.ndarray
+    F: np.ndarray
+    resolvable: np.ndarray
+    Vd: np.ndarray
+    Fd: np.ndarray
+    Vp: np.ndarray
+    Fp: np.ndarray
+    sheet_faces: np.ndarray
+    ids: np.ndarray
+    regions: object
+    resolution: int
+
+
+def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
+            dense=None, reach: float = EXACT_REACH) -> Prepared:
+    """The artist mesh ``V, F`` densified (or ``dense``, an already densified ``(Vd, Fd)``),
+    its exact field at ``resolution``³ on the dense band, the proxy and the watershed."""
+    V, F = check_mesh(V, F)
+    Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
+    sdf = voxel_sdf(Vd, Fd, frame=Frame.fit(Vd[np.unique(Fd)], resolution))
+    Vv = sdf.frame.to_voxel(V)
+    Vdv = sdf.frame.to_voxel(Vd)
+    resolvable = resolvable_vertices(Vv, F, Vdv, Fd)
+    targets, vid = mesh_nvf(Vv, F, sdf.centres())
+    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
+    Vp, Fp, _ = proxy_parts(sdf)
+    X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
+    reg = watershed(Vp, Fp, X, tau, ids, reach)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, ids, reg, resolution)
+
+
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
              lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None, fit: bool = True,
              dense=None, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
@@ -97,22 +134,21 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     field at ``resolution``³ (module doc), with topology transfer's trust in the targets
     (``lambda_t``, ``settle``, ``anchor``, ``reach``); ``max_faces`` a cap (``None``: the field alone);
     ``dense`` an already densified ``(Vd, Fd)``."""
-    V, F = check_mesh(V, F)
-    Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
-    sdf = voxel_sdf(Vd, Fd, frame=Frame.fit(Vd[np.unique(Fd)], resolution))
-    Vv = sdf.frame.to_voxel(V)
-    resolvable = resolvable_vertices(Vv, F, sdf.frame.to_voxel(Vd), Fd)
-    targets, vid = mesh_nvf(Vv, F, sdf.centres())
-    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
-    Vp, Fp, _ = proxy_parts(sdf)
-    X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    reg = watershed(Vp, Fp, X, tau, ids, reach)
-    n = len(V)
+    p = prepare(V, F, resolution=resolution, densify_res=densify_res, tau=tau, dense=dense, reach=reach)
+    return follow(p, lambda_t=lambda_t, max_faces=max_faces, fit=fit, settle=settle, anchor=anchor)
+
+
+def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
+           fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR, **qem) -> Recovery:
+    """:func:`diagnose`'s stages after the watershed, on a mesh from :func:`prepare`; ``qem``
+    more options of :func:`..extraction.qem.constrained_qem`."""
+    reg, ids, Vv, Vp, Fp = p.regions, p.ids, p.Vv, p.Vp, p.Fp
+    n = len(Vv)
     had_root = np.zeros(n, bool)
     had_root[ids[reg.is_root & (ids >= 0)]] = True
     had_region = np.zeros(n, bool)
     had_region[reg.ids[reg.ids >= 0]] = True
-    qem = dict(lambda_t=lambda_t, settle=settle)
+    qem = dict(qem, lambda_t=lambda_t, settle=settle)
     Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
     after_regions = _regions_of(reg.ids, lab, n)
     if max_faces is not None:        # the same run, on to the cap
@@ -125,11 +161,12 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     after_clean = _regions_of(reg.ids, lab[src], n)
     placed = _near(Vv, Vc)
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
-    surface = input_surface(sdf.frame.to_voxel(Vd), Fd, Vp, Fp, sdf.sheet_faces, one_sheet=False)
+    surface = input_surface(p.Vd, p.Fd, Vp, Fp, p.sheet_faces, one_sheet=False)
     held = np.flatnonzero(rep.settled[src])
     Vo = fit_surface(Vc, Fc, surface, anchor=held, w_anchor=anchor).V if fit else Vc
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
+    resolvable = p.resolvable
     todo = resolvable & ~recovered
     for stage, kept in zip(STAGES, (had_root, had_region, after_regions, after_cap, after_clean, placed)):
         lost_at[todo & ~kept] = stage
@@ -137,7 +174,7 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
     lost_at[todo] = "fit"
     counts = {"resolvable": int(resolvable.sum()), "recovered": int((recovered & resolvable).sum())}
     counts.update({s: int(np.count_nonzero(lost_at == s)) for s in STAGES})
-    return Recovery(resolvable, recovered, lost_at, Vo, Fc, resolution, counts)
+    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.resolution, counts)
 
 
 def _regions_of(region_ids, labels, n) -> np.ndarray:

@@ -42,8 +42,9 @@ surface's is at most this (−0.5: turned more than 120°); the link, tetrahedro
 tests still hold, so the genus and the winding do not change. ``settle`` (per voxel²):
 afterwards, each vertex alone in a region with a target, where the cap merged no other
 region into it, is placed at the minimiser of its merged quadric plus ``settle`` times
-the squared distance to the target (:func:`settle_vertices`); the report's ``settled``
-names them. (A merged vertex stands for several targets: pulled to one, it would stand
+the squared distance to the target (:func:`settle_vertices`); with ``settle_crowded``,
+also the vertex nearest the target of a region that kept several (a thin tube's region,
+which one vertex would pinch). The report's ``settled`` names them. (A merged vertex stands for several targets: pulled to one, it would stand
 at a corner of what it now covers.)
 """
 
@@ -55,6 +56,9 @@ import numba as nb
 import numpy as np
 
 from . import heap
+
+#: where the settle's whole move turns a face over, these shares of it are tried in turn
+SETTLE_BACK_OFF = (0.5, 0.25)
 
 
 @dataclass
@@ -74,7 +78,7 @@ class QEMReport:
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
-                    cap_finish: float | None = None, settle=0.0):
+                    cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -106,7 +110,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     Fo = F[falive]
     settled = np.zeros(len(V), bool)
     if own is not None:
-        V, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own)
+        V, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own, settle_crowded)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -132,7 +136,7 @@ def _region_areas(V, F, label, n) -> np.ndarray:
     return np.bincount(label[F].reshape(-1), np.repeat(a, 3), minlength=n)
 
 
-def settle_vertices(V, F, Q, A, label, target, root, weight, own=None):
+def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False):
     """Each vertex that alone stands for a region with a target moved to the minimiser of
     its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
     times the squared distance to the target. The collapses place a vertex on an edge
@@ -140,17 +144,27 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None):
     flat or gently curved patch, along a crease) that leaves it wherever the last
     collapse did — this puts it at the target there, and keeps it on the planes across.
     ``weight``: one number or one per region (0: not settled). A move that would turn a
-    face by more than 90° is undone. With ``own`` (each region's
-    own area), only the vertices whose merged area is within 5 % of their region's: those
-    the cap merged nothing into. Returns the new ``V`` (``V`` is not modified) and
-    ``(n,) bool``, the vertices moved."""
+    face by more than 90° is tried at the shares :data:`SETTLE_BACK_OFF` of it, and undone
+    where they turn one too. With ``own`` (each region's
+    own area), only the regions whose merged area is within 5 % of their own: those
+    the cap merged nothing into. With ``crowded``, also the region's vertex nearest its
+    target where the region kept several (a thin tube's region, which one vertex would
+    pinch). Returns the new ``V`` (``V`` is not modified) and ``(n,) bool``, the vertices moved."""
     V = np.array(V, np.float64, copy=True)
     used = np.unique(F)
     lab = label[used]
-    alone = np.bincount(lab, minlength=len(target))[lab] == 1
-    v = used[alone & root[used]]
+    count = np.bincount(lab, minlength=len(target))
+    v = used[(count[lab] == 1) & root[used]]
+    if crowded:
+        many = used[(count[lab] > 1) & root[used]]
+        d = np.linalg.norm(V[many] - target[label[many]], axis=1)
+        order = np.lexsort((d, label[many]))
+        first = np.ones(len(order), bool)
+        first[1:] = label[many][order][1:] != label[many][order][:-1]
+        v = np.sort(np.concatenate([v, many[order][first]]))
     if own is not None:
-        v = v[A[v] <= 1.05 * own[label[v]]]
+        merged = np.bincount(label[used], A[used], minlength=len(target))
+        v = v[merged[label[v]] <= 1.05 * own[label[v]]]
     w = np.broadcast_to(np.asarray(weight, np.float64), (len(target),))
     v = v[w[label[v]] > 0]
     if len(v) == 0:
@@ -160,7 +174,13 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None):
     M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + w[:, None, None] * np.eye(3)
     rhs = w[:, None] * target[label[v]] - q[:, [3, 6, 8]]
     x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
-    return V, move_unless_turned(V, F, v, x)
+    moved = move_unless_turned(V, F, v, x)
+    for frac in SETTLE_BACK_OFF:      # where the whole move turns a face over, part of it
+        rest = np.flatnonzero(~moved[v])
+        if len(rest) == 0:
+            break
+        moved |= move_unless_turned(V, F, v[rest], V[v[rest]] + frac * (x[rest] - V[v[rest]]))
+    return V, moved
 
 
 def move_unless_turned(V, F, v, x) -> np.ndarray:

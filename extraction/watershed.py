@@ -12,7 +12,10 @@ Roots are vertices with ``‖t_d‖∞ ≤ τ`` (eq. 6). Roots whose targets agr
 point at the same vertex). A vertex that is a
 local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ max(3τ, reach)`` and whose target is farther than
 ``τ`` from every root's target also becomes a root (a vertex the proxy passes
-just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Growth pops
+just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Where the field
+names its vertices (``ids``, an exact field), each vertex no root points at also gets
+one: the proxy vertex pointing at it with the smallest ``‖t_d‖``, within the same reach
+(the vertices pointing at a thin part's vertex may be no local minimum). Growth pops
 the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
 without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
@@ -91,6 +94,8 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
             dist, _ = cKDTree(X[is_root]).query(X[cand], k=1)
             cand = cand[dist > tau]
         is_root[cand] = True
+    if ids is not None:
+        is_root |= _id_roots(ids, tlen, tinf, is_root, max(3 * tau, reach))
     # roots that point at the same place (targets within τ) and lie within 3 voxels
     # of each other seed one region: adjacent roots, and also the two patches where
     # the τ box meets the proxy at a crease rounded by marching cubes
@@ -108,6 +113,27 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     is_root[rep] = True
     return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
                    is_root=is_root)
+
+
+def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
+    """``(n,) bool``: where the field names its vertices (an exact field: ``ids`` ≥ 0), for
+    each vertex that no root points at, the proxy vertex pointing at it with the smallest
+    ``|t|``, if within ``reach``. A thin part or a sharp tip that marching cubes rounds
+    leaves the proxy short of the vertex; the vertices pointing at it may then be no local
+    minimum of ``|t|`` (a neighbour pointing at another vertex is nearer its own)."""
+    out = np.zeros(len(ids), bool)
+    known = np.flatnonzero(ids >= 0)
+    if len(known) == 0:
+        return out
+    rooted = np.zeros(int(ids[known].max()) + 1, bool)
+    rooted[ids[known][is_root[known]]] = True
+    cand = known[~rooted[ids[known]] & (tinf[known] <= reach)]
+    if len(cand):
+        order = np.lexsort((tlen[cand], ids[cand]))
+        first = np.ones(len(order), bool)
+        first[1:] = ids[cand][order][1:] != ids[cand][order][:-1]
+        out[cand[order][first]] = True
+    return out
 
 
 @nb.njit(cache=True)

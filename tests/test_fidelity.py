@@ -213,3 +213,58 @@ def test_a_tip_the_proxy_rounds_off_still_gets_its_root():
     from triflow.options import EXACT_REACH, REACH
     assert sorted(watershed(V, F, X, 0.5, ids, EXACT_REACH).ids.tolist()) == [0, 1]
     assert watershed(V, F, X, 0.5, ids, REACH).ids.tolist() == [0]      # the sampled field's reach: 3τ
+
+
+def test_a_vertex_whose_proxy_is_no_local_minimum_still_gets_its_root():
+    """The one proxy vertex pointing at a vertex 1.2 voxels off (a thin part marching cubes
+    rounds) whose neighbours all point at vertices of their own, nearer: no local minimum
+    of |t|, so only an exact field's ids give it its root; a sampled field's (no ids)
+    leaves it to a neighbour's region."""
+    from triflow.extraction.watershed import watershed
+    from triflow.options import EXACT_REACH
+    s = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    pole = int(np.argmax(V[:, 2]))
+    X = V.copy()
+    X[pole] = [0, 0, 11.2]
+    ids = np.arange(len(V))
+    exact = watershed(V, F, X, 0.5, ids, EXACT_REACH)
+    assert pole in exact.ids.tolist() and exact.count == len(V)
+    sampled = watershed(V, F, X, 0.5, None, EXACT_REACH)
+    assert sampled.count == len(V) - 1 and not np.isclose(sampled.target, X[pole]).all(1).any()
+
+
+def test_settle_places_a_crowded_regions_nearest_vertex():
+    """A region that kept two vertices (a thin tube's, which one vertex would pinch): the
+    one nearer the target settles on it, the other stays; without ``crowded`` neither."""
+    from triflow.extraction.qem import settle_vertices
+    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    Q = np.zeros((4, 10))
+    Q[:, 7] = 1.0                                        # the plane z = 0, area 1
+    A = np.ones(4)
+    label, root = np.array([0, 0, 2, 3]), np.array([True, True, False, False])
+    target = np.array([[2.0, 3.0, 0.0], [0, 0, 0], [0, 10, 0], [0, 0, 10]])
+    plain, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
+    assert not moved.any()
+    out, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)
+    assert moved.tolist() == [True, False, False, False] and np.allclose(out[0], target[0], atol=0.01)
+    assert np.array_equal(out[1:], V[1:])
+    # the cap merged another region's area into it: it stands for more than its target
+    assert not settle_vertices(V, F, Q, A * 2, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)[1].any()
+
+
+def test_settle_goes_part_of_the_way_where_the_whole_move_turns_a_face():
+    """A settle whose whole move would carry the vertex through the opposite face is tried
+    at half and a quarter of it (:data:`~triflow.extraction.qem.SETTLE_BACK_OFF`): here half
+    still turns them, a quarter turns nothing, so the vertex ends a quarter of the way to its target."""
+    from triflow.extraction.qem import SETTLE_BACK_OFF, settle_vertices
+    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    Q, A = np.zeros((4, 10)), np.ones(4)
+    label, root = np.arange(4), np.array([True, False, False, False])
+    target = V.copy()
+    target[0] = [12.0, 12.0, 12.0]          # the faces round vertex 0 turn over past (5, 5, 5)
+    out, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
+    assert SETTLE_BACK_OFF == (0.5, 0.25)
+    assert moved.tolist() == [True, False, False, False] and np.allclose(out[0], [3.0, 3.0, 3.0])

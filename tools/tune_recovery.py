@@ -1,0 +1,99 @@
+"""Choose the exact field's placement on a tuning subset (not the meshes the evaluation judges on).
+
+``python tools/tune_recovery.py [--limit 40 --seed 1 --count 20] [--variants NAME ...]``
+
+Per mesh: the stages up to the watershed once (:func:`triflow.evaluation.recovery.prepare`),
+then per variant of :data:`VARIANTS` the rest (:func:`~triflow.evaluation.recovery.follow`),
+unconstrained and capped at the artist's triangle count. Prints per variant the median and
+worst resolvable-vertex recovery (unconstrained), the capped result's Chamfer to the artist
+mesh ÷ Blender Decimate's at the same count (median over the meshes where Decimate lands
+within 2 % of it) and the median per-mesh ratio of each Chamfer to the first variant's.
+Decimate's meshes are cached in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+
+from triflow.evaluation import recovery  # noqa: E402
+from triflow.extraction import metrics  # noqa: E402
+from triflow.extraction.meshfile import read_mesh  # noqa: E402
+from triflow.extraction.meshin import Frame, check_mesh  # noqa: E402
+from triflow.extraction.pipeline import densify  # noqa: E402
+from triflow.training.split import DEFAULT_DATA, validation_files  # noqa: E402
+
+#: name -> keyword arguments of :func:`triflow.evaluation.recovery.follow`
+VARIANTS = {
+    "shipped": {},
+    "lone only": dict(settle_crowded=False),     # the settle before the crowded regions' (issue 22)
+}
+
+
+def decimated(path, Vd, Fd, n, out_dir):
+    out = os.path.join(out_dir, os.path.splitext(os.path.basename(path))[0] + ".decimate.npz")
+    if not os.path.exists(out):
+        from triflow.evaluation.peers import blender_decimate
+        Vx, Fx = blender_decimate(Vd, Fd, n)
+        os.makedirs(out_dir, exist_ok=True)
+        np.savez(out, V=Vx, F=Fx)
+    with np.load(out) as z:
+        return z["V"], z["F"]
+
+
+def measure(path, names, out_dir):
+    V, F = check_mesh(*read_mesh(path))
+    Vd, Fd = densify(V, F, 256)
+    p = recovery.prepare(V, F, dense=(Vd, Fd))
+    frame = Frame.fit(Vd[np.unique(Fd)], 256)
+    Vx, Fx = decimated(path, Vd, Fd, len(F), out_dir)
+    ch_x = metrics.chamfer_hausdorff(frame.to_voxel(Vx), Fx, p.Vv, F)[0]
+    rows = {}
+    for name in names:
+        unc = recovery.follow(p, **VARIANTS[name])
+        cap = recovery.follow(p, max_faces=len(F), **VARIANTS[name])
+        rows[name] = dict(rec=unc.share, unc=metrics.chamfer_hausdorff(unc.V, unc.F, p.Vv, F)[0],
+                          cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x,
+                          lost=unc.counts)
+    ok = abs(len(Fx) - len(F)) <= 0.02 * len(F)
+    return rows, ok
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--limit", type=int, default=40)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--count", type=int, default=20)
+    p.add_argument("--out", default="out/tune_recovery")
+    p.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    a = p.parse_args(argv)
+    judged = set(validation_files(DEFAULT_DATA, 40, 0))
+    files = [f for f in validation_files(DEFAULT_DATA, a.limit, a.seed) if f not in judged][:a.count]
+    all_rows, oks = [], []
+    for f in files:
+        rows, ok = measure(f, a.variants, a.out)
+        all_rows.append(rows)
+        oks.append(ok)
+        name = os.path.splitext(os.path.basename(f))[0][:40]
+        print(f"{name:<40} " + "  ".join(f"{n} {r['rec']:.1%} {r['unc']:.3f} {r['cap']:.3f}"
+                                          for n, r in rows.items()), flush=True)
+    first = a.variants[0]
+    print(f"{len(files)} meshes, Decimate within 2 % of the count on {sum(oks)}")
+    print(f"{'variant':<12} {'recovery':>8} {'worst':>6} {'cap/Decimate':>12} {'unc/' + first:>12} {'cap/' + first:>12}")
+    for n in a.variants:
+        rec = [r[n]["rec"] for r in all_rows]
+        capx = np.median([r[n]["cap"] for r, o in zip(all_rows, oks) if o])
+        ru = np.median([r[n]["unc"] / r[first]["unc"] for r in all_rows])
+        rc = np.median([r[n]["cap"] / r[first]["cap"] for r in all_rows])
+        lost = {k: sum(r[n]["lost"][k] for r in all_rows) for k in recovery.STAGES}
+        print(f"{n:<12} {np.median(rec):>8.1%} {min(rec):>6.1%} {capx:>12.3f} {ru:>12.3f} {rc:>12.3f}  lost: "
+              + ", ".join(f"{k} {v}" for k, v in lost.items() if v), flush=True)
+
+
+if __name__ == "__main__":
+    main()
