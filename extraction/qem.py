@@ -44,8 +44,9 @@ afterwards, each vertex alone in a region with a target, where the cap merged no
 region into it, is placed at the minimiser of its merged quadric plus ``settle`` times
 the squared distance to the target (:func:`settle_vertices`); with ``settle_crowded``,
 also the vertex nearest the target of a region that kept several (a thin tube's region,
-which one vertex would pinch). The report's ``settled`` names them. (A merged vertex stands for several targets: pulled to one, it would stand
-at a corner of what it now covers.)
+which one vertex would pinch). The report's ``settled`` names them. (A merged vertex
+stands for several targets: pulled to one, it would stand at a corner of what it now
+covers.)
 """
 
 from __future__ import annotations
@@ -56,9 +57,6 @@ import numba as nb
 import numpy as np
 
 from . import heap
-
-#: where the settle's whole move turns a face over, these shares of it are tried in turn
-SETTLE_BACK_OFF = (0.5, 0.25)
 
 
 @dataclass
@@ -144,8 +142,7 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     flat or gently curved patch, along a crease) that leaves it wherever the last
     collapse did — this puts it at the target there, and keeps it on the planes across.
     ``weight``: one number or one per region (0: not settled). A move that would turn a
-    face by more than 90° is tried at the shares :data:`SETTLE_BACK_OFF` of it, and undone
-    where they turn one too. With ``own`` (each region's
+    face by more than 90° is undone. With ``own`` (each region's
     own area), only the regions whose merged area is within 5 % of their own: those
     the cap merged nothing into. With ``crowded``, also the region's vertex nearest its
     target where the region kept several (a thin tube's region, which one vertex would
@@ -174,13 +171,7 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + w[:, None, None] * np.eye(3)
     rhs = w[:, None] * target[label[v]] - q[:, [3, 6, 8]]
     x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
-    moved = move_unless_turned(V, F, v, x)
-    for frac in SETTLE_BACK_OFF:      # where the whole move turns a face over, part of it
-        rest = np.flatnonzero(~moved[v])
-        if len(rest) == 0:
-            break
-        moved |= move_unless_turned(V, F, v[rest], V[v[rest]] + frac * (x[rest] - V[v[rest]]))
-    return V, moved
+    return V, move_unless_turned(V, F, v, x)
 
 
 def move_unless_turned(V, F, v, x) -> np.ndarray:

@@ -253,18 +253,3 @@ def test_settle_places_a_crowded_regions_nearest_vertex():
     # the cap merged another region's area into it: it stands for more than its target
     assert not settle_vertices(V, F, Q, A * 2, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)[1].any()
 
-
-def test_settle_goes_part_of_the_way_where_the_whole_move_turns_a_face():
-    """A settle whose whole move would carry the vertex through the opposite face is tried
-    at half and a quarter of it (:data:`~triflow.extraction.qem.SETTLE_BACK_OFF`): here half
-    still turns them, a quarter turns nothing, so the vertex ends a quarter of the way to its target."""
-    from triflow.extraction.qem import SETTLE_BACK_OFF, settle_vertices
-    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
-    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    Q, A = np.zeros((4, 10)), np.ones(4)
-    label, root = np.arange(4), np.array([True, False, False, False])
-    target = V.copy()
-    target[0] = [12.0, 12.0, 12.0]          # the faces round vertex 0 turn over past (5, 5, 5)
-    out, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
-    assert SETTLE_BACK_OFF == (0.5, 0.25)
-    assert moved.tolist() == [True, False, False, False] and np.allclose(out[0], [3.0, 3.0, 3.0])

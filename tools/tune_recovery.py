@@ -80,7 +80,7 @@ def main(argv=None):
         all_rows.append(rows)
         oks.append(ok)
         name = os.path.splitext(os.path.basename(f))[0][:40]
-        print(f"{name:<40} " + "  ".join(f"{n} {r['rec']:.1%} {r['unc']:.3f} {r['cap']:.3f}"
+        print(f"{name:<40} " + "  ".join(f"{n} {r['rec']:.1%} {r['unc']:.5f} {r['cap']:.3f}"
                                           for n, r in rows.items()), flush=True)
     first = a.variants[0]
     print(f"{len(files)} meshes, Decimate within 2 % of the count on {sum(oks)}")
