@@ -91,9 +91,9 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 
 @dataclass
 class Prepared:
-    """The stages of :func:`diagnose` up to the watershed, for one artist mesh (voxel units):
+    """The stages of :func:`diagnose` before the watershed, for one artist mesh (voxel units):
     the artist mesh ``Vv, F``, its resolvable vertices, the dense input ``Vd, Fd``, the proxy
-    ``Vp, Fp``, the transferred field's ids and the watershed's regions."""
+    ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``)."""
 
     Vv: np.ndarray
     F: np.ndarray
@@ -103,15 +103,17 @@ class Prepared:
     Vp: np.ndarray
     Fp: np.ndarray
     sheet_faces: np.ndarray
+    X: np.ndarray
     ids: np.ndarray
-    regions: object
+    tau: float
+    reach: float
     resolution: int
 
 
 def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
             dense=None, reach: float = EXACT_REACH) -> Prepared:
     """The artist mesh ``V, F`` densified (or ``dense``, an already densified ``(Vd, Fd)``),
-    its exact field at ``resolution``³ on the dense band, the proxy and the watershed."""
+    its exact field at ``resolution``³ on the dense band and the proxy."""
     V, F = check_mesh(V, F)
     Vd, Fd = dense if dense is not None else densify(V, F, densify_res)
     sdf = voxel_sdf(Vd, Fd, frame=Frame.fit(Vd[np.unique(Fd)], resolution))
@@ -122,8 +124,7 @@ def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float =
     grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
     Vp, Fp, _ = proxy_parts(sdf)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    reg = watershed(Vp, Fp, X, tau, ids, reach)
-    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, ids, reg, resolution)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, tau, reach, resolution)
 
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
@@ -140,9 +141,11 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
 
 def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
            fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR, **qem) -> Recovery:
-    """:func:`diagnose`'s stages after the watershed, on a mesh from :func:`prepare`; ``qem``
-    more options of :func:`..extraction.qem.constrained_qem`."""
-    reg, ids, Vv, Vp, Fp = p.regions, p.ids, p.Vv, p.Vp, p.Fp
+    """:func:`diagnose`'s stages from the watershed on, on a mesh from :func:`prepare` (as the
+    pipeline: the named roots only without a cap); ``qem`` more options of
+    :func:`..extraction.qem.constrained_qem`."""
+    ids, Vv, Vp, Fp = p.ids, p.Vv, p.Vp, p.Fp
+    reg = watershed(Vp, Fp, p.X, p.tau, ids, p.reach, max_faces is None)
     n = len(Vv)
     had_root = np.zeros(n, bool)
     had_root[ids[reg.is_root & (ids >= 0)]] = True

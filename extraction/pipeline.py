@@ -128,7 +128,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         if o.smooth:
             grid = stage("smoothing", smooth_targets, grid)
         X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
-        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach)
+        # under a face cap the extra regions only raise the floor the cap stops at (the
+        # parts left out to meet it then cost far more than the vertices bring)
+        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None)
     settle, trusted = _settle_weights(reg, grid, o.settle)
     Vc, Fc, src, lab, rep, back = _collapse(stage, Vp, Fp, reg, o, sdf.frame, surface, settle)
     dropped = 0

@@ -15,7 +15,8 @@ local minimum of ``‖t_d‖`` with ``‖t_d‖∞ ≤ max(3τ, reach)`` and who
 just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Where the field
 names its vertices (``ids``, an exact field), each vertex no root points at also gets
 one: the proxy vertex pointing at it with the smallest ``‖t_d‖``, within the same reach
-(the vertices pointing at a thin part's vertex may be no local minimum). Growth pops
+(the vertices pointing at a thin part's vertex may be no local minimum; ``named_roots``,
+which the pipeline asks for only without a face cap). Growth pops
 the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
 without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
@@ -58,12 +59,13 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
-              ids: np.ndarray | None = None, reach: float = REACH) -> Regions:
+              ids: np.ndarray | None = None, reach: float = REACH, named_roots: bool = True) -> Regions:
     """Cluster proxy vertices into regions, one per predicted target vertex.
 
     ``V (n,3)``, ``F (m,3)``: the proxy; ``X (n,3)``: each vertex's target (proxy voxel
     units); ``tau``: the root threshold (voxels); ``ids (n,)``: the target's vertex id;
-    ``reach``: the farthest extra root (:data:`~triflow.options.REACH`).
+    ``reach``: the farthest extra root (:data:`~triflow.options.REACH`); ``named_roots``: a root
+    for each vertex of ``ids`` no root points at (module doc).
     A box's proxy with the box's exact field splits into the box's 8 corners:
 
     >>> import trimesh
@@ -94,7 +96,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
             dist, _ = cKDTree(X[is_root]).query(X[cand], k=1)
             cand = cand[dist > tau]
         is_root[cand] = True
-    if ids is not None:
+    if ids is not None and named_roots:
         is_root |= _id_roots(ids, tlen, tinf, is_root, max(3 * tau, reach))
     # roots that point at the same place (targets within τ) and lie within 3 voxels
     # of each other seed one region: adjacent roots, and also the two patches where

@@ -219,7 +219,8 @@ def test_a_vertex_whose_proxy_is_no_local_minimum_still_gets_its_root():
     """The one proxy vertex pointing at a vertex 1.2 voxels off (a thin part marching cubes
     rounds) whose neighbours all point at vertices of their own, nearer: no local minimum
     of |t|, so only an exact field's ids give it its root; a sampled field's (no ids)
-    leaves it to a neighbour's region."""
+    leaves it to a neighbour's region, as an exact one does under a face cap (the pipeline
+    asks for no named roots there: they only raise the floor the cap stops at)."""
     from triflow.extraction.watershed import watershed
     from triflow.options import EXACT_REACH
     s = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
@@ -232,6 +233,7 @@ def test_a_vertex_whose_proxy_is_no_local_minimum_still_gets_its_root():
     assert pole in exact.ids.tolist() and exact.count == len(V)
     sampled = watershed(V, F, X, 0.5, None, EXACT_REACH)
     assert sampled.count == len(V) - 1 and not np.isclose(sampled.target, X[pole]).all(1).any()
+    assert watershed(V, F, X, 0.5, ids, EXACT_REACH, named_roots=False).count == len(V) - 1   # under a cap
 
 
 def test_settle_places_a_crowded_regions_nearest_vertex():

@@ -2,7 +2,7 @@
 
 ``python tools/tune_recovery.py [--limit 40 --seed 1 --count 20] [--variants NAME ...]``
 
-Per mesh: the stages up to the watershed once (:func:`triflow.evaluation.recovery.prepare`),
+Per mesh: the stages before the watershed once (:func:`triflow.evaluation.recovery.prepare`),
 then per variant of :data:`VARIANTS` the rest (:func:`~triflow.evaluation.recovery.follow`),
 unconstrained and capped at the artist's triangle count. Prints per variant the median and
 worst resolvable-vertex recovery (unconstrained), the capped result's Chamfer to the artist
