@@ -93,7 +93,8 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 class Prepared:
     """The stages of :func:`diagnose` before the watershed, for one artist mesh (voxel units):
     the artist mesh ``Vv, F``, its resolvable vertices, the dense input ``Vd, Fd``, the proxy
-    ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``)."""
+    ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``); ``frame``
+    the extraction grid's."""
 
     Vv: np.ndarray
     F: np.ndarray
@@ -107,7 +108,7 @@ class Prepared:
     ids: np.ndarray
     tau: float
     reach: float
-    resolution: int
+    frame: Frame
 
 
 def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
@@ -124,7 +125,7 @@ def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float =
     grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
     Vp, Fp, _ = proxy_parts(sdf)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, tau, reach, resolution)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, tau, reach, sdf.frame)
 
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
@@ -177,7 +178,7 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     lost_at[todo] = "fit"
     counts = {"resolvable": int(resolvable.sum()), "recovered": int((recovered & resolvable).sum())}
     counts.update({s: int(np.count_nonzero(lost_at == s)) for s in STAGES})
-    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.resolution, counts)
+    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.frame.resolution, counts)
 
 
 def _regions_of(region_ids, labels, n) -> np.ndarray:

@@ -154,13 +154,11 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     v = used[(count[lab] == 1) & root[used]]
     if crowded:
         many = used[(count[lab] > 1) & root[used]]
-        d = np.linalg.norm(V[many] - target[label[many]], axis=1)
-        order = np.lexsort((d, label[many]))
-        first = np.ones(len(order), bool)
-        first[1:] = label[many][order][1:] != label[many][order][:-1]
-        v = np.sort(np.concatenate([v, many[order][first]]))
+        order = np.lexsort((np.linalg.norm(V[many] - target[label[many]], axis=1), label[many]))
+        _, first = np.unique(label[many][order], return_index=True)     # each region's nearest
+        v = np.sort(np.concatenate([v, many[order[first]]]))
     if own is not None:
-        merged = np.bincount(label[used], A[used], minlength=len(target))
+        merged = np.bincount(lab, A[used], minlength=len(target))
         v = v[merged[label[v]] <= 1.05 * own[label[v]]]
     w = np.broadcast_to(np.asarray(weight, np.float64), (len(target),))
     v = v[w[label[v]] > 0]

@@ -130,11 +130,9 @@ def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
     rooted = np.zeros(int(ids[known].max()) + 1, bool)
     rooted[ids[known][is_root[known]]] = True
     cand = known[~rooted[ids[known]] & (tinf[known] <= reach)]
-    if len(cand):
-        order = np.lexsort((tlen[cand], ids[cand]))
-        first = np.ones(len(order), bool)
-        first[1:] = ids[cand][order][1:] != ids[cand][order][:-1]
-        out[cand[order][first]] = True
+    order = np.lexsort((tlen[cand], ids[cand]))
+    _, first = np.unique(ids[cand][order], return_index=True)       # each vertex's smallest |t|
+    out[cand[order[first]]] = True
     return out
 
 

@@ -24,7 +24,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from triflow.evaluation import recovery  # noqa: E402
 from triflow.extraction import metrics  # noqa: E402
 from triflow.extraction.meshfile import read_mesh  # noqa: E402
-from triflow.extraction.meshin import Frame, check_mesh  # noqa: E402
+from triflow.extraction.meshin import check_mesh  # noqa: E402
 from triflow.extraction.pipeline import densify  # noqa: E402
 from triflow.training.split import DEFAULT_DATA, validation_files  # noqa: E402
 
@@ -50,9 +50,8 @@ def measure(path, names, out_dir):
     V, F = check_mesh(*read_mesh(path))
     Vd, Fd = densify(V, F, 256)
     p = recovery.prepare(V, F, dense=(Vd, Fd))
-    frame = Frame.fit(Vd[np.unique(Fd)], 256)
     Vx, Fx = decimated(path, Vd, Fd, len(F), out_dir)
-    ch_x = metrics.chamfer_hausdorff(frame.to_voxel(Vx), Fx, p.Vv, F)[0]
+    ch_x = metrics.chamfer_hausdorff(p.frame.to_voxel(Vx), Fx, p.Vv, F)[0]
     rows = {}
     for name in names:
         unc = recovery.follow(p, **VARIANTS[name])
