@@ -134,14 +134,27 @@ def gelu(x):
     return (0.5 * x * (1.0 + erf(x / math.sqrt(2.0)))).astype(x.dtype)
 
 
+#: a convolution gathers its 27 neighbours for this many floats' worth of rows at a time, so
+#: a 256³ band's million rows never need their whole (n, 27·C) gather at once
+_GATHER_FLOATS = 1 << 24
+#: ... and its attention's padded score matrices are computed this many floats at a time
+_SCORE_FLOATS = 1 << 25
+
+
 def conv(w: dict, name: str, x: np.ndarray, nmap: np.ndarray) -> np.ndarray:
-    """Submanifold 3×3×3 convolution: one gather of the 27 neighbours, one GEMM."""
+    """Submanifold 3×3×3 convolution: per chunk of rows one gather of the 27 neighbours,
+    one GEMM."""
     W = w[name + ".weight"]
-    pad = np.concatenate([x, np.zeros((1, x.shape[1]), x.dtype)])
-    cols = pad[nmap.T.reshape(-1)].reshape(x.shape[0], 27 * x.shape[1])
-    y = cols @ W.reshape(27 * x.shape[1], W.shape[2])
-    b = w.get(name + ".bias")
-    return y if b is None else y + b
+    n, c = x.shape
+    Wf = W.reshape(27 * c, W.shape[2])
+    pad = np.concatenate([x, np.zeros((1, c), x.dtype)])
+    y = np.empty((n, W.shape[2]), np.result_type(x.dtype, W.dtype))
+    step = max(1, _GATHER_FLOATS // (27 * c))
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        y[a:b] = pad[nmap[:, a:b].T.reshape(-1)].reshape(b - a, 27 * c) @ Wf
+    bias = w.get(name + ".bias")
+    return y if bias is None else y + bias
 
 
 def res_block(w, name, x, nmap):
@@ -194,22 +207,36 @@ def fourier(x: np.ndarray, dim: int, max_period: float = 1e4) -> np.ndarray:
 
 class Windows:
     """The attention windows of a band for one window size and shift: rows grouped by
-    window (``order``), each row's window ``ws`` and slot, in chunks of windows whose
-    padded score matrices stay under ``max_elems`` floats."""
+    window (``order``; the windows numbered from the fullest down), each row's window
+    ``ws`` and slot, and ``chunks`` — ``(first window, end, rows in the first)`` — of
+    windows holding at least ¾ of their chunk's fullest, whose score matrices, padded to
+    it, stay under ``max_elems`` floats (default :data:`_SCORE_FLOATS`). A 256³ band's
+    latent windows hold 1 to 512 rows: padding them all to the fullest spent most of the
+    flow's time on empty slots."""
 
-    def __init__(self, coords: np.ndarray, R: int, window: int, shift: int, max_elems: int = 1 << 25):
+    def __init__(self, coords: np.ndarray, R: int, window: int, shift: int, max_elems: int | None = None):
+        max_elems = max_elems or _SCORE_FLOATS
         c = (coords + shift) // window
         Rw = (R + shift) // window + 1
         wid = np.unique(_keys(c, Rw), return_inverse=True)[1].reshape(-1)
+        n = len(coords)
+        counts = np.bincount(wid) if n else np.zeros(0, np.int64)
+        rank = np.argsort(-counts, kind="stable")
+        renumber = np.empty_like(rank)
+        renumber[rank] = np.arange(len(rank))
+        wid, counts = renumber[wid], counts[rank]
         self.order = np.argsort(wid, kind="stable")
         self.ws = wid[self.order]
-        n = len(coords)
-        self.nwin = int(self.ws.max()) + 1 if n else 0
-        counts = np.bincount(self.ws, minlength=self.nwin)
-        self.L = int(counts.max()) if n else 0
-        start = np.cumsum(counts) - counts
-        self.slot = np.arange(n) - start[self.ws]
-        self.per_chunk = max(1, max_elems // max(self.L * self.L, 1))
+        self.nwin = len(counts)
+        self.start = np.cumsum(counts) - counts
+        self.slot = np.arange(n) - self.start[self.ws]
+        self.chunks, a = [], 0
+        while a < self.nwin:
+            L = int(counts[a])
+            b = min(self.nwin, a + max(1, max_elems // (L * L)))
+            b = a + max(1, int(np.count_nonzero(counts[a:b] * 4 >= L * 3)))
+            self.chunks.append((a, b, L))
+            a = b
 
 
 def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:
@@ -217,78 +244,26 @@ def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:
     N, C = x.shape
     d = C // heads
     qkv = linear(w, name + ".qkv", x[win.order]).reshape(N, 3, heads, d)
-    padded = np.zeros((win.nwin, win.L, 3, heads, d), np.float32)
-    padded[win.ws, win.slot] = qkv
-    mask = np.zeros((win.nwin, win.L), bool)
-    mask[win.ws, win.slot] = True
-    att = np.empty((win.nwin, win.L, heads, d), np.float32)
+    out = np.empty((N, heads, d), np.float32)
     scale = np.float32(1.0 / math.sqrt(d))
-    for a in range(0, win.nwin, win.per_chunk):
-        b = min(win.nwin, a + win.per_chunk)
-        q, k, v = (padded[a:b, :, i].transpose(0, 2, 1, 3) for i in range(3))   # (w, h, L, d)
-        s = (q @ k.transpose(0, 1, 3, 2)) * scale
-        s = np.where(mask[a:b, None, None, :], s, -np.inf)
-        s = np.exp(s - s.max(axis=-1, keepdims=True))
+    for a, b, L in win.chunks:
+        r0, r1 = win.start[a], (win.start[b] if b < win.nwin else N)
+        ws, slot = win.ws[r0:r1] - a, win.slot[r0:r1]
+        padded = np.zeros((b - a, L, 3, heads, d), np.float32)
+        padded[ws, slot] = qkv[r0:r1]
+        empty = np.full((b - a, L), -np.inf, np.float32)       # −inf at the slots no row fills
+        empty[ws, slot] = 0.0
+        q, k, v = (padded[:, :, i].transpose(0, 2, 1, 3) for i in range(3))   # (w, h, L, d)
+        s = q @ k.transpose(0, 1, 3, 2)
+        s *= scale
+        s += empty[:, None, None, :]
+        s -= s.max(axis=-1, keepdims=True)
+        np.exp(s, out=s)
         s /= s.sum(axis=-1, keepdims=True)
-        att[a:b] = (s @ v).transpose(0, 2, 1, 3)
-    out = att.reshape(win.nwin, win.L, C)[win.ws, win.slot]
-    res = np.empty_like(out)
-    res[win.order] = out
+        out[r0:r1] = (s @ v).transpose(0, 2, 1, 3)[ws, slot]
+    res = np.empty((N, C), np.float32)
+    res[win.order] = out.reshape(N, C)
     return linear(w, name + ".proj", res)
-
-
-# ---------------------------------------------------------------------------------------
-# windows: the autoencoders at the extraction's grid, run a window at a time
-
-#: window origins, sizes and margins are multiples of this many voxels: the autoencoders'
-#: coarsest cell and the flow's attention windows at 256³ (``training/crops.py``)
-ALIGN = 32
-
-
-def window_origins(coords, R: int, size: int, margin: int) -> np.ndarray:
-    """Origins ``(w,3) int64`` of windows of ``size`` voxels whose cores (``margin`` inside
-    them) tile ``[0, R)³`` with a stride of ``size − 2·margin``, keeping those whose core
-    holds a voxel of ``coords (k,3)``: the windows that assemble a whole band's output."""
-    stride = size - 2 * margin
-    if stride <= 0 or stride % ALIGN or margin % ALIGN:
-        raise ValueError(f"core ({stride}) and margin ({margin}) must be positive multiples of {ALIGN}")
-    cell = np.unique(np.asarray(coords, np.int64) // stride, axis=0)
-    return cell * stride - margin
-
-
-class WindowedBand:
-    """A band whose autoencoders run window by window (:func:`window_origins`), each
-    window's pyramid that of its voxels — the whole band's restricted to it, since windows
-    are aligned — and each output row taken from the window whose core holds it; the flow
-    runs on the whole latent level (``pyr``, ``windows``: what :class:`Band` has for it)."""
-
-    def __init__(self, coords: np.ndarray, R: int, levels: int, window: int, size: int, margin: int):
-        self.coords, self.R, self.levels, self.size, self.margin = coords, R, levels, size, margin
-        c, r = coords, R
-        for _ in range(levels):                    # the latent level alone: no finer maps
-            c, r, _ = _parents(c, r)
-        lat = Level(c, r)
-        self.pyr = [lat]
-        self.windows = (Windows(lat.coords, lat.R, window, 0), Windows(lat.coords, lat.R, window, window // 2))
-        self.origins = window_origins(coords, R, size, margin)
-
-    def each(self):
-        """Per window: ``(rows, core, pyr, latent rows, latent core)`` — the band rows inside
-        it, which of them lie in its core, its pyramid, the latent level's rows of that
-        pyramid's coarsest voxels and which of those lie in the core."""
-        lat = self.pyr[-1]
-        keys, f = _keys(lat.coords, lat.R), 2 ** self.levels
-        for o in self.origins:
-            rel = self.coords - o
-            rows = np.flatnonzero(((rel >= 0) & (rel < self.size)).all(1))
-            core = ((rel[rows] >= self.margin) & (rel[rows] < self.size - self.margin)).all(1)
-            if not core.any():
-                continue
-            pyr = pyramid(self.coords[rows], self.R, self.levels)
-            top = pyr[-1]
-            lrel = top.coords * f - o
-            lcore = ((lrel >= self.margin) & (lrel < self.size - self.margin)).all(1)
-            yield rows, core, pyr, np.searchsorted(keys, _keys(top.coords, top.R)), lcore
 
 
 # ---------------------------------------------------------------------------------------
@@ -317,29 +292,20 @@ class Networks:
         self.levels = _count(weights["sdf_ae"], "enc.blocks") - 1
         self.geometry = "geo.inp.weight" in weights["nvf_vae"]
         self.latent_channels = int(weights["flow"]["latent_mean"].shape[0])
-        crop = configs["sdf_ae"].get("crop")        # networks trained on crops run on windows
-        self.crop = None if not crop else (int(crop["size"]), int(crop["margin"]))
 
     @staticmethod
     def array(a):
         return a
 
     def encode_sdf(self, coords: np.ndarray, R: int, sdf: np.ndarray):
-        """``(band, latent)``: the :class:`Band` of the sorted voxels ``coords`` (a
-        :class:`WindowedBand` for networks trained on crops) and the SDF latent ``(m, C)``
-        on its coarsest level."""
+        """``(band, latent)``: the :class:`Band` of the sorted voxels ``coords`` and the SDF
+        latent ``(m, C)`` on its coarsest level. Networks trained on crops run on the whole
+        band too: their crops' windows give the whole band's output on their cores
+        (``tests/test_crops.py``), and the chunked convolutions keep its memory to its
+        features."""
         x = (np.asarray(sdf, np.float32) / np.float32(SDF_SCALE))[:, None]
-        if self.crop is None:
-            band = Band(pyramid(coords, R, self.levels), self.window)
-            return band, encoder(self.w["sdf_ae"], "enc", x, band.pyr)
-        band = WindowedBand(coords, R, self.levels, self.window, *self.crop)
-        latent = None
-        for rows, _, pyr, lrows, lcore in band.each():
-            z = encoder(self.w["sdf_ae"], "enc", x[rows], pyr)
-            if latent is None:
-                latent = np.zeros((len(band.pyr[-1].coords), z.shape[1]), np.float32)
-            latent[lrows[lcore]] = z[lcore]
-        return band, latent
+        band = Band(pyramid(coords, R, self.levels), self.window)
+        return band, encoder(self.w["sdf_ae"], "enc", x, band.pyr)
 
     def velocity(self, z, latent, band: Band, i: float, faces: float, quad: float):
         """The flow's velocity ``(m, C)`` at time ``i`` for the (normalised) NVF latent ``z``."""
@@ -365,12 +331,7 @@ class Networks:
         f = self.w["flow"]
         z = z * f["latent_std"] + f["latent_mean"]
         x = (np.asarray(sdf, np.float32) / np.float32(SDF_SCALE))[:, None]
-        if not isinstance(band, WindowedBand):
-            return self._offsets(z, band.pyr, x)
-        out = np.zeros((len(band.coords), 3))
-        for rows, core, pyr, lrows, _ in band.each():
-            out[rows[core]] = self._offsets(z[lrows], pyr, x[rows])[core]
-        return out
+        return self._offsets(z, band.pyr, x)
 
     def _offsets(self, z, pyr, x) -> np.ndarray:
         w = self.w["nvf_vae"]

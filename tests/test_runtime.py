@@ -72,19 +72,40 @@ def test_marching_cubes_is_pymcubes_vertex_for_vertex():
     assert marching_cubes(np.ones((4, 4, 4)))[1].shape == (0, 3)
 
 
-def test_networks_trained_on_crops_run_window_by_window_as_on_the_whole_band(both):
-    """The bundled weights told they were trained on 128³ crops (margin 32): the windowed
-    runtime's field at 128³ (several windows) is the whole band's to float32 precision."""
+def test_chunked_convolutions_and_attention_give_the_whole_computation(both, monkeypatch):
+    """The runtime gathers a convolution's neighbours and pads attention windows a chunk at
+    a time (memory and time at 256³); forced into chunks of 50 rows and of two windows, the
+    field at 128³ is the one computed in one piece, and the attention is a per-window
+    softmax computed window by window."""
     from triflow.model.generate import _sample_view
     nets = both[0].nets
-    whole = runtime.Networks(nets.w, nets.configs)
-    windowed = runtime.Networks(nets.w, {**nets.configs, "sdf_ae": {**nets.configs["sdf_ae"],
-                                                                     "crop": {"size": 128, "margin": 32}}})
     V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
     sdf = voxel_sdf(V, F, frame=Frame.fit(V, 128))
     order = runtime.sort_band(sdf.coords, 128)
     c, d = np.asarray(sdf.coords, np.int64)[order], sdf.values[order]
-    band, _ = windowed.encode_sdf(c, 128, d)
-    assert isinstance(band, runtime.WindowedBand) and len(band.origins) > 1
-    a, b = (_sample_view(n, c, 128, d, 300, 0.95, 2, np.random.default_rng(0), 1.0) for n in (whole, windowed))
-    assert np.abs(a - b).max() < 1e-4 * max(np.abs(a).max(), 1.0)
+    whole = _sample_view(nets, c, 128, d, 300, 0.95, 2, np.random.default_rng(0), 1.0)
+    monkeypatch.setattr(runtime, "_GATHER_FLOATS", 27 * 48 * 50)
+    monkeypatch.setattr(runtime, "_SCORE_FLOATS", 2 * 8 ** 6)
+    band, _ = nets.encode_sdf(c, 128, d)
+    assert len(band.windows[0].chunks) > 2
+    chunked = _sample_view(nets, c, 128, d, 300, 0.95, 2, np.random.default_rng(0), 1.0)
+    assert np.abs(whole - chunked).max() < 1e-4 * max(np.abs(whole).max(), 1.0)
+
+    rng = np.random.default_rng(1)
+    coords = np.unique(rng.integers(0, 40, (600, 3)), axis=0)
+    coords = coords[runtime.sort_band(coords, 40)]
+    C, heads = 8, 2
+    w = {"a.qkv.weight": rng.normal(size=(3 * C, C)).astype(np.float32), "a.qkv.bias": np.zeros(3 * C, np.float32),
+         "a.proj.weight": np.eye(C, dtype=np.float32), "a.proj.bias": np.zeros(C, np.float32)}
+    x = rng.normal(size=(len(coords), C)).astype(np.float32)
+    got = runtime.attention(w, "a", x, runtime.Windows(coords, 40, 8, 4), heads)
+    qkv = (x @ w["a.qkv.weight"].T).reshape(len(x), 3, heads, C // heads)
+    key = (coords + 4) // 8
+    want = np.empty_like(x)
+    for k in np.unique(key, axis=0):
+        rows = np.flatnonzero((key == k).all(1))
+        q, kk, v = (qkv[rows, i].transpose(1, 0, 2) for i in range(3))
+        s = q @ kk.transpose(0, 2, 1) / np.sqrt(C // heads)
+        p = np.exp(s - s.max(-1, keepdims=True))
+        want[rows] = ((p / p.sum(-1, keepdims=True)) @ v).transpose(1, 0, 2).reshape(len(rows), C)
+    np.testing.assert_allclose(got, want, atol=1e-5)

@@ -29,9 +29,11 @@ from collections import OrderedDict
 
 import numpy as np
 
-from ..model.runtime import ALIGN, window_origins
 from .data import keep, load_sample, sample_labels
 
+#: window origins, sizes and margins are multiples of this many voxels: the autoencoders'
+#: coarsest cell and the flow's attention windows at 256³
+ALIGN = 32
 #: whole samples held in memory by a :class:`CropSet` (a 256³ sample is 10–60 MB loaded)
 KEEP = 8
 #: draws between two readings of the cache directory
@@ -75,9 +77,12 @@ def crop(sample: dict, origin, size: int, margin: int) -> dict:
 def windows(coords, resolution: int, size: int, margin: int) -> np.ndarray:
     """Origins ``(w,3) int64`` of windows whose cores tile ``[0, resolution)³`` (a stride
     of ``size − 2·margin``, a multiple of :data:`ALIGN`), keeping those whose core holds a
-    voxel of ``coords (k,3)``: the windows that assemble a whole band's inference (the
-    runtime's :func:`~triflow.model.runtime.window_origins`)."""
-    return window_origins(coords, resolution, size, margin)
+    voxel of ``coords (k,3)``: the windows that assemble a whole band's output."""
+    stride = size - 2 * margin
+    if stride <= 0 or stride % ALIGN or margin % ALIGN:
+        raise ValueError(f"core ({stride}) and margin ({margin}) must be positive multiples of {ALIGN}")
+    cell = np.unique(np.asarray(coords, np.int64) // stride, axis=0)
+    return cell * stride - margin
 
 
 class CropSet:
