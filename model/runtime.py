@@ -215,7 +215,6 @@ class Windows:
     flow's time on empty slots."""
 
     def __init__(self, coords: np.ndarray, R: int, window: int, shift: int, max_elems: int | None = None):
-        max_elems = max_elems or _SCORE_FLOATS
         c = (coords + shift) // window
         Rw = (R + shift) // window + 1
         wid = np.unique(_keys(c, Rw), return_inverse=True)[1].reshape(-1)
@@ -230,13 +229,24 @@ class Windows:
         self.nwin = len(counts)
         self.start = np.cumsum(counts) - counts
         self.slot = np.arange(n) - self.start[self.ws]
-        self.chunks, a = [], 0
-        while a < self.nwin:
-            L = int(counts[a])
-            b = min(self.nwin, a + max(1, max_elems // (L * L)))
-            b = a + max(1, int(np.count_nonzero(counts[a:b] * 4 >= L * 3)))
-            self.chunks.append((a, b, L))
-            a = b
+        self.chunks = window_chunks(counts, max_elems)
+
+
+def window_chunks(counts: np.ndarray, max_elems: int | None = None) -> list[tuple[int, int, int]]:
+    """``[(first, end, L), …]``: windows whose row ``counts`` are sorted from the fullest
+    down, cut into runs that hold at least ¾ of their first's ``L`` rows and whose padded
+    ``L × L`` score matrices stay under ``max_elems`` floats (default
+    :data:`_SCORE_FLOATS`; a run has one at least). The torch trainer's attention
+    (:class:`.sparse.WindowAttention`) cuts the same runs."""
+    max_elems = max_elems or _SCORE_FLOATS
+    chunks, a, n = [], 0, len(counts)
+    while a < n:
+        L = int(counts[a])
+        b = min(n, a + max(1, max_elems // (L * L)))
+        b = a + max(1, int(np.count_nonzero(counts[a:b] * 4 >= L * 3)))
+        chunks.append((a, b, L))
+        a = b
+    return chunks
 
 
 def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as Fn
 from torch import nn
 
+from .runtime import window_chunks
+
 
 @dataclass
 class SparseVoxels:
@@ -162,28 +164,39 @@ class WindowAttention(nn.Module):
         self.proj = nn.Linear(channels, channels)
 
     def forward(self, x: SparseVoxels) -> SparseVoxels:
+        """Windows numbered from the fullest down and attended a run of similar fullness at
+        a time (:func:`.runtime.window_chunks`, as the numpy runtime does): padding every
+        window to the fullest spent most of a 256³ latent band's time on empty slots."""
         N, C = x.feats.shape
         w = self.window
         c = x.coords.clone()
         c[:, 1:] = (c[:, 1:] + self.shift) // w
         Rw = (x.resolution + self.shift) // w + 1
         wid = torch.unique(keys(c, Rw), return_inverse=True)[1]
+        counts = torch.bincount(wid) if N else wid.new_zeros(0)
+        rank = torch.argsort(-counts, stable=True)
+        renumber = torch.empty_like(rank)
+        renumber[rank] = torch.arange(len(rank), device=rank.device)
+        wid, counts = renumber[wid], counts[rank]
         order = torch.argsort(wid, stable=True)
         ws = wid[order]
-        nwin = int(ws.max()) + 1 if N else 0
-        counts = torch.bincount(ws, minlength=nwin)
-        L = int(counts.max()) if N else 0
         start = torch.cumsum(counts, 0) - counts
         slot = torch.arange(N, device=ws.device) - start[ws]
         h, d = self.heads, C // self.heads
         qkv = self.qkv(x.feats[order]).view(N, 3, h, d)
-        padded = qkv.new_zeros(nwin, L, 3, h, d)
-        padded[ws, slot] = qkv
-        mask = torch.zeros(nwin, L, dtype=torch.bool, device=ws.device)
-        mask[ws, slot] = True
-        q, k, v = (padded[:, :, i].transpose(1, 2) for i in range(3))   # (nwin, h, L, d)
-        att = Fn.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
-        out = att.transpose(1, 2).reshape(nwin, L, C)[ws, slot]
+        starts = start.tolist() + [N]
+        parts = []
+        for a, b, L in window_chunks(counts.cpu().numpy()):
+            r0, r1 = starts[a], starts[b]
+            cw, cs = ws[r0:r1] - a, slot[r0:r1]
+            padded = qkv.new_zeros(b - a, L, 3, h, d)
+            padded[cw, cs] = qkv[r0:r1]
+            mask = torch.zeros(b - a, L, dtype=torch.bool, device=ws.device)
+            mask[cw, cs] = True
+            q, k, v = (padded[:, :, i].transpose(1, 2) for i in range(3))   # (windows, h, L, d)
+            att = Fn.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
+            parts.append(att.transpose(1, 2).reshape(b - a, L, C)[cw, cs])
+        out = torch.cat(parts) if parts else x.feats.new_zeros(0, C)
         res = torch.empty_like(out)
         res[order] = out
         return x.with_feats(self.proj(res))

@@ -132,6 +132,24 @@ def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     assert again["losses"][:30] == fl["losses"] and len(again["losses"]) == 32
     _, cfg = weights.load(str(tmp_path / "out"), "lflow")
     assert cfg["samples"] == len(files) and len(cfg["args"]["latent_std"]) == 4
+
+    def one_step_error(name):       # the one-step sampler's latent from z = 0, against the clean one
+        m, _ = weights.load(str(tmp_path / "out"), name)
+        errs = []
+        for i in range(len(files)):
+            (z, c), = files.pairs([i])
+            z0 = m.normalise(z.feats)
+            lab = [torch.tensor([float(files.labels[i][k])]) for k in ("faces", "quad_ratio")]
+            with torch.no_grad():
+                x0 = -m(z.with_feats(torch.zeros_like(z0)), c, torch.ones(1), *lab)
+            errs.append(float((x0 - z0).abs().mean()))
+        return sum(errs) / len(errs)
+    one = train({**flow, "name": "lflow1", "init": [str(tmp_path / "out"), "lflow"], "steps": 60,
+                 "one_step": 1.0, "temperature": 0.0, "sampling_steps": 1})
+    _, cfg1 = weights.load(str(tmp_path / "out"), "lflow1")
+    assert one["step"] == 60 and cfg1["one_step"] == 1.0 and "lflow at 32 steps" in cfg1["trained_from"]
+    assert cfg1["args"]["latent_mean"] == cfg["args"]["latent_mean"]
+    assert one_step_error("lflow1") < 0.8 * one_step_error("lflow")
     train(_cfg(tmp_path, pack, 4, name="vae", model="NVFVAE"))      # new encoder weights: a new key
     assert latents.encode_cache(flow["cache"], flow["latents"], 32, *enc)["encoded"] == counts["encoded"]
     with pytest.raises(ValueError, match="neither augmented"):

@@ -9,7 +9,8 @@ of the Wendland distortion per sample), ``out``/``name``, ``ckpt_every``, ``work
 (preparation processes), ``limit`` (first samples only, for tests); for
 ``LatentFlow`` also ``sdf_model`` and ``nvf_model`` (``[directory, name]`` of trained,
 frozen autoencoders), ``decoded`` (weight of the decoded loss below, default 0) and
-``near_weight`` (default 2), ``root_weight`` (default 0); ``temperature``, ``sampling_steps`` and ``views``
+``near_weight`` (default 2), ``root_weight`` (default 0), ``one_step`` (weight of the latent
+one-step loss below, default 0); ``temperature``, ``sampling_steps`` and ``views``
 (mirrored views averaged, :mod:`.generate`), when given, are recorded with the flow weights as the
 sampler's defaults; ``latents`` (a directory of :mod:`.latents` files, encoded once by
 ``python -m triflow.training.latents CONFIG``): the flow reads whole latent bands from there
@@ -31,7 +32,10 @@ config's ``temperature``, recorded with the weights; 0 → ``z = 0``), is decode
 the fine band and compared with the exact field — direction (voxels within 1.5 of a
 vertex weighted ``1 + near_weight``), the part along the surface (what says where
 vertices sit, and what a latent L1 spreads over every channel alike) and ``s``, and with
-``root_weight`` the offset itself near vertices (where the watershed's roots are). The un-augmented latents of all samples are encoded once
+``root_weight`` the offset itself near vertices (where the watershed's roots are). With
+``one_step > 0`` the same first-step estimate ``ẑ0`` is held to the clean latent itself
+(L1 in the normalised latent space): the one-step sampler's regression without the fine
+band, which latent files do not hold (the 256³ flow). The un-augmented latents of all samples are encoded once
 at the start; a sample drawn for augmentation is distorted and encoded on the fly.
 
 Data parallelism: run under ``torchrun --nproc_per_node N`` (or call :func:`train`
@@ -64,11 +68,11 @@ class _LossModule(nn.Module):
     """DDP needs the loss inside ``forward``; this wraps each model's loss."""
 
     def __init__(self, model, vae=None, decoded: float = 0.0, near_weight: float = 2.0,
-                 temperature: float = 1.0, root_weight: float = 0.0):
+                 temperature: float = 1.0, root_weight: float = 0.0, one_step: float = 0.0):
         super().__init__()
         self.model = model
         self.vae, self.decoded, self.near_weight, self.temperature = vae, decoded, near_weight, temperature
-        self.root_weight = root_weight
+        self.root_weight, self.one_step = root_weight, one_step
 
     def forward(self, x_sdf, x_nvf, labels, generator, frozen=None, mask=None):
         m = self.model
@@ -83,13 +87,16 @@ class _LossModule(nn.Module):
         zi, i, v = flow.training_pair(z0, generator, b)
         pred = m(z.with_feats(zi), c, i, faces, quad)
         loss = (pred - v).abs().mean()
-        if self.decoded > 0:              # the sampler's first step, from its starting noise
+        if self.decoded > 0 or self.one_step > 0:     # the sampler's first step, from its starting noise
             eps = torch.randn(z0.shape, generator=generator, device=generator.device).to(z0)
             start = self.temperature * eps
             one = torch.ones_like(i)
             x0 = start - m(z.with_feats(start), c, one, faces, quad)
-            loss = loss + self.decoded * decoded_loss(self.vae, z.with_feats(m.denormalise(x0)), x_nvf,
-                                                      self.near_weight, self.root_weight)
+            if self.one_step > 0:
+                loss = loss + self.one_step * (x0 - z0).abs().mean()
+            if self.decoded > 0:
+                loss = loss + self.decoded * decoded_loss(self.vae, z.with_feats(m.denormalise(x0)), x_nvf,
+                                                          self.near_weight, self.root_weight)
         return loss
 
 
@@ -247,8 +254,9 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
         group["lr"] = cfg.get("lr", 1e-3)
     decoded = float(cfg.get("decoded", 0.0)) if frozen is not None else 0.0
     root_weight = float(cfg.get("root_weight", 0.0))
+    one_step = float(cfg.get("one_step", 0.0)) if frozen is not None else 0.0
     wrapped = _LossModule(model, frozen[1] if decoded else None, decoded, float(cfg.get("near_weight", 2.0)),
-                          float(cfg.get("temperature", 1.0)), root_weight)
+                          float(cfg.get("temperature", 1.0)), root_weight, one_step)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)
     model.train()
@@ -324,6 +332,7 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
              **({"trained_from": origin} if origin else {}),
              **({"decoded": decoded, "near_weight": float(cfg.get("near_weight", 2.0))} if decoded else {}),
              **({"root_weight": root_weight} if decoded and root_weight else {}),
+             **({"one_step": one_step} if one_step else {}),
              **({"temperature": float(cfg["temperature"])} if "temperature" in cfg else {}),
              **({"sampling_steps": int(cfg["sampling_steps"])} if "sampling_steps" in cfg else {}),
              **({"views": int(cfg["views"])} if "views" in cfg else {}),
