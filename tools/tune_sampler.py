@@ -31,19 +31,7 @@ from triflow.model.generate import load_models  # noqa: E402
 from triflow.options import RetopoOptions  # noqa: E402
 from triflow.retopo import retopo  # noqa: E402
 from triflow.training.split import DEFAULT_DATA, validation_files  # noqa: E402
-
-
-def decimated(path, Vd, Fd, n, out_dir):
-    """Blender Decimate of the dense input to ``n`` triangles, cached (unit-box coordinates
-    of the dense input, as ``tools/tune_recovery.py`` stores them)."""
-    out = os.path.join(out_dir, os.path.splitext(os.path.basename(path))[0] + ".decimate.npz")
-    if not os.path.exists(out):
-        from triflow.evaluation.peers import blender_decimate
-        Vx, Fx = blender_decimate(Vd, Fd, n)
-        os.makedirs(out_dir, exist_ok=True)
-        np.savez(out, V=Vx, F=Fx)
-    with np.load(out) as z:
-        return z["V"], z["F"]
+from tune_recovery import decimated  # noqa: E402  (tools/ is the script's own directory)
 
 
 def parse_variant(text: str) -> tuple[int, float, int]:
