@@ -206,47 +206,45 @@ def fourier(x: np.ndarray, dim: int, max_period: float = 1e4) -> np.ndarray:
 
 
 class Windows:
-    """The attention windows of a band for one window size and shift: rows grouped by
-    window (``order``; the windows numbered from the fullest down), each row's window
-    ``ws`` and slot, and ``chunks`` — ``(first window, end, rows in the first)`` — of
-    windows holding at least ¾ of their chunk's fullest, whose score matrices, padded to
-    it, stay under ``max_elems`` floats (default :data:`_SCORE_FLOATS`). A 256³ band's
-    latent windows hold 1 to 512 rows: padding them all to the fullest spent most of the
-    flow's time on empty slots."""
+    """The attention windows of a band for one window size and shift, as
+    :func:`group_windows` groups its rows."""
 
     def __init__(self, coords: np.ndarray, R: int, window: int, shift: int, max_elems: int | None = None):
         c = (coords + shift) // window
         Rw = (R + shift) // window + 1
         wid = np.unique(_keys(c, Rw), return_inverse=True)[1].reshape(-1)
-        n = len(coords)
-        counts = np.bincount(wid) if n else np.zeros(0, np.int64)
-        rank = np.argsort(-counts, kind="stable")
-        renumber = np.empty_like(rank)
-        renumber[rank] = np.arange(len(rank))
-        wid, counts = renumber[wid], counts[rank]
-        self.order = np.argsort(wid, kind="stable")
-        self.ws = wid[self.order]
-        self.nwin = len(counts)
-        self.start = np.cumsum(counts) - counts
-        self.slot = np.arange(n) - self.start[self.ws]
-        self.chunks = window_chunks(counts, max_elems)
+        self.order, self.ws, self.slot, self.start, self.chunks = group_windows(wid, max_elems)
 
 
-def window_chunks(counts: np.ndarray, max_elems: int | None = None) -> list[tuple[int, int, int]]:
-    """``[(first, end, L), …]``: windows whose row ``counts`` are sorted from the fullest
-    down, cut into runs that hold at least ¾ of their first's ``L`` rows and whose padded
-    ``L × L`` score matrices stay under ``max_elems`` floats (default
-    :data:`_SCORE_FLOATS`; a run has one at least). The torch trainer's attention
-    (:class:`.sparse.WindowAttention`) cuts the same runs."""
+def group_windows(wid: np.ndarray, max_elems: int | None = None):
+    """Rows grouped by their window ``wid (n,) int`` (ids 0…w−1), the windows numbered from the
+    fullest down: ``(order, ws, slot, start, chunks)`` — the rows in window order, each
+    ordered row's window and slot in it, each window's first ordered row (``start (w+1,)``,
+    ending with ``n``) and ``chunks``, ``[(first window, end, L), …]``: runs of windows
+    holding at least ¾ of their first's ``L`` rows whose score matrices, padded to ``L``,
+    stay under ``max_elems`` floats (default :data:`_SCORE_FLOATS`; a run has one window at
+    least). A 256³ band's latent windows hold 1 to 512 rows: padding them all to the fullest
+    spent most of the flow's time on empty slots. The numpy runtime's attention and the torch
+    trainer's (:class:`.sparse.WindowAttention`) both attend these runs."""
+    n = len(wid)
+    counts = np.bincount(wid) if n else np.zeros(0, np.int64)
+    rank = np.argsort(-counts, kind="stable")
+    renumber = np.empty_like(rank)
+    renumber[rank] = np.arange(len(rank))
+    wid, counts = renumber[wid], counts[rank]
+    order = np.argsort(wid, kind="stable")
+    ws = wid[order]
+    start = np.concatenate([np.cumsum(counts) - counts, [n]])
+    slot = np.arange(n) - start[ws]
     max_elems = max_elems or _SCORE_FLOATS
-    chunks, a, n = [], 0, len(counts)
-    while a < n:
+    chunks, a = [], 0
+    while a < len(counts):
         L = int(counts[a])
-        b = min(n, a + max(1, max_elems // (L * L)))
+        b = min(len(counts), a + max(1, max_elems // (L * L)))
         b = a + max(1, int(np.count_nonzero(counts[a:b] * 4 >= L * 3)))
         chunks.append((a, b, L))
         a = b
-    return chunks
+    return order, ws, slot, start, chunks
 
 
 def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:
@@ -257,7 +255,7 @@ def attention(w, name, x, win: Windows, heads: int) -> np.ndarray:
     out = np.empty((N, heads, d), np.float32)
     scale = np.float32(1.0 / math.sqrt(d))
     for a, b, L in win.chunks:
-        r0, r1 = win.start[a], (win.start[b] if b < win.nwin else N)
+        r0, r1 = win.start[a], win.start[b]
         ws, slot = win.ws[r0:r1] - a, win.slot[r0:r1]
         padded = np.zeros((b - a, L, 3, heads, d), np.float32)
         padded[ws, slot] = qkv[r0:r1]

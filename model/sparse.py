@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as Fn
 from torch import nn
 
-from .runtime import window_chunks
+from .runtime import group_windows
 
 
 @dataclass
@@ -165,29 +165,20 @@ class WindowAttention(nn.Module):
 
     def forward(self, x: SparseVoxels) -> SparseVoxels:
         """Windows numbered from the fullest down and attended a run of similar fullness at
-        a time (:func:`.runtime.window_chunks`, as the numpy runtime does): padding every
-        window to the fullest spent most of a 256³ latent band's time on empty slots."""
+        a time, as the numpy runtime does (:func:`.runtime.group_windows`)."""
         N, C = x.feats.shape
         w = self.window
         c = x.coords.clone()
         c[:, 1:] = (c[:, 1:] + self.shift) // w
         Rw = (x.resolution + self.shift) // w + 1
         wid = torch.unique(keys(c, Rw), return_inverse=True)[1]
-        counts = torch.bincount(wid) if N else wid.new_zeros(0)
-        rank = torch.argsort(-counts, stable=True)
-        renumber = torch.empty_like(rank)
-        renumber[rank] = torch.arange(len(rank), device=rank.device)
-        wid, counts = renumber[wid], counts[rank]
-        order = torch.argsort(wid, stable=True)
-        ws = wid[order]
-        start = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(N, device=ws.device) - start[ws]
+        order, ws, slot, start, chunks = group_windows(wid.cpu().numpy())
+        order, ws, slot = (torch.as_tensor(a, device=wid.device) for a in (order, ws, slot))
         h, d = self.heads, C // self.heads
         qkv = self.qkv(x.feats[order]).view(N, 3, h, d)
-        starts = start.tolist() + [N]
         parts = []
-        for a, b, L in window_chunks(counts.cpu().numpy()):
-            r0, r1 = starts[a], starts[b]
+        for a, b, L in chunks:
+            r0, r1 = int(start[a]), int(start[b])
             cw, cs = ws[r0:r1] - a, slot[r0:r1]
             padded = qkv.new_zeros(b - a, L, 3, h, d)
             padded[cw, cs] = qkv[r0:r1]
