@@ -93,8 +93,21 @@ CREASE_SNAP = 0.45
 CREASE_INSIDE = 0.5
 CREASE_MARKED_INSIDE = 1.0
 CREASE_MARKED_SLACK = 1.0
-#: ... where the surface fit holds it (per vertex, as the fit's detail term).
+#: ... where the surface fit holds it (per vertex, as the fit's detail term). Before the
+#: QEM the proxy's strip within CREASE_STRIP voxels of a crease becomes regions of its own,
+#: one per point a polyline needs to stay within CREASE_TOL voxels of the chain.
 CREASE_ANCHOR = 10.0
+CREASE_STRIP = 1.5
+CREASE_TOL = 1.0
+#: ... points closer than this (voxels) one: chains stop short of a corner where the
+#: input is not flat on both hands, so three chains' ends stand about a voxel from it.
+CREASE_MERGE = 3.0
+#: ... a strip vertex whose crease point stands more than this (voxels) behind its face is
+#: on the far side of a thin part, and not in the strip.
+CREASE_SIDE = 0.5
+#: ... each strip vertex's QEM quadric gains this × its area × its squared distance to the
+#: crease's line.
+CREASE_LINE = 10.0
 #: What ``faces`` and ``max_faces`` count: triangles (the networks' and the CLI's unit), or
 #: the polygons once triangle pairs are joined into quads (:mod:`~.extraction.quads`; what
 #: Blender's statistics show with the panel's *Join Triangles into Quads* on).

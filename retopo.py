@@ -137,16 +137,21 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
                         max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, anchor=o.anchor,
                         reach=o.reach)
-    best = ex = extract(sdf_e, grid, eo, progress=progress, proxy=proxy, surface=surface)
+    creases = None
+    if o.hard_edges:                 # the surface's creases, in voxels of this extraction's grid
+        creases = surface_creases(surface, o.hard_edges)
+        if surface.frame is not None and surface.frame is not sdf_e.frame:
+            creases = creases.moved(surface.frame, sdf_e.frame)
+    kw = {"progress": progress, "proxy": proxy, "surface": surface, "creases": creases}
+    best = ex = extract(sdf_e, grid, eo, **kw)
     t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
-        ex = extract(sdf_e, grid, eo.replace(tau=t), progress=progress, proxy=proxy, surface=surface)
+        ex = extract(sdf_e, grid, eo.replace(tau=t), **kw)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     if match and len(best.F) < 0.9 * faces:
-        ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), progress=progress,
-                     proxy=proxy, surface=surface)
+        ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     return best

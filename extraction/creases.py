@@ -20,13 +20,15 @@ vertices where they are (:func:`~.fit.fit_surface`'s anchor).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import TriflowError
 from ..options import (CREASE_INSIDE, CREASE_MARKED_INSIDE, CREASE_MARKED_SLACK, CREASE_MIN_LENGTH, CREASE_PROBE,
-                       CREASE_SNAP, CREASE_TURN)
+                       CREASE_LINE, CREASE_MERGE, CREASE_SIDE, CREASE_SNAP, CREASE_STRIP, CREASE_TOL,
+                       CREASE_TURN)
 from .metrics import _Edges, _face_normals, face_edges
 from .qem import move_unless_turned
 
@@ -51,6 +53,14 @@ class Creases:
     @property
     def length(self) -> float:
         return float(np.linalg.norm(self.B - self.A, axis=1).sum())
+
+    def moved(self, src, dst) -> "Creases":
+        """The same chains in the voxel units of the :class:`~.meshin.Frame` ``dst``, from
+        those of ``src`` (another grid of the same input: a uniform scale and a shift)."""
+        def f(P):
+            return dst.to_voxel(src.to_world(P.reshape(-1, 3))).reshape(P.shape)
+        return Creases(f(self.A), f(self.B), self.chain, self.t0 * (dst.scale / src.scale), self.ends,
+                       f(self.end_points), self.marked)
 
 
 def find_creases(V, F, angle: float = 30.0, *, surface=None, probe: float = CREASE_PROBE,
@@ -429,3 +439,304 @@ def _faces_out(V, tri, far, surface) -> bool:
     S = surface.V[surface.F[f[0]]]
     m = np.cross(S[1] - S[0], S[2] - S[0])
     return float(np.dot(n, m)) > np.cos(np.radians(75.0)) * np.linalg.norm(n) * np.linalg.norm(m)
+
+
+def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP, tol: float = CREASE_TOL,
+                   line: float = CREASE_LINE):
+    """``reg`` (the watershed's :class:`~.watershed.Regions` of the proxy ``Vp (n,3)``,
+    ``Fp (m,3)``, voxel units) with the proxy's strip along ``creases`` (its vertices
+    within ``strip`` voxels of a chain) cut out into regions of its own: one for each point
+    a polyline through the chain needs to stay within ``tol`` voxels of it (Douglas–Peucker,
+    its ends and junctions kept), each strip vertex in the region of the point nearest it
+    along the chain, each region's target that point. The constrained QEM then makes one
+    vertex of each on the crease, and edges between consecutive ones (their regions touch
+    along the strip): a field that puts no vertex on a crease still has its edges laid along
+    it. A strip vertex's crease point stands at most :data:`~..options.CREASE_SIDE` voxels
+    behind its face: the far face of a part thinner than the strip is left out. Each strip
+    vertex also gets ``line`` × its area × the squared distance to its
+    segment's line as a quadric (``Regions.quadrics``), so that the QEM keeps the merged
+    vertices on the crease (at a corner, where the lines meet) and, under a cap, merges
+    them along it before across it. What the strip leaves of a region stays where its root is (a region cut in two
+    gives its far piece to the regions beside it, grown from them); a region the strip
+    covers is gone.
+
+    A box's proxy (subdivided, 2.5 voxels between vertices) as one region whose root is on
+    a face: its 12 edges keep only their ends, so the box's 8 corners become regions, and
+    the region keeps that face; the other faces' insides are grown into from the corners:
+
+    >>> import trimesh
+    >>> from .watershed import Regions
+    >>> m = trimesh.creation.box((20.0, 20.0, 20.0)).subdivide().subdivide().subdivide()
+    >>> V, F = m.vertices + 16.0, m.faces
+    >>> c = find_creases(V, F)
+    >>> root = int(np.argmin(np.linalg.norm(V - [16.0, 16.0, 26.0], axis=1)))   # the top's centre
+    >>> one = Regions(np.zeros(len(V), np.int64), V[[root]], np.array([root]), np.array([-1]), 0,
+    ...               np.eye(len(V), dtype=bool)[root])
+    >>> r = crease_regions(V, F, one, c)
+    >>> r.count, sorted(set(np.abs(r.target - 16.0).ravel().tolist()))
+    (9, [0.0, 10.0])
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    from .metrics import segment_points
+    if len(creases) == 0 or len(Vp) == 0:
+        return reg
+    R = reg.count
+    dt, st, qt = _nearest_on_chains(reg.target, creases)
+    fixed = [[] for _ in range(len(creases))]
+    for r in np.flatnonzero(dt <= strip):              # the field's vertices on a crease stay its own
+        fixed[creases.chain[st[r]]].append((creases.t0[st[r]] + np.linalg.norm(qt[r] - creases.A[st[r]]), int(r)))
+    xyz, chain_T, chain_N, owner = _crease_points(creases, tol, fixed=fixed)
+    point_label = np.where(owner >= 0, owner, R + np.arange(len(xyz)))
+    target = reg.target.copy()
+    target[owner[owner >= 0]] = xyz[owner >= 0]
+    S, _ = segment_points(creases.A, creases.B, 0.5)
+    near, _ = cKDTree(S).query(Vp, k=1, distance_upper_bound=strip + 0.5)
+    cand = np.flatnonzero(np.isfinite(near))
+    d, seg, q = _nearest_on_chains(Vp[cand], creases)
+    ok = d <= strip
+    # the crease stands on or outside the proxy near it (marching cubes rounds it inwards);
+    # one behind a vertex's face is across a thin part
+    ok &= np.einsum("kj,kj->k", q - Vp[cand], _vertex_normals(Vp, Fp)[cand]) >= -CREASE_SIDE
+    cand, seg, q = cand[ok], seg[ok], q[ok]
+    ch = creases.chain[seg]
+    t = creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+    node = np.empty(len(cand), np.int64)
+    for c in np.unique(ch):
+        at = ch == c
+        T = chain_T[c]
+        node[at] = chain_N[c][np.searchsorted(0.5 * (T[:-1] + T[1:]), t[at])]
+    lab = reg.label.copy()
+    lab[cand] = point_label[node]
+    # each label keeps one connected piece: a watershed region the one holding its root
+    # (or, where the strip took it, its largest), a crease region its largest; the rest
+    # is grown into from the labels beside it
+    E = np.unique(np.sort(face_edges(Fp), axis=1), axis=0)
+    same = E[lab[E[:, 0]] == lab[E[:, 1]]]
+    g = coo_matrix((np.ones(len(same)), (same[:, 0], same[:, 1])), shape=(len(Vp), len(Vp)))
+    _, comp = connected_components(g, directed=False)
+    size = np.bincount(comp)
+    keep = np.zeros(len(size), bool)
+    kept_root = np.flatnonzero(lab[reg.root] == np.arange(R))
+    keep[comp[reg.root[kept_root]]] = True
+    order = np.lexsort((-size[comp], lab))                # by label, largest piece first
+    first = order[np.r_[True, lab[order][1:] != lab[order][:-1]]]
+    lost = np.ones(R + len(xyz), bool)
+    lost[kept_root] = False
+    keep[comp[first[lost[lab[first]]]]] = True
+    lab = np.where(keep[comp], lab, -1)
+    lab = _grow_into(lab, E)
+    out = _relabelled(Vp, dataclasses.replace(reg, target=target), lab, xyz)
+    if line > 0:
+        d = creases.B[seg] - creases.A[seg]
+        out.quadrics = _line_quadrics(len(Vp), cand, q, d / np.linalg.norm(d, axis=1, keepdims=True),
+                                      line * _vertex_areas(Vp, Fp)[cand])
+    return out
+
+
+def _vertex_normals(V, F) -> np.ndarray:
+    """``(n,3)`` unit area-weighted vertex normals."""
+    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros((len(V), 3))
+    for k in range(3):
+        np.add.at(N, F[:, k], c)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+
+
+def _vertex_areas(V, F) -> np.ndarray:
+    """``(n,)`` a third of the area of each vertex's faces."""
+    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    return np.bincount(F.reshape(-1), np.repeat(a / 3.0, 3), minlength=len(V))
+
+
+def _line_quadrics(n, v, p, d, w) -> np.ndarray:
+    """``(n,10)`` quadrics (the QEM's layout) of ``w[i]`` × the squared distance to the line
+    through ``p[i]`` along the unit ``d[i]``, at the vertices ``v``; zero elsewhere."""
+    M = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    Mp = np.einsum("kij,kj->ki", M, p)
+    q = np.stack([M[:, 0, 0], M[:, 0, 1], M[:, 0, 2], -Mp[:, 0], M[:, 1, 1], M[:, 1, 2], -Mp[:, 1],
+                  M[:, 2, 2], -Mp[:, 2], np.einsum("ki,ki->k", p, Mp)], axis=1)
+    out = np.zeros((n, 10))
+    np.add.at(out, v, q * w[:, None])
+    return out
+
+
+def _crease_points(creases: Creases, tol: float, merge: float = CREASE_MERGE, fixed=None):
+    """``(xyz (p,3), T [c], N [c], owner (p,))``: the points the chains keep and, per chain,
+    the arc lengths ``T`` of its kept points in order and their point indices ``N``.
+    ``fixed[c]``, ``[(t, region), …]``: points that chain ``c`` keeps at arc length ``t``,
+    owned by a region (``owner``; −1 for the others). The rest are what a polyline through
+    them needs to stay within ``tol`` of the chain (Douglas–Peucker) and its ends (an end
+    node once, shared by the chains meeting there). A loose end or an owned point, and the
+    points within ``merge`` voxels of it, are one, where the lines of their segments meet
+    (a chain stops short of a corner where the input is not flat on both hands)."""
+    nodes, count = np.unique(creases.ends.reshape(-1), return_counts=True)
+    loose = set(nodes[count == 1].tolist())          # ends no other chain shares
+    keys, xyz, lines, free, own, chain_T, chain_N = {}, [], [], [], [], [], []
+    for c in range(len(creases)):
+        P, T, forced, owners = _chain_polyline(creases, c, (fixed or [[]] * len(creases))[c])
+        kept = _douglas_peucker(P, tol, forced)
+        by_index = dict(zip(forced.tolist(), owners))
+        ids = []
+        for k, j in enumerate(kept):
+            key = (("end", int(creases.ends[c, 0])) if j == 0 else ("end", int(creases.ends[c, 1]))
+                   if j == len(P) - 1 else ("field", by_index[j]) if j in by_index else ("in", c, int(j)))
+            if key not in keys:
+                keys[key] = len(xyz)
+                xyz.append(P[j])
+                lines.append([])
+                free.append(key[0] == "field" or (key[0] == "end" and key[1] in loose))
+                own.append(by_index.get(j, -1))
+            own[keys[key]] = max(own[keys[key]], by_index.get(j, -1))
+            for other in (k - 1, k + 1):            # the kept segments on either hand
+                if 0 <= other < len(kept):
+                    lines[keys[key]].append(P[kept[other]] - P[j])
+            ids.append(keys[key])
+        chain_T.append(T[kept])
+        chain_N.append(np.asarray(ids, np.int64))
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    own = np.asarray(own, np.int64)
+    group = _merged(xyz, np.asarray(free, bool), merge)
+    used, group = np.unique(group, return_inverse=True)
+    out, owner = np.zeros((len(used), 3)), np.full(len(used), -1, np.int64)
+    for g in range(len(used)):
+        m = np.flatnonzero(group == g)
+        out[g] = _meeting_point(xyz, lines, m)
+        owner[g] = own[m].max()
+    return out, chain_T, [group[n] for n in chain_N], owner
+
+
+def _chain_polyline(creases: Creases, c: int, fixed):
+    """``(P (k,3), T (k,), forced, owners)``: chain ``c``'s points in order with those of
+    ``fixed`` (``[(t, region)]``) put in at their arc lengths, ``forced`` their indices."""
+    s = np.flatnonzero(creases.chain == c)
+    s = s[np.argsort(creases.t0[s])]
+    P = np.vstack([creases.A[s], creases.B[s[-1:]]])
+    L = np.linalg.norm(creases.B[s] - creases.A[s], axis=1)
+    T = np.concatenate([creases.t0[s], [creases.t0[s[-1]] + L[-1]]])
+    if not fixed:
+        return P, T, np.zeros(0, np.int64), []
+    ft = np.clip(np.array([f[0] for f in fixed]), T[0], T[-1])
+    Pf = np.stack([np.interp(ft, T, P[:, k]) for k in range(3)], axis=1)
+    allT = np.concatenate([T, ft])
+    order = np.argsort(allT, kind="stable")
+    where = np.empty(len(order), np.int64)
+    where[order] = np.arange(len(order))
+    forced = where[len(T):]
+    return np.vstack([P, Pf])[order], allT[order], forced, [f[1] for f in fixed]
+
+
+def _merged(xyz, dangling, merge: float) -> np.ndarray:
+    """``(p,)`` a group for each point: a free point (``dangling (p,) bool``: a chain's
+    loose end, which no other chain shares, or a field's vertex) and the points within
+    ``merge`` of it one (single link), unless the group would be wider than twice that.
+    Only those: the corners of a thin plate's two faces, a voxel or two apart, stay two."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    group = np.arange(len(xyz))
+    if len(xyz) < 2 or merge <= 0:
+        return group
+    pr = cKDTree(xyz).query_pairs(merge, output_type="ndarray")
+    pr = pr[dangling[pr[:, 0]] | dangling[pr[:, 1]]] if len(pr) else pr
+    g = coo_matrix((np.ones(len(pr)), (pr[:, 0], pr[:, 1])), shape=(len(xyz), len(xyz)))
+    _, comp = connected_components(g, directed=False)
+    for c in np.unique(comp[pr[:, 0]]) if len(pr) else []:
+        m = np.flatnonzero(comp == c)
+        if np.ptp(xyz[m], axis=0).max() <= 2.0 * merge:
+            group[m] = m[0]
+    return group
+
+
+def _meeting_point(xyz, lines, members) -> np.ndarray:
+    """The point nearest (least squares) the lines through ``xyz[members]`` along their
+    segments (``lines``), where they meet within the members' spread; else their mean."""
+    mean = xyz[members].mean(axis=0)
+    if len(members) == 1:
+        return xyz[members[0]]
+    M, r = np.zeros((3, 3)), np.zeros(3)
+    for i in members:
+        for d in lines[i]:
+            d = d / max(np.linalg.norm(d), 1e-12)
+            P = np.eye(3) - np.outer(d, d)
+            M += P
+            r += P @ xyz[i]
+    w = np.linalg.eigvalsh(M)
+    if w[0] < 1e-3 * max(w[-1], 1e-12):
+        return mean
+    x = np.linalg.solve(M, r)
+    return x if np.linalg.norm(x - mean) <= np.ptp(xyz[members], axis=0).max() + 1.0 else mean
+
+
+def _douglas_peucker(P, tol: float, forced=()) -> np.ndarray:
+    """Sorted indices of the points of the polyline ``P (k,3)`` that keep it within ``tol``
+    of itself (its two ends and ``forced`` always; a closed one's far point too)."""
+    keep = np.zeros(len(P), bool)
+    keep[[0, -1]] = True
+    keep[np.asarray(forced, np.int64)] = True
+    k = np.flatnonzero(keep)
+    stack = list(zip(k[:-1].tolist(), k[1:].tolist()))
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        X = P[a + 1:b]
+        ab = P[b] - P[a]
+        L2 = float(ab @ ab)
+        if L2 > 1e-18:
+            u = np.clip((X - P[a]) @ ab / L2, 0.0, 1.0)
+            dist = np.linalg.norm(X - (P[a] + u[:, None] * ab), axis=1)
+        else:                                   # a closed chain: from its one end
+            dist = np.linalg.norm(X - P[a], axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] > tol or L2 <= 1e-18:
+            keep[a + 1 + k] = True
+            stack += [(a, a + 1 + k), (a + 1 + k, b)]
+    return np.flatnonzero(keep)
+
+
+def _grow_into(lab, E) -> np.ndarray:
+    """Labels ``lab (n,)`` (−1: none) grown along the edges ``E (e,2)`` into the unlabelled
+    vertices, a ring at a time (the lowest label where two meet); a piece no label reaches
+    keeps −1."""
+    lab = lab.copy()
+    while True:
+        a, b = np.concatenate([E[:, 0], E[:, 1]]), np.concatenate([E[:, 1], E[:, 0]])
+        step = (lab[a] >= 0) & (lab[b] < 0)
+        if not step.any():
+            return lab
+        new = np.full(len(lab), np.iinfo(np.int64).max)
+        np.minimum.at(new, b[step], lab[a[step]])
+        got = new < np.iinfo(np.int64).max
+        lab[got] = new[got]
+
+
+def _relabelled(Vp, reg, lab, xyz):
+    """The :class:`~.watershed.Regions` of labels ``lab`` (``< reg.count``: the watershed's
+    regions, their targets and ids; above: the crease points ``xyz``; −1: a piece of the
+    proxy left without one, each its own region at its first vertex), renumbered densely;
+    each region's root its vertex nearest its target (a watershed region's own root where
+    it kept it)."""
+    from .watershed import Regions
+    R = reg.count
+    lab = lab.copy()
+    none = np.flatnonzero(lab < 0)
+    extra = np.zeros((0, 3))
+    if len(none):                            # unreachable pieces: a region each
+        lab[none] = R + len(xyz) + np.arange(len(none))
+        extra = Vp[none]
+    used, lab = np.unique(lab, return_inverse=True)
+    target = np.vstack([reg.target, xyz, extra])[used]
+    ids = np.concatenate([reg.ids, np.full(len(xyz) + len(extra), -1, np.int64)])[used]
+    dist = np.linalg.norm(Vp - target[lab], axis=1)
+    order = np.lexsort((dist, lab))
+    root = order[np.r_[True, lab[order][1:] != lab[order][:-1]]]
+    own = used < R
+    kept_root = reg.root[used[own]]
+    mine = lab[kept_root] == np.flatnonzero(own)
+    root[np.flatnonzero(own)[mine]] = kept_root[mine]
+    is_root = reg.is_root & (used[lab] < R) & (used[lab] == reg.label)
+    is_root[root] = True
+    return Regions(label=lab.astype(np.int64), target=target, root=root.astype(np.int64), ids=ids,
+                   unreached=reg.unreached, is_root=is_root)

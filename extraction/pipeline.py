@@ -16,6 +16,7 @@ import numpy as np
 from ..errors import TriflowError
 from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
+from .creases import crease_regions
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
 from .fit import Surface, fit_surface, input_surface
 from .meshin import Frame, check_mesh, check_resolution
@@ -84,7 +85,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
-            progress=None, proxy=None, surface=None) -> Extraction:
+            progress=None, proxy=None, surface=None, creases=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF, as ``options``
     say (:class:`~triflow.options.ExtractOptions`, checked when built).
 
@@ -97,7 +98,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     merged surface's planes exceeds it (a region that one vertex cannot stand for keeps
     several); ``fit`` moves the vertices onto ``surface`` (:func:`~.fit.fit_surface`; a
     :class:`~.fit.Surface` in voxel units of ``sdf``'s grid: the input's own triangles,
-    :func:`~.fit.input_surface`), without it onto the proxy; ``proxy`` an already computed ``proxy_parts(sdf)``
+    :func:`~.fit.input_surface`), without it onto the proxy; ``creases`` (a
+    :class:`~.creases.Creases` in the same voxel units) cut regions of their own along the
+    input's hard edges (:func:`~.creases.crease_regions`); ``proxy`` an already computed ``proxy_parts(sdf)``
     (``(Vp, Fp, specks)``, reused across LODs); ``cap_finish`` the cap's finishing
     passes (:func:`~.qem.constrained_qem`).
 
@@ -131,6 +134,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         # under a face cap the extra regions only raise the floor the cap stops at (the
         # parts left out to meet it then cost far more than the vertices bring)
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None)
+        if creases is not None:
+            reg = stage("crease regions", crease_regions, Vp, Fp, reg, creases)
     settle, trusted = _settle_weights(reg, grid, o.settle)
     Vc, Fc, src, lab, rep, back = _collapse(stage, Vp, Fp, reg, o, sdf.frame, surface, settle)
     dropped = 0
@@ -181,7 +186,8 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
     def collapse(cap, least):
         Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
-                                 max_error=o.max_error, cap_finish=o.cap_finish, settle=settle)
+                                 max_error=o.max_error, cap_finish=o.cap_finish, settle=settle,
+                                 quadrics=reg.quadrics)
         return (*stage("cleanup", clean_mesh, Vq, Fq), lab, rep)
 
     cap, least = scaled(o.max_faces), scaled(o.min_faces)

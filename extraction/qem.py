@@ -33,6 +33,8 @@ surface most — error-driven vertices for a budget the field alone does not fil
 ``max_error`` (voxel²) refuses region-phase collapses that cost more (their merged
 faces' mean squared distance to the new vertex): a region whose one vertex cannot stand
 for its surface within it keeps several, which the cap phase then chooses among.
+``quadrics`` (n,10), added to the vertices' own, hold some of them to more than their
+faces' planes (the lines of the input's creases, :func:`~.creases.crease_regions`).
 ``max_faces`` continues after the region phase with least-cost collapses across
 regions (cost by the summed quadrics, so large flat areas go first) down to the cap
 or until no valid collapse is left (the topological floor); the report says which.
@@ -76,7 +78,8 @@ class QEMReport:
 def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1, relax_length: float = 1.0,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
-                    cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True):
+                    cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True,
+                    quadrics=None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -102,9 +105,12 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     stats = np.zeros(PASSES_CAP + 1, np.int64)
     # each region's own area, on the proxy as given (the collapses below rewrite V, F, label)
     own = _region_areas(V, F, label, len(target)) if np.any(np.asarray(settle) > 0) else None
+    extra = np.zeros((0, 10)) if quadrics is None else np.ascontiguousarray(quadrics, np.float64)
+    if len(extra) not in (0, len(V)):
+        raise ValueError(f"quadrics must be ({len(V)}, 10), got {extra.shape}")
     falive, valive, Q, A = _run(V, F, label, target, root, float(lambda_t), float(relax_length), cap,
                                 least, float(max_error), int(max_passes), float(flip_cos),
-                                np.nan if cap_finish is None else float(cap_finish), stats)
+                                np.nan if cap_finish is None else float(cap_finish), stats, extra)
     Fo = F[falive]
     settled = np.zeros(len(V), bool)
     if own is not None:
@@ -486,12 +492,15 @@ def _repush(u, F, refs, vstart, vcount, pushed, mark, V, Q, A, label, target, ro
 
 @nb.njit(cache=True)
 def _run(V, F, label, target, root, lam, relax, cap, least, max_error, max_passes, flip_cos, finish_cos,
-         stats):  # pragma: no cover - numba
+         stats, extra):  # pragma: no cover - numba
     """The region phase, then (under a cap) the cap phase; each runs passes of cheapest-
     first collapses until one finds none (then its finishing passes, module doc). ``V``,
-    ``F``, ``label`` and ``root`` are updated in place; returns ``falive, valive``."""
+    ``F``, ``label`` and ``root`` are updated in place; ``extra`` (n,10) or (0,10):
+    quadrics added to the vertices' own. Returns ``falive, valive``."""
     n = V.shape[0]
     Q, A, N = _plane_quadrics(V, F)
+    if extra.shape[0] == n:
+        Q += extra
     falive = np.ones(F.shape[0], np.bool_)
     vcount, vstart, refs, top, valive = _face_refs(F, n)
     rcount = np.zeros(target.shape[0], np.int64)

@@ -41,6 +41,7 @@ class Regions:
     ids: np.ndarray        # (r,) int64
     unreached: int         # regions seeded for vertices no root reached
     is_root: np.ndarray    # (n,) bool, root vertices (incl. those seeded for unreached parts)
+    quadrics: np.ndarray | None = None   # (n,10) added to the QEM's plane quadrics (crease lines)
 
     @property
     def count(self) -> int:

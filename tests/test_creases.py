@@ -68,10 +68,50 @@ def test_a_flip_lays_the_edge_along_the_ridge():
     assert (N[:, 2] > 0).all()                                 # both still face up
 
 
+def test_crease_regions_put_the_boxs_edges_into_a_field_that_cuts_across_them():
+    """At 32³, a box's proxy with the exact field of an octahedron whose vertices are the
+    box's face centres: the extraction is that octahedron (6 vertices, 8 faces), none of
+    its edges on the box's; with the box's creases cut into regions of their own, the 8
+    corners join the 6, and every edge of the box is an edge of the result."""
+    from triflow.extraction.field import NVFGrid
+    from triflow.extraction.nvf import mesh_nvf
+    from triflow.extraction.pipeline import extract
+    from triflow.extraction.sdf import voxel_sdf
+    box = trimesh.creation.box((2.0, 2.0, 2.0))
+    octa = trimesh.Trimesh(
+        np.vstack([np.eye(3), -np.eye(3)]), [[0, 1, 2], [1, 3, 2], [3, 4, 2], [4, 0, 2],
+                                            [1, 0, 5], [3, 1, 5], [4, 3, 5], [0, 4, 5]])
+    sdf = voxel_sdf(box.vertices, box.faces, 32)
+    fr = sdf.frame
+    t, vid = mesh_nvf(fr.to_voxel(octa.vertices), octa.faces, sdf.centres())
+    grid = NVFGrid(sdf.coords, t, fr, vid)
+    m = box.subdivide().subdivide()
+    creases = find_creases(fr.to_voxel(m.vertices), m.faces)
+    assert len(creases) == 12
+    vox = 1.0 / fr.scale
+    plain = extract(sdf, grid)
+    assert (len(plain.V), len(plain.F)) == (6, 8)
+    assert metrics.sharp_edge_share(box.vertices, box.faces, plain.V, plain.F, vox) < 0.05
+    ex = extract(sdf, grid, creases=creases)
+    assert len(ex.V) == 14 and metrics.edge_stats(ex.F)["nonmanifold_edge_ratio"] == 0.0
+    assert metrics.sharp_edge_share(box.vertices, box.faces, ex.V, ex.F, vox) > 0.99
+
+
+def test_creases_move_between_grids():
+    m = trimesh.creation.box((2.0, 2.0, 2.0)).subdivide()
+    a, b = Frame.fit(m.vertices, 64), Frame.fit(m.vertices, 256)
+    c = find_creases(a.to_voxel(m.vertices), m.faces)
+    d = c.moved(a, b)
+    r = b.scale / a.scale
+    assert d.length == pytest.approx(r * c.length) and np.allclose(d.t0, r * c.t0)
+    assert np.allclose(d.moved(b, a).A, c.A) and np.allclose(b.to_world(d.end_points), a.to_world(c.end_points))
+
+
 def test_the_helmets_rim_is_followed():
     """An artist's helmet (306 triangles) subdivided flat to 20k, at its own count: the
     bundled networks' result follows < 25 % of its hard edges' length within 1 voxel; with
-    hard edges at 30°, > 40 %, at about the same distance to it (within 10 %)."""
+    hard edges at 30°, > 55 % (measured 0.12 and 0.64), at about the same distance to it
+    (within 10 %)."""
     Va, Fa = read_mesh(str(HELMET))
     m = trimesh.Trimesh(Va, Fa, process=False)
     while len(m.faces) < 20000:
@@ -83,7 +123,7 @@ def test_the_helmets_rim_is_followed():
         assert len(r.F) <= len(Fa) and metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0.0
         out.append((metrics.sharp_edge_share(Va, Fa, r.V, r.F, vox), metrics.chamfer_hausdorff(r.V, r.F, Va, Fa)[0]))
     (share0, d0), (share1, d1) = out
-    assert share0 < 0.25 and share1 > 0.4 and d1 < 1.1 * d0
+    assert share0 < 0.25 and share1 > 0.55 and d1 < 1.1 * d0
 
 
 def test_hard_edges_is_checked_and_on_the_command_line(tmp_path):
