@@ -12,7 +12,10 @@ coordinate pyramid of the input), so they never invent voxels.
   also sees the band's SDF (``sdf (N,)`` in voxels, on the fine rows): a small
   encoder of it adds skip features at every level (a U-Net), so the free geometry —
   the closest-point vector, normals, curvature — need not pass through the latent,
-  which is left with where the artist put the vertices.
+  which is left with where the artist put the vertices. ``latent_drop`` (training only):
+  the share of batch items whose latent is replaced by zeros, so that the decoder also
+  learns the field the geometry alone gives (its conditional mean) and a latent that
+  carries nothing (``z = 0``) decodes to that instead of noise.
 """
 
 from __future__ import annotations
@@ -141,10 +144,12 @@ class SDFAutoencoder(nn.Module):
 @register
 class NVFVAE(nn.Module):
     def __init__(self, widths=(16, 32, 48), latent_channels: int = 8, kl_weight: float = 1e-3,
-                 geometry: bool = False):
+                 geometry: bool = False, latent_drop: float = 0.0):
         super().__init__()
+        if latent_drop and not geometry:
+            raise ValueError("latent_drop needs geometry=True: without the SDF a dropped latent decodes to nothing")
         self.levels = len(widths) - 1
-        self.kl_weight = kl_weight
+        self.kl_weight, self.latent_drop = kl_weight, float(latent_drop)
         self.enc = _Encoder(5, widths, 2 * latent_channels)    # (d, s, sdf) → (mean, logvar)
         self.dec = _Decoder(latent_channels, widths, 4)        # → (d, s)
         self.geo = _Skips(widths) if geometry else None
@@ -180,8 +185,12 @@ class NVFVAE(nn.Module):
         bool`` (a crop's core) or all, plus the KL term over every latent row."""
         mean, logvar, h, pyr = self.encode(x)
         eps = torch.randn(mean.shape, generator=generator, device=generator.device).to(mean)
-        z = h.with_feats(mean + (0.5 * logvar).exp() * eps)
-        d, s = self.decode(z, pyr, x.feats[:, 4])
+        z = mean + (0.5 * logvar).exp() * eps
+        if self.latent_drop > 0:
+            b = h.coords[:, 0]
+            keep = torch.rand(int(b.max()) + 1, generator=generator, device=generator.device).to(z.device)
+            z = z * (keep >= self.latent_drop).to(z)[b][:, None]
+        d, s = self.decode(h.with_feats(z), pyr, x.feats[:, 4])
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1.0 - logvar).sum(1).mean()
         if mask is not None:
             d, s, x = d[mask], s[mask], x.with_feats(x.feats[mask])

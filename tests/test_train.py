@@ -84,6 +84,34 @@ def test_loss_falls_and_training_resumes(tmp_path):
     assert cfg4["steps"] == 39 and cfg4["trained_from"] == f"{tmp_path / 'out'}/ae at 37 steps ({tmp_path / 'out'}/ae at 35 steps)"
 
 
+def test_a_geometry_decoder_continues_a_plain_vae_and_learns_without_its_latent(tmp_path):
+    """A decoder that sees the SDF starts from a plain VAE's weights (its geometry path
+    fresh, named in ``trained_from``); with ``latent_drop`` a dropped item's field comes
+    from the geometry alone: its reconstruction does not reach the encoder."""
+    from triflow.model.nets import NVFVAE
+    pack = _pack(tmp_path)
+    train(_cfg(tmp_path, pack, 10, name="vae", model="NVFVAE"))
+    a = {"widths": [8, 16, 16], "latent_channels": 4, "geometry": True, "latent_drop": 0.5}
+    r = train({**_cfg(tmp_path, pack, 16, name="vae", model="NVFVAE", args=a), "out": str(tmp_path / "geo"),
+               "init": [str(tmp_path / "out"), "vae"]})
+    assert r["step"] == 16 and len(r["losses"]) == 6 and all(v == v for v in r["losses"])
+    model, cfg = weights.load(str(tmp_path / "geo"), "vae")
+    assert cfg["trained_from"] == f"{tmp_path / 'out'}/vae at 10 steps; new: geo"
+    assert model.geo is not None and model.latent_drop == 0.5
+    plain, _ = weights.load(str(tmp_path / "out"), "vae")
+    for k, v in plain.state_dict().items():                    # the init's weights, trained on
+        assert model.state_dict()[k].shape == v.shape
+    x_sdf, x_nvf, _ = batch(data.materialise(pack, 32, str(tmp_path / "cache"), None)[0], [0, 1], "NVFVAE", 32)
+    for drop, reaches in ((1.0, False), (0.0, True)):
+        m = NVFVAE(**{**a, "latent_drop": drop, "kl_weight": 0.0})
+        rec = m.loss(x_nvf, torch.Generator().manual_seed(0))[1]
+        rec.backward()
+        g = sum(float(p.grad.abs().sum()) for p in m.enc.parameters() if p.grad is not None)
+        assert (g > 0) == reaches, (drop, g)
+    with pytest.raises(ValueError, match="latent_drop needs geometry=True"):
+        NVFVAE(latent_drop=0.3)
+
+
 def test_the_flow_trains_on_latent_files_encoded_once(tmp_path, capsys):
     """Latents encoded to disk once (as for 256³ bands) are the frozen encoders' own to
     float16, are kept by a second run and encoded again for other encoders, and the flow

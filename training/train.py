@@ -133,6 +133,16 @@ def decoded_loss(vae, z: SparseVoxels, x_nvf: SparseVoxels, near_weight: float =
     return loss
 
 
+def _load_init(model, state) -> list[str]:
+    """Load the init weights ``state`` into ``model``; modules the init lacks (a decoder's
+    new geometry path, ``geo``) keep their fresh weights. Returns those modules' names;
+    a weight the model has no place for, or of another shape, is an error."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected:
+        raise ValueError(f"the init holds weights this model lacks: {unexpected[:3]}")
+    return sorted({k.split(".")[0] for k in missing})
+
+
 def _latent_batch(cache, indices, device):
     zs, cs, coords = [], [], []
     for b, i in enumerate(indices):
@@ -246,10 +256,11 @@ def train(cfg: dict, rank: int = 0, world: int = 1) -> dict:
             state = prev.state_dict()
             if frozen is not None:      # the latents' statistics are those measured here
                 state = {**state, "latent_mean": model.latent_mean, "latent_std": model.latent_std}
-            model.load_state_dict(state)
+            new = _load_init(model, state)
             step, seconds = int(meta.get("steps", 0)), float(meta.get("train_seconds", 0.0))
             origin = f"{init[0]}/{init[1]} at {step} steps" + (f" ({meta['trained_from']})"
                                                               if meta.get("trained_from") else "")
+            origin += f"; new: {', '.join(new)}" if new else ""
     for group in opt.param_groups:              # the config's rate, also after a resume
         group["lr"] = cfg.get("lr", 1e-3)
     decoded = float(cfg.get("decoded", 0.0)) if frozen is not None else 0.0
