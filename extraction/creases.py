@@ -512,7 +512,7 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     # each label keeps one connected piece: a watershed region the one holding its root
     # (or, where the strip took it, its largest), a crease region its largest; the rest
     # is grown into from the labels beside it
-    E = np.unique(np.sort(face_edges(Fp), axis=1), axis=0)
+    E = face_edges(Fp)                           # each edge twice (either way): no matter here
     same = E[lab[E[:, 0]] == lab[E[:, 1]]]
     g = coo_matrix((np.ones(len(same)), (same[:, 0], same[:, 1])), shape=(len(Vp), len(Vp)))
     _, comp = connected_components(g, directed=False)
@@ -701,8 +701,9 @@ def _grow_into(lab, E) -> np.ndarray:
     vertices, a ring at a time (the lowest label where two meet); a piece no label reaches
     keeps −1."""
     lab = lab.copy()
+    E = E[(lab[E[:, 0]] < 0) | (lab[E[:, 1]] < 0)]      # only edges at what is still to reach
+    a, b = np.concatenate([E[:, 0], E[:, 1]]), np.concatenate([E[:, 1], E[:, 0]])
     while True:
-        a, b = np.concatenate([E[:, 0], E[:, 1]]), np.concatenate([E[:, 1], E[:, 0]])
         step = (lab[a] >= 0) & (lab[b] < 0)
         if not step.any():
             return lab
@@ -726,7 +727,8 @@ def _relabelled(Vp, reg, lab, xyz):
     if len(none):                            # unreachable pieces: a region each
         lab[none] = R + len(xyz) + np.arange(len(none))
         extra = Vp[none]
-    used, lab = np.unique(lab, return_inverse=True)
+    used = np.flatnonzero(np.bincount(lab))
+    lab = (np.cumsum(np.bincount(lab) > 0) - 1)[lab]
     target = np.vstack([reg.target, xyz, extra])[used]
     ids = np.concatenate([reg.ids, np.full(len(xyz) + len(extra), -1, np.int64)])[used]
     dist = np.linalg.norm(Vp - target[lab], axis=1)
