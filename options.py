@@ -105,6 +105,8 @@ CREASE_MERGE = 3.0
 #: ... a strip vertex whose crease point stands more than this (voxels) behind its face is
 #: on the far side of a thin part, and not in the strip.
 CREASE_SIDE = 0.5
+#: ... only chains at least this long (voxels) get regions (the snap still takes the shorter).
+CREASE_REGION_LENGTH = 8.0
 #: ... each strip vertex's QEM quadric gains this × its area × its squared distance to the
 #: crease's line.
 CREASE_LINE = 10.0

@@ -27,8 +27,8 @@ import numpy as np
 
 from ..errors import TriflowError
 from ..options import (CREASE_INSIDE, CREASE_MARKED_INSIDE, CREASE_MARKED_SLACK, CREASE_MIN_LENGTH, CREASE_PROBE,
-                       CREASE_LINE, CREASE_MERGE, CREASE_SIDE, CREASE_SNAP, CREASE_STRIP, CREASE_TOL,
-                       CREASE_TURN)
+                       CREASE_LINE, CREASE_MERGE, CREASE_REGION_LENGTH, CREASE_SIDE, CREASE_SNAP, CREASE_STRIP,
+                       CREASE_TOL, CREASE_TURN)
 from .metrics import _Edges, _face_normals, face_edges
 from .qem import move_unless_turned
 
@@ -442,7 +442,7 @@ def _faces_out(V, tri, far, surface) -> bool:
 
 
 def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP, tol: float = CREASE_TOL,
-                   line: float = CREASE_LINE):
+                   line: float = CREASE_LINE, min_length: float = CREASE_REGION_LENGTH):
     """``reg`` (the watershed's :class:`~.watershed.Regions` of the proxy ``Vp (n,3)``,
     ``Fp (m,3)``, voxel units) with the proxy's strip along ``creases`` (its vertices
     within ``strip`` voxels of a chain) cut out into regions of its own: one for each point
@@ -480,6 +480,7 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
     from .metrics import segment_points
+    creases = _long_chains(creases, min_length)
     if len(creases) == 0 or len(Vp) == 0:
         return reg
     R = reg.count
@@ -560,6 +561,19 @@ def _line_quadrics(n, v, p, d, w) -> np.ndarray:
     out = np.zeros((n, 10))
     np.add.at(out, v, q * w[:, None])
     return out
+
+
+def _long_chains(creases: Creases, min_length: float) -> Creases:
+    """The chains of ``creases`` at least ``min_length`` long, renumbered."""
+    length = _chain_lengths(creases)
+    keep = np.flatnonzero(length >= min_length)
+    if len(keep) == len(creases):
+        return creases
+    new = np.full(len(creases), -1, np.int64)
+    new[keep] = np.arange(len(keep))
+    s = np.flatnonzero(new[creases.chain] >= 0)
+    return Creases(creases.A[s], creases.B[s], new[creases.chain[s]], creases.t0[s], creases.ends[keep],
+                   creases.end_points[keep], None if creases.marked is None else creases.marked[s])
 
 
 def _crease_points(creases: Creases, tol: float, merge: float = CREASE_MERGE, fixed=None):
