@@ -531,8 +531,9 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     out = _relabelled(Vp, dataclasses.replace(reg, target=target), lab, xyz)
     if line > 0:
         d = creases.B[seg] - creases.A[seg]
-        out.quadrics = _line_quadrics(len(Vp), cand, q, d / np.linalg.norm(d, axis=1, keepdims=True),
-                                      line * _vertex_areas(Vp, Fp)[cand])
+        L = np.linalg.norm(d, axis=1, keepdims=True)
+        w = np.where(L[:, 0] > 1e-9, line * _vertex_areas(Vp, Fp)[cand], 0.0)   # a zero-length segment: no line
+        out.quadrics = _line_quadrics(len(Vp), cand, q, d / np.maximum(L, 1e-9), w)
     return out
 
 
