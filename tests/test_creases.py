@@ -95,6 +95,9 @@ def test_crease_regions_put_the_boxs_edges_into_a_field_that_cuts_across_them():
     ex = extract(sdf, grid, creases=creases)
     assert len(ex.V) == 14 and metrics.edge_stats(ex.F)["nonmanifold_edge_ratio"] == 0.0
     assert metrics.sharp_edge_share(box.vertices, box.faces, ex.V, ex.F, vox) > 0.99
+    from triflow.extraction.qem import constrained_qem
+    with pytest.raises(ValueError, match=r"quadrics must be \(8, 10\), got \(3, 10\)"):
+        constrained_qem(box.vertices, box.faces, np.arange(8), box.vertices, quadrics=np.zeros((3, 10)))
 
 
 def test_creases_move_between_grids():
