@@ -163,8 +163,8 @@ def _followed(V, F, A, B, within):
 
 def test_marked_edges_are_followed_on_a_smooth_sphere():
     """A sphere's ring near its equator marked (no angle there at all), 600 faces: the result
-    follows < 30 % of it within one 256³ voxel without the marks, > 60 % with them (measured
-    0.18 and 0.79), at most 25 % farther from the sphere."""
+    follows < 30 % of it within one 256³ voxel without the marks, > 90 % with them (measured
+    0.19 and 1.00), at most 25 % farther from the sphere."""
     V, F, ring = _sphere_and_equator()
     vox = np.ptp(V, axis=0).max() / 256
     out = []
@@ -172,6 +172,6 @@ def test_marked_edges_are_followed_on_a_smooth_sphere():
         r = retopo(V, F, RetopoOptions.budget(600, hard_edges=30.0), marked=marked)
         out.append((_followed(r.V, r.F, V[ring[:, 0]], V[ring[:, 1]], vox), metrics.chamfer_hausdorff(r.V, r.F, V, F)[0]))
     (s0, d0), (s1, d1) = out
-    assert s0 < 0.3 and s1 > 0.6 and d1 < 1.25 * d0
+    assert s0 < 0.3 and s1 > 0.9 and d1 < 1.25 * d0
     with pytest.raises(TriflowError, match=r"marked edges must be \(k,2\) integer vertex pairs in \[0, 4\)"):
         retopo(V[:4], [[0, 1, 2], [0, 2, 3]], RetopoOptions(), marked=[[0, 9]])
