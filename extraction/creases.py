@@ -453,12 +453,13 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     along the strip): a field that puts no vertex on a crease still has its edges laid along
     it. A strip vertex's crease point stands at most :data:`~..options.CREASE_SIDE` voxels
     behind its face: the far face of a part thinner than the strip is left out. Each strip
-    vertex also gets ``line`` × its area × the squared distance to its
-    segment's line as a quadric (``Regions.quadrics``), so that the QEM keeps the merged
-    vertices on the crease (at a corner, where the lines meet) and, under a cap, merges
-    them along it before across it. What the strip leaves of a region stays where its root is (a region cut in two
-    gives its far piece to the regions beside it, grown from them); a region the strip
-    covers is gone.
+    vertex also gets ``line`` × its area × the squared distance to its segment's line as a
+    quadric (``Regions.quadrics``), so that the QEM keeps the merged vertices on the crease (at
+    a corner, where the lines meet) and, under a cap, merges them along it before across it.
+    What the strip leaves of a region stays where its root is (a region cut in two gives its
+    far piece to the regions beside it, grown from them; one whose root the strip took keeps
+    its largest piece); a region the strip covers is gone. Only chains at least
+    ``min_length`` voxels long count.
 
     A box's proxy (subdivided, 2.5 voxels between vertices) as one region whose root is on
     a face: its 12 edges keep only their ends, so the box's 8 corners become regions, and
@@ -476,58 +477,25 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     >>> r.count, sorted(set(np.abs(r.target - 16.0).ravel().tolist()))
     (9, [0.0, 10.0])
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-    from .metrics import segment_points
     creases = _long_chains(creases, min_length)
     if len(creases) == 0 or len(Vp) == 0:
         return reg
     R = reg.count
-    dt, st, qt = _nearest_on_chains(reg.target, creases)
-    fixed = [[] for _ in range(len(creases))]
-    for r in np.flatnonzero(dt <= strip):              # the field's vertices on a crease stay its own
-        fixed[creases.chain[st[r]]].append((creases.t0[st[r]] + np.linalg.norm(qt[r] - creases.A[st[r]]), int(r)))
-    xyz, chain_T, chain_N, owner = _crease_points(creases, tol, fixed=fixed)
+    xyz, chain_T, chain_N, owner = _crease_points(creases, tol, fixed=_field_points(reg, creases, strip))
     point_label = np.where(owner >= 0, owner, R + np.arange(len(xyz)))
     target = reg.target.copy()
     target[owner[owner >= 0]] = xyz[owner >= 0]
-    S, _ = segment_points(creases.A, creases.B, 0.5)
-    near, _ = cKDTree(S).query(Vp, k=1, distance_upper_bound=strip + 0.5)
-    cand = np.flatnonzero(np.isfinite(near))
-    d, seg, q = _nearest_on_chains(Vp[cand], creases)
-    ok = d <= strip
-    # the crease stands on or outside the proxy near it (marching cubes rounds it inwards);
-    # one behind a vertex's face is across a thin part
-    ok &= np.einsum("kj,kj->k", q - Vp[cand], _vertex_normals(Vp, Fp)[cand]) >= -CREASE_SIDE
-    cand, seg, q = cand[ok], seg[ok], q[ok]
+    cand, seg, q, t = _strip(Vp, Fp, creases, strip)
     ch = creases.chain[seg]
-    t = creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
     node = np.empty(len(cand), np.int64)
-    for c in np.unique(ch):
+    for c in np.unique(ch):                          # the chain's kept point nearest along it
         at = ch == c
         T = chain_T[c]
         node[at] = chain_N[c][np.searchsorted(0.5 * (T[:-1] + T[1:]), t[at])]
     lab = reg.label.copy()
     lab[cand] = point_label[node]
-    # each label keeps one connected piece: a watershed region the one holding its root
-    # (or, where the strip took it, its largest), a crease region its largest; the rest
-    # is grown into from the labels beside it
     E = face_edges(Fp)                           # each edge twice (either way): no matter here
-    same = E[lab[E[:, 0]] == lab[E[:, 1]]]
-    g = coo_matrix((np.ones(len(same)), (same[:, 0], same[:, 1])), shape=(len(Vp), len(Vp)))
-    _, comp = connected_components(g, directed=False)
-    size = np.bincount(comp)
-    keep = np.zeros(len(size), bool)
-    kept_root = np.flatnonzero(lab[reg.root] == np.arange(R))
-    keep[comp[reg.root[kept_root]]] = True
-    order = np.lexsort((-size[comp], lab))                # by label, largest piece first
-    first = order[np.r_[True, lab[order][1:] != lab[order][:-1]]]
-    lost = np.ones(R + len(xyz), bool)
-    lost[kept_root] = False
-    keep[comp[first[lost[lab[first]]]]] = True
-    lab = np.where(keep[comp], lab, -1)
-    lab = _grow_into(lab, E)
+    lab = _grow_into(_one_piece(lab, reg, E, R + len(xyz)), E)
     out = _relabelled(Vp, dataclasses.replace(reg, target=target), lab, xyz)
     if line > 0:
         d = creases.B[seg] - creases.A[seg]
@@ -535,6 +503,55 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
         w = np.where(L[:, 0] > 1e-9, line * _vertex_areas(Vp, Fp)[cand], 0.0)   # a zero-length segment: no line
         out.quadrics = _line_quadrics(len(Vp), cand, q, d / np.maximum(L, 1e-9), w)
     return out
+
+
+def _field_points(reg, creases: Creases, strip: float) -> list:
+    """``[[(t, region), …] per chain]``: the regions of ``reg`` whose target lies within
+    ``strip`` of a chain, at the arc length of its nearest point there (the field's vertices
+    on a crease stay its own)."""
+    d, seg, q = _nearest_on_chains(reg.target, creases)
+    fixed = [[] for _ in range(len(creases))]
+    for r in np.flatnonzero(d <= strip):
+        fixed[creases.chain[seg[r]]].append((creases.t0[seg[r]] + np.linalg.norm(q[r] - creases.A[seg[r]]), int(r)))
+    return fixed
+
+
+def _strip(Vp, Fp, creases: Creases, strip: float):
+    """``(v, seg, q, t)``: the proxy vertices within ``strip`` of a chain, on its side (their
+    crease point at most :data:`~..options.CREASE_SIDE` behind their face), each one's
+    nearest segment, point on it and arc length there along its chain."""
+    from scipy.spatial import cKDTree
+    from .metrics import segment_points
+    S, _ = segment_points(creases.A, creases.B, 0.5)
+    near, _ = cKDTree(S).query(Vp, k=1, distance_upper_bound=strip + 0.5)
+    v = np.flatnonzero(np.isfinite(near))
+    d, seg, q = _nearest_on_chains(Vp[v], creases)
+    # the crease stands on or outside the proxy near it (marching cubes rounds it inwards);
+    # one behind a vertex's face is across a thin part
+    ok = (d <= strip) & (np.einsum("kj,kj->k", q - Vp[v], _vertex_normals(Vp, Fp)[v]) >= -CREASE_SIDE)
+    v, seg, q = v[ok], seg[ok], q[ok]
+    return v, seg, q, creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+
+
+def _one_piece(lab, reg, E, n_labels) -> np.ndarray:
+    """Labels ``lab (n,)`` with each label kept on one connected piece (along the edges
+    ``E``), the rest −1: a watershed region of ``reg`` the piece holding its root (where the
+    strip took that, its largest), a crease region its largest."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    same = E[lab[E[:, 0]] == lab[E[:, 1]]]
+    g = coo_matrix((np.ones(len(same)), (same[:, 0], same[:, 1])), shape=(len(lab), len(lab)))
+    _, comp = connected_components(g, directed=False)
+    size = np.bincount(comp)
+    keep = np.zeros(len(size), bool)
+    kept_root = np.flatnonzero(lab[reg.root] == np.arange(reg.count))
+    keep[comp[reg.root[kept_root]]] = True
+    order = np.lexsort((-size[comp], lab))                # by label, largest piece first
+    first = order[np.r_[True, lab[order][1:] != lab[order][:-1]]]
+    lost = np.ones(n_labels, bool)
+    lost[kept_root] = False
+    keep[comp[first[lost[lab[first]]]]] = True
+    return np.where(keep[comp], lab, -1)
 
 
 def _vertex_normals(V, F) -> np.ndarray:
