@@ -282,7 +282,7 @@ def _snap_points(V, used, creases: Creases, radius, h):
     free = np.setdiff1d(used, [r[0] for r in out]).astype(np.int64)
     d, seg, q = _nearest_on_chains(V[free], creases)
     ch = creases.chain[seg]
-    t = creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+    t = _arc_length(creases, seg, q)
     user = np.zeros(len(seg), bool) if creases.marked is None else creases.marked[seg]
     inside = np.where(user, CREASE_MARKED_INSIDE, CREASE_INSIDE)
     for i in np.argsort(d, kind="stable"):
@@ -347,6 +347,11 @@ def _nearest_on_chains(P, creases: Creases):
         better = dist < best_d
         best_d[better], best_s[better], best_q[better] = dist[better], sg[better], q[better]
     return best_d, best_s, best_q
+
+
+def _arc_length(creases: Creases, seg, q) -> np.ndarray:
+    """``(k,)`` the arc length along its chain of each point ``q (k,3)`` on segment ``seg``."""
+    return creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
 
 
 def _chain_lengths(creases: Creases) -> np.ndarray:
@@ -485,7 +490,8 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     point_label = np.where(owner >= 0, owner, R + np.arange(len(xyz)))
     target = reg.target.copy()
     target[owner[owner >= 0]] = xyz[owner >= 0]
-    cand, seg, q, t = _strip(Vp, Fp, creases, strip)
+    normals, areas = _vertex_normals_areas(Vp, Fp)
+    cand, seg, q, t = _strip(Vp, normals, creases, strip)
     ch = creases.chain[seg]
     node = np.empty(len(cand), np.int64)
     for c in np.unique(ch):                          # the chain's kept point nearest along it
@@ -500,7 +506,7 @@ def crease_regions(Vp, Fp, reg, creases: Creases, *, strip: float = CREASE_STRIP
     if line > 0:
         d = creases.B[seg] - creases.A[seg]
         L = np.linalg.norm(d, axis=1, keepdims=True)
-        w = np.where(L[:, 0] > 1e-9, line * _vertex_areas(Vp, Fp)[cand], 0.0)   # a zero-length segment: no line
+        w = np.where(L[:, 0] > 1e-9, line * areas[cand], 0.0)   # a zero-length segment: no line
         out.quadrics = _line_quadrics(len(Vp), cand, q, d / np.maximum(L, 1e-9), w)
     return out
 
@@ -510,16 +516,17 @@ def _field_points(reg, creases: Creases, strip: float) -> list:
     ``strip`` of a chain, at the arc length of its nearest point there (the field's vertices
     on a crease stay its own)."""
     d, seg, q = _nearest_on_chains(reg.target, creases)
+    near = np.flatnonzero(d <= strip)
     fixed = [[] for _ in range(len(creases))]
-    for r in np.flatnonzero(d <= strip):
-        fixed[creases.chain[seg[r]]].append((creases.t0[seg[r]] + np.linalg.norm(q[r] - creases.A[seg[r]]), int(r)))
+    for r, t in zip(near.tolist(), _arc_length(creases, seg[near], q[near]).tolist()):
+        fixed[creases.chain[seg[r]]].append((t, r))
     return fixed
 
 
-def _strip(Vp, Fp, creases: Creases, strip: float):
+def _strip(Vp, normals, creases: Creases, strip: float):
     """``(v, seg, q, t)``: the proxy vertices within ``strip`` of a chain, on its side (their
-    crease point at most :data:`~..options.CREASE_SIDE` behind their face), each one's
-    nearest segment, point on it and arc length there along its chain."""
+    crease point at most :data:`~..options.CREASE_SIDE` behind their face, ``normals (n,3)``),
+    each one's nearest segment, point on it and arc length there along its chain."""
     from scipy.spatial import cKDTree
     from .metrics import segment_points
     S, _ = segment_points(creases.A, creases.B, 0.5)
@@ -528,9 +535,9 @@ def _strip(Vp, Fp, creases: Creases, strip: float):
     d, seg, q = _nearest_on_chains(Vp[v], creases)
     # the crease stands on or outside the proxy near it (marching cubes rounds it inwards);
     # one behind a vertex's face is across a thin part
-    ok = (d <= strip) & (np.einsum("kj,kj->k", q - Vp[v], _vertex_normals(Vp, Fp)[v]) >= -CREASE_SIDE)
+    ok = (d <= strip) & (np.einsum("kj,kj->k", q - Vp[v], normals[v]) >= -CREASE_SIDE)
     v, seg, q = v[ok], seg[ok], q[ok]
-    return v, seg, q, creases.t0[seg] + np.linalg.norm(q - creases.A[seg], axis=1)
+    return v, seg, q, _arc_length(creases, seg, q)
 
 
 def _one_piece(lab, reg, E, n_labels) -> np.ndarray:
@@ -554,19 +561,15 @@ def _one_piece(lab, reg, E, n_labels) -> np.ndarray:
     return np.where(keep[comp], lab, -1)
 
 
-def _vertex_normals(V, F) -> np.ndarray:
-    """``(n,3)`` unit area-weighted vertex normals."""
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+def _vertex_normals_areas(V, F):
+    """``(N (n,3), A (n,))``: unit area-weighted vertex normals and a third of the area of
+    each vertex's faces."""
+    Nf, area = _face_normals(V, F)
     N = np.zeros((len(V), 3))
     for k in range(3):
-        np.add.at(N, F[:, k], c)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
-
-
-def _vertex_areas(V, F) -> np.ndarray:
-    """``(n,)`` a third of the area of each vertex's faces."""
-    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    return np.bincount(F.reshape(-1), np.repeat(a / 3.0, 3), minlength=len(V))
+        np.add.at(N, F[:, k], Nf * area[:, None])
+    A = np.bincount(F.reshape(-1), np.repeat(area / 3.0, 3), minlength=len(V))
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300), A
 
 
 def _line_quadrics(n, v, p, d, w) -> np.ndarray:
@@ -606,8 +609,9 @@ def _crease_points(creases: Creases, tol: float, merge: float = CREASE_MERGE, fi
     nodes, count = np.unique(creases.ends.reshape(-1), return_counts=True)
     loose = set(nodes[count == 1].tolist())          # ends no other chain shares
     keys, xyz, lines, free, own, chain_T, chain_N = {}, [], [], [], [], [], []
+    fixed = fixed or [[] for _ in range(len(creases))]
     for c in range(len(creases)):
-        P, T, forced, owners = _chain_polyline(creases, c, (fixed or [[]] * len(creases))[c])
+        P, T, forced, owners = _chain_polyline(creases, c, fixed[c])
         kept = _douglas_peucker(P, tol, forced)
         by_index = dict(zip(forced.tolist(), owners))
         ids = []
@@ -759,8 +763,9 @@ def _relabelled(Vp, reg, lab, xyz):
     if len(none):                            # unreachable pieces: a region each
         lab[none] = R + len(xyz) + np.arange(len(none))
         extra = Vp[none]
-    used = np.flatnonzero(np.bincount(lab))
-    lab = (np.cumsum(np.bincount(lab) > 0) - 1)[lab]
+    present = np.bincount(lab) > 0
+    used = np.flatnonzero(present)
+    lab = (np.cumsum(present) - 1)[lab]
     target = np.vstack([reg.target, xyz, extra])[used]
     ids = np.concatenate([reg.ids, np.full(len(xyz) + len(extra), -1, np.int64)])[used]
     dist = np.linalg.norm(Vp - target[lab], axis=1)
