@@ -58,6 +58,12 @@ SETTLE = 0.0
 #: the planes only breaking ties (a merged quadric's minimiser on a rounded part lies
 #: inwards); held there by the fit (:data:`EXACT_ANCHOR`). Measured in docs/experiments.md.
 EXACT_SETTLE = 100.0
+#: Without a face cap, a settle move that would turn a face over (the proxy's ring round the
+#: vertex is not the artist's) is made with edge flips round it, each flip's two faces meeting
+#: at least at this cosine (:mod:`~triflow.extraction.flips`; None: such moves are undone).
+#: Under a cap the faces are the artist's size or larger, and the fit held the vertices so
+#: placed where the planes fit them worse (docs/experiments.md).
+SETTLE_FLIP_COSINE = 0.9
 #: A guide vertex farther than this (voxels) from the surface it is transferred onto gives a
 #: target that is not where its vertex stood (a previous LOD on changed geometry): its
 #: region is settled with the weight below and not held by the fit.

@@ -14,7 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
-from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, ExtractOptions, TransferOptions
+from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .creases import crease_regions
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
@@ -163,6 +163,11 @@ def _settle_weights(reg, grid, settle: float):
     return np.where(trusted, settle, min(settle, OFF_SURFACE_SETTLE)), trusted
 
 
+def settle_flips(max_faces) -> float | None:
+    """The settle's flips (:data:`~..options.SETTLE_FLIP_COSINE`): without a face cap only."""
+    return SETTLE_FLIP_COSINE if max_faces is None else None
+
+
 def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
     """The QEM, the clean-up and, where ``surface`` marks open sheets, the cut to one sheet
     (:func:`~.sheets.one_sheet`); the QEM's face counts are raised by the share of the
@@ -187,7 +192,7 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
         Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
                                  max_error=o.max_error, cap_finish=o.cap_finish, settle=settle,
-                                 quadrics=reg.quadrics)
+                                 settle_flips=settle_flips(o.max_faces), quadrics=reg.quadrics)
         return (*stage("cleanup", clean_mesh, Vq, Fq), lab, rep)
 
     cap, least = scaled(o.max_faces), scaled(o.min_faces)

@@ -46,7 +46,9 @@ afterwards, each vertex alone in a region with a target, where the cap merged no
 region into it, is placed at the minimiser of its merged quadric plus ``settle`` times
 the squared distance to the target (:func:`settle_vertices`); with ``settle_crowded``,
 also the vertex nearest the target of a region that kept several (a thin tube's region,
-which one vertex would pinch). The report's ``settled`` names them. (A merged vertex
+which one vertex would pinch); with ``settle_flips`` (a cosine), a settle move that would turn
+a face is made with edge flips round the vertex whose two faces meet at least at that cosine
+(:mod:`.flips`). The report's ``settled`` names them. (A merged vertex
 stands for several targets: pulled to one, it would stand at a corner of what it now
 covers.)
 """
@@ -59,6 +61,7 @@ import numba as nb
 import numpy as np
 
 from . import heap
+from .flips import move_with_flips
 
 
 @dataclass
@@ -79,7 +82,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
                     cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True,
-                    quadrics=None):
+                    settle_flips: float | None = None, quadrics=None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -114,7 +117,8 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     Fo = F[falive]
     settled = np.zeros(len(V), bool)
     if own is not None:
-        V, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own, settle_crowded)
+        V, Fo, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own, settle_crowded,
+                                         settle_flips)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -140,7 +144,7 @@ def _region_areas(V, F, label, n) -> np.ndarray:
     return np.bincount(label[F].reshape(-1), np.repeat(a, 3), minlength=n)
 
 
-def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False):
+def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False, flips=None):
     """Each vertex that alone stands for a region with a target moved to the minimiser of
     its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
     times the squared distance to the target. The collapses place a vertex on an edge
@@ -152,7 +156,9 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     own area), only the regions whose merged area is within 5 % of their own: those
     the cap merged nothing into. With ``crowded``, also the region's vertex nearest its
     target where the region kept several (a thin tube's region, which one vertex would
-    pinch). Returns the new ``V`` (``V`` is not modified) and ``(n,) bool``, the vertices moved."""
+    pinch). With ``flips`` (a cosine), a move undone that way is tried again with the flips
+    of :func:`.flips.move_with_flips`, each flip's two faces meeting at least at that cosine. Returns the new ``V`` and ``F`` (neither input is
+    modified) and ``(n,) bool``, the vertices moved."""
     V = np.array(V, np.float64, copy=True)
     used = np.unique(F)
     lab = label[used]
@@ -169,13 +175,19 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     w = np.broadcast_to(np.asarray(weight, np.float64), (len(target),))
     v = v[w[label[v]] > 0]
     if len(v) == 0:
-        return V, np.zeros(len(V), bool)
+        return V, F, np.zeros(len(V), bool)
     w = w[label[v]]
     q = Q[v] / np.maximum(A[v], 1e-300)[:, None]
     M = np.stack([q[:, [0, 1, 2]], q[:, [1, 4, 5]], q[:, [2, 5, 7]]], axis=1) + w[:, None, None] * np.eye(3)
     rhs = w[:, None] * target[label[v]] - q[:, [3, 6, 8]]
     x = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
-    return V, move_unless_turned(V, F, v, x)
+    moved = move_unless_turned(V, F, v, x)
+    if flips is None:
+        return V, F, moved
+    undone = np.zeros(len(V), bool)
+    undone[v] = ~moved[v]
+    F, again = move_with_flips(V, F, v, x, undone, float(flips))
+    return V, F, moved | again
 
 
 def move_unless_turned(V, F, v, x) -> np.ndarray:

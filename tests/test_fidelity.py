@@ -165,19 +165,19 @@ def test_settle_moves_a_vertex_along_the_free_directions_only():
     target = V.copy()
     target[0] = [2.0, 3.0, 1.0]
     Q[0] = plane
-    flat, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    flat, _, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
     assert moved.tolist() == [True, False, False, False]
     assert np.allclose(flat[0], [2.0, 3.0, 0.5])       # along the plane: the target; across: halfway at weight 1
     assert np.allclose(settle_vertices(V, F, Q, A, label, target, root, 100.0)[0][0], [2, 3, 1], atol=0.01)
     # the cap merged another region's area into it: it stands for more than its target
-    merged, moved = settle_vertices(V, F, Q, A * [2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4))
+    merged, _, moved = settle_vertices(V, F, Q, A * [2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4))
     assert np.array_equal(merged, V) and not moved.any()
     Q[0] = corner
     held = settle_vertices(V, F, Q, A, label, target, root, 0.1)[0]
     assert np.linalg.norm(held[0]) < 0.25 * np.linalg.norm(target[0])
     target[0] = [20.0, 20.0, 20.0]                       # past the opposite face: it would turn over
     Q[0] = plane
-    back, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
+    back, _, moved = settle_vertices(V, F, Q, A, label, target, root, 1.0)
     assert np.array_equal(back, V) and not moved.any()
 
 
@@ -247,11 +247,45 @@ def test_settle_places_a_crowded_regions_nearest_vertex():
     A = np.ones(4)
     label, root = np.array([0, 0, 2, 3]), np.array([True, True, False, False])
     target = np.array([[2.0, 3.0, 0.0], [0, 0, 0], [0, 10, 0], [0, 0, 10]])
-    plain, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
+    plain, _, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
     assert not moved.any()
-    out, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)
+    out, _, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)
     assert moved.tolist() == [True, False, False, False] and np.allclose(out[0], target[0], atol=0.01)
     assert np.array_equal(out[1:], V[1:])
     # the cap merged another region's area into it: it stands for more than its target
-    assert not settle_vertices(V, F, Q, A * 2, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)[1].any()
+    assert not settle_vertices(V, F, Q, A * 2, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)[2].any()
 
+
+
+def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
+    """A fan whose vertex 4 must go past the edge 0–1 of its ring (the proxy's ring is not the
+    artist's): the move alone turns a face over and is undone; with flips, the edge 0–1 is
+    flipped into 4–3 and the vertex reaches its target, every face still facing up. Folded
+    along 0–1 (a ridge, its two faces at 90°), the flip would cut the ridge off and is refused
+    at a cosine of 0.9."""
+    from triflow.extraction.qem import settle_vertices
+    V = np.array([[0.0, 0, 0], [2, 0, 0], [1, 2, 0], [1, -2, 0], [1, 0.4, 0]])
+    F = np.array([[0, 1, 4], [1, 2, 4], [2, 0, 4], [0, 3, 1]])
+    Q = np.zeros((5, 10))
+    Q[:, 7] = 1.0                                        # the plane z = 0
+    A = np.ones(5)
+    label, root = np.arange(5), np.array([False, False, False, False, True])
+    target = V.copy()
+    target[4] = [1.0, -1.0, 0.0]
+    held, F1, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
+    assert not moved.any() and np.array_equal(held, V) and np.array_equal(F1, F)
+    out, F2, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, flips=0.9)
+    assert moved.tolist() == [False] * 4 + [True] and np.allclose(out[4], target[4], atol=0.02)
+    assert sorted(map(sorted, F2.tolist())) == [[0, 2, 4], [0, 3, 4], [1, 2, 4], [1, 3, 4]]
+    n = np.cross(out[F2[:, 1]] - out[F2[:, 0]], out[F2[:, 2]] - out[F2[:, 0]])
+    assert (n[:, 2] > 0).all()
+    ridge = V.copy()
+    ridge[3] = [1.0, 0.0, -2.0]                          # the face 0-3-1 folded down by 90°
+    target[4] = [1.0, -0.5, 0.0]
+    _, F3, moved = settle_vertices(ridge, F, Q, A, label, target, root, 100.0, flips=0.9)
+    assert not moved.any() and np.array_equal(F3, F)
+    assert settle_vertices(ridge, F, Q, A, label, target, root, 100.0, flips=-1.0)[2][4]
+    # 15 times as large, the move is 21 voxels: a vertex dragged with its ring, not moved
+    big, far = 15 * V, 15 * target
+    far[4] = [15.0, -15.0, 0.0]
+    assert not settle_vertices(big, F, Q, A, label, far, root, 100.0, flips=0.9)[2].any()

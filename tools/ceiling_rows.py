@@ -1,4 +1,4 @@
-"""``python tools/ceiling_rows.py [--limit 40 --seed 0] [--against docs/eval/fidelity40.csv]``:
+"""``python tools/ceiling_rows.py [--limit 40 --seed 0] [--against docs/eval/fidelity40.csv] [--rows NAME ...]``:
 the evaluation's two ceiling rows at the extraction grid alone — the artist mesh's exact NVF
 at 256³, unconstrained and in budget mode (``evaluate --ceiling``'s *exact field 256* rows,
 the same functions) — with each mesh's Chamfer divided by Blender Decimate's from a committed
@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--against", default=os.path.join(os.path.dirname(__file__), "..", "docs", "eval",
                                                      "fidelity40.csv"))
+    p.add_argument("--rows", nargs="*", default=list(ROWS), choices=ROWS, help="the rows to run (default: both)")
     a = p.parse_args(argv)
     with open(a.against) as fh:
         ref = {(r["input"], r["method"]): r for r in csv.DictReader(fh)}
@@ -53,6 +54,8 @@ def main(argv=None) -> int:
         faithful = one_closed_part(V, F) and float(ref[(name, "dense input")]["chamfer"]) < FAITHFUL_DENSE
         line, reuse = [f"{name[:40]:40}"], {}
         for method, cap in zip(ROWS, ({}, {"max_faces": budget, "match_faces": True})):
+            if method not in a.rows:
+                continue
             r = retopo(Vd, Fd, base.replace(**cap), models=models, reuse=reuse, nvf=exact_field(V, F, 256))
             m = {"method": method, "input": name, "faithful": faithful, **mesh_metrics(r.V, r.F, V, F, budget),
                  "before": float(ref[(name, method)]["chamfer"])}
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
             line.append(f"{m['faces']:6d} f ch {m['chamfer']:.5f} (was {m['before']:.5f}) q {m['quad_ratio']:.2f}")
         print(" | ".join(line), flush=True)
     artist = [float(r["quad_ratio"]) for (n, meth), r in ref.items() if meth == "artist mesh"]
-    for method in ROWS:
+    for method in a.rows:
         ms = [m for m in rows if m["method"] == method]
         ch = np.array([m["chamfer"] for m in ms])
         was = np.array([m["before"] for m in ms])

@@ -32,6 +32,8 @@ from triflow.training.split import DEFAULT_DATA, validation_files  # noqa: E402
 VARIANTS = {
     "shipped": {},
     "lone only": dict(settle_crowded=False),     # the settle before the crowded regions' (issue 22)
+    "no flips": dict(settle_flips=None),         # undone settle moves not made with edge flips (issue 22)
+    "any flip": dict(settle_flips=-1.0),         # ... made with flips however their two faces meet
 }
 
 

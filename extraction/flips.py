@@ -1,0 +1,131 @@
+"""Moves that edge flips make possible: a vertex taken to its target over an edge of its ring.
+
+Data form: a manifold triangle mesh ``V (n,3) float64``, ``F (m,3) int64`` (consistently
+wound), the vertices ``v (k,)`` to move and their destinations ``x (k,3)``.
+
+The settle (:func:`.qem.settle_vertices`) moves a region's vertex to its target and undoes
+the move where a face round it would turn over. A face ``(u, a, b)`` turns when ``u``
+crosses the line of its opposite edge ``ab``: the ring round ``u`` is not the artist's
+there, and the vertex across ``ab`` is the one ``u`` should be joined to. Flipping ``ab``
+into ``uc`` (the faces ``(u, a, b)``, ``(b, a, c)`` become ``(u, a, c)``, ``(u, c, b)``) joins
+them, and the move is tried again (issue 22: most *placement* losses of the recovery
+diagnosis were such undone moves).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: flips tried round one vertex before its move is given up
+MAX_FLIPS = 4
+#: the longest move made with flips (voxels): the moves of 9–16 voxels on the tuning meshes
+#: crossed a face or two of the ring; those of 20 and more dragged the ring across a cheek
+MAX_MOVE = 16.0
+
+
+def move_with_flips(V, F, v, x, turned, flat: float = -1.0):
+    """Move each vertex of ``v`` that :func:`.qem.move_unless_turned` left in place
+    (``turned (n,) bool`` marks them; ``V`` as that left it) to ``x``, flipping the
+    opposite edges of the faces round it that would turn by 90° or more (at most
+    :data:`MAX_FLIPS` a vertex; a face's reference orientation is its normal as given,
+    a flipped pair's the sum of the two it replaced). A flip is made only where it
+    keeps the mesh manifold (``uc`` not already an edge) and every face round ``u``,
+    moved, keeps its orientation, and the two faces each flip made, with ``u`` moved, meet
+    at a cosine of at least ``flat`` (a flip across a ridge would cut it off); else the
+    vertex stays. Only moves of at most :data:`MAX_MOVE` are tried: a vertex that
+    crosses a near edge of a ring it should not have, not one dragged with its whole ring
+    across the surface (a region whose target is far from the vertex it kept). ``V`` is moved in place.
+    Returns the new ``F`` and ``(n,) bool``, the vertices moved here.
+
+    >>> V = np.array([[0., 0, 0], [2, 0, 0], [1, 2, 0], [1, -2, 0], [1, 0.4, 0]])
+    >>> F = np.array([[0, 1, 4], [1, 2, 4], [2, 0, 4], [0, 3, 1]])
+    >>> F2, moved = move_with_flips(V, F, np.array([4]), np.array([[1., -1, 0]]), np.array([0, 0, 0, 0, 1], bool))
+    >>> bool(moved[4]), V[4].tolist(), sorted(map(sorted, F2.tolist()))
+    (True, [1.0, -1.0, 0.0], [[0, 2, 4], [0, 3, 4], [1, 2, 4], [1, 3, 4]])
+    """
+    F = np.array(F, np.int64, copy=True)
+    ref = _normals(V, F)
+    moved = np.zeros(len(V), bool)
+    ring = _vertex_faces(F, len(V))
+    dest = dict(zip(np.asarray(v).tolist(), np.asarray(x, np.float64)))
+    for u in np.flatnonzero(turned).tolist():
+        if u in dest and _try(V, F, ref, ring, u, dest[u], flat):
+            moved[u] = True
+    return F, moved
+
+
+def _try(V, F, ref, ring, u, x, flat) -> bool:
+    """Move ``u`` to ``x`` with up to :data:`MAX_FLIPS` flips; restore all on failure."""
+    old, done = V[u].copy(), []
+    if np.linalg.norm(x - old) > MAX_MOVE:
+        return False
+    V[u] = x
+    for _ in range(MAX_FLIPS + 1):
+        bad = [f for f in ring[u] if _turned(V, F, ref, f)]
+        if not bad:
+            if all(_cosine(V, F, step[0], step[1]) >= flat for step in done):
+                return True
+            break
+        if len(done) == MAX_FLIPS or not _flip(F, ref, ring, u, bad[0], done):
+            break
+    for step in reversed(done):
+        _unflip(F, ref, ring, step)
+    V[u] = old
+    return False
+
+
+def _flip(F, ref, ring, u, f, done) -> bool:
+    """Flip the edge of face ``f`` opposite ``u``; False when that would not be manifold."""
+    k = int(np.flatnonzero(F[f] == u)[0])
+    a, b = int(F[f, (k + 1) % 3]), int(F[f, (k + 2) % 3])
+    across = [g for g in ring[a] if g != f and b in F[g]]
+    if len(across) != 1:
+        return False                                    # a boundary or non-manifold edge
+    g = across[0]
+    c = int(F[g][(F[g] != a) & (F[g] != b)][0])
+    if any(c in F[h] for h in ring[u]):
+        return False                                    # uc is an edge already
+    done.append((f, g, F[f].copy(), F[g].copy(), ref[f].copy(), ref[g].copy()))
+    both = ref[f] + ref[g]
+    F[f], F[g] = (u, a, c), (u, c, b)
+    ref[f] = ref[g] = both
+    ring[a].remove(g)
+    ring[b].remove(f)
+    ring[u].append(g)
+    ring[c].append(f)
+    return True
+
+
+def _unflip(F, ref, ring, step):
+    f, g, Ff, Fg, rf, rg = step
+    u, a, c = F[f]
+    b = F[g][2]
+    F[f], F[g], ref[f], ref[g] = Ff, Fg, rf, rg
+    ring[u].remove(g)
+    ring[c].remove(f)
+    ring[a].append(g)
+    ring[b].append(f)
+
+
+def _turned(V, F, ref, f) -> bool:
+    a, b, c = F[f]
+    return float(np.dot(np.cross(V[b] - V[a], V[c] - V[a]), ref[f])) <= 0.0
+
+
+def _cosine(V, F, f, g) -> float:
+    n = np.cross(V[F[[f, g], 1]] - V[F[[f, g], 0]], V[F[[f, g], 2]] - V[F[[f, g], 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return float(np.dot(n[0], n[1]))
+
+
+def _normals(V, F):
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def _vertex_faces(F, n):
+    ring = [[] for _ in range(n)]
+    for f, (a, b, c) in enumerate(F.tolist()):
+        ring[a].append(f)
+        ring[b].append(f)
+        ring[c].append(f)
+    return ring
