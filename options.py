@@ -64,6 +64,10 @@ EXACT_SETTLE = 100.0
 #: Under a cap the faces are the artist's size or larger, and the fit held the vertices so
 #: placed where the planes fit them worse (docs/experiments.md).
 SETTLE_FLIP_COSINE = 0.9
+#: ... and without a cap, a region's vertex is settled where the QEM merged at most this share
+#: of the region's own area more into it (a neighbour's sliver the relaxed merge took; 1.05
+#: under a cap, where a region that grew stands for more than its target)
+SETTLE_SLACK = 1.25
 #: A guide vertex farther than this (voxels) from the surface it is transferred onto gives a
 #: target that is not where its vertex stood (a previous LOD on changed geometry): its
 #: region is settled with the weight below and not held by the fit.

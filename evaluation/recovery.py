@@ -40,7 +40,7 @@ from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
 from ..extraction.fit import fit_surface, input_surface
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf
-from ..extraction.pipeline import densify, proxy_parts, settle_flips
+from ..extraction.pipeline import densify, proxy_parts, uncapped_settle
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.watershed import watershed
@@ -152,7 +152,7 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     had_root[ids[reg.is_root & (ids >= 0)]] = True
     had_region = np.zeros(n, bool)
     had_region[reg.ids[reg.ids >= 0]] = True
-    qem = dict(dict(settle_flips=settle_flips(max_faces)), **qem, lambda_t=lambda_t, settle=settle)
+    qem = dict(uncapped_settle(max_faces), **qem, lambda_t=lambda_t, settle=settle)
     Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, **qem)
     after_regions = _regions_of(reg.ids, lab, n)
     if max_faces is not None:        # the same run, on to the cap

@@ -14,7 +14,7 @@ import igl
 import numpy as np
 
 from ..errors import TriflowError
-from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, ExtractOptions, TransferOptions
+from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, SETTLE_SLACK, ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .creases import crease_regions
 from .field import NVFGrid, smooth_targets, transfer_to_proxy
@@ -163,9 +163,11 @@ def _settle_weights(reg, grid, settle: float):
     return np.where(trusted, settle, min(settle, OFF_SURFACE_SETTLE)), trusted
 
 
-def settle_flips(max_faces) -> float | None:
-    """The settle's flips (:data:`~..options.SETTLE_FLIP_COSINE`): without a face cap only."""
-    return SETTLE_FLIP_COSINE if max_faces is None else None
+def uncapped_settle(max_faces) -> dict:
+    """The settle's options that hold without a face cap only (:func:`.qem.constrained_qem`'s
+    ``settle_flips`` and ``settle_slack``: :data:`~..options.SETTLE_FLIP_COSINE`,
+    :data:`~..options.SETTLE_SLACK`); under one, the defaults."""
+    return {} if max_faces is not None else {"settle_flips": SETTLE_FLIP_COSINE, "settle_slack": SETTLE_SLACK}
 
 
 def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
@@ -192,7 +194,7 @@ def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):
         Vq, Fq, lab, rep = stage("qem", constrained_qem, Vp, Fp, reg.label, reg.target, reg.is_root,
                                  lambda_t=o.lambda_t, max_faces=cap, min_faces=least,
                                  max_error=o.max_error, cap_finish=o.cap_finish, settle=settle,
-                                 settle_flips=settle_flips(o.max_faces), quadrics=reg.quadrics)
+                                 quadrics=reg.quadrics, **uncapped_settle(o.max_faces))
         return (*stage("cleanup", clean_mesh, Vq, Fq), lab, rep)
 
     cap, least = scaled(o.max_faces), scaled(o.min_faces)

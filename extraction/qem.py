@@ -48,7 +48,8 @@ the squared distance to the target (:func:`settle_vertices`); with ``settle_crow
 also the vertex nearest the target of a region that kept several (a thin tube's region,
 which one vertex would pinch); with ``settle_flips`` (a cosine), a settle move that would turn
 a face is made with edge flips round the vertex whose two faces meet at least at that cosine
-(:mod:`.flips`). The report's ``settled`` names them. (A merged vertex
+(:mod:`.flips`); ``settle_slack``: a region is settled where its merged area is at most that
+times its own (:data:`OWN_SLACK`). The report's ``settled`` names them. (A merged vertex
 stands for several targets: pulled to one, it would stand at a corner of what it now
 covers.)
 """
@@ -62,6 +63,11 @@ import numpy as np
 
 from . import heap
 from .flips import move_with_flips
+
+#: by default the settle places a region's vertex only where the region's merged area is at
+#: most this times its own: where the QEM merged no other region into it (it stands for one
+#: target)
+OWN_SLACK = 1.05
 
 
 @dataclass
@@ -82,7 +88,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
                     cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True,
-                    settle_flips: float | None = None, quadrics=None):
+                    settle_flips: float | None = None, settle_slack: float = OWN_SLACK, quadrics=None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -118,7 +124,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     settled = np.zeros(len(V), bool)
     if own is not None:
         V, Fo, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own, settle_crowded,
-                                         settle_flips)
+                                         settle_flips, settle_slack)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -144,7 +150,8 @@ def _region_areas(V, F, label, n) -> np.ndarray:
     return np.bincount(label[F].reshape(-1), np.repeat(a, 3), minlength=n)
 
 
-def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False, flips=None):
+def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False, flips=None,
+                    slack: float = OWN_SLACK):
     """Each vertex that alone stands for a region with a target moved to the minimiser of
     its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
     times the squared distance to the target. The collapses place a vertex on an edge
@@ -153,8 +160,8 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     collapse did — this puts it at the target there, and keeps it on the planes across.
     ``weight``: one number or one per region (0: not settled). A move that would turn a
     face by more than 90° is undone. With ``own`` (each region's
-    own area), only the regions whose merged area is within 5 % of their own: those
-    the cap merged nothing into. With ``crowded``, also the region's vertex nearest its
+    own area), only the regions whose merged area is at most ``slack`` times their own:
+    those the QEM merged nothing (or, with a larger ``slack``, little) into. With ``crowded``, also the region's vertex nearest its
     target where the region kept several (a thin tube's region, which one vertex would
     pinch). With ``flips`` (a cosine), a move undone that way is tried again with the flips
     of :func:`.flips.move_with_flips`, each flip's two faces meeting at least at that cosine. Returns the new ``V`` and ``F`` (neither input is
@@ -171,7 +178,7 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
         v = np.sort(np.concatenate([v, many[order[first]]]))
     if own is not None:
         merged = np.bincount(lab, A[used], minlength=len(target))
-        v = v[merged[label[v]] <= 1.05 * own[label[v]]]
+        v = v[merged[label[v]] <= slack * own[label[v]]]
     w = np.broadcast_to(np.asarray(weight, np.float64), (len(target),))
     v = v[w[label[v]] > 0]
     if len(v) == 0:

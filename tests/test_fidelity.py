@@ -155,6 +155,7 @@ def test_settle_moves_a_vertex_along_the_free_directions_only():
     along the plane and stays on it; one at a cube corner (three planes) stays near the
     corner; a move that would turn a face over is undone."""
     from triflow.extraction.qem import settle_vertices
+    from triflow.options import SETTLE_SLACK
     V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
     F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     plane = np.array([0, 0, 0, 0, 0, 0, 0, 1.0, 0, 0])              # z = 0, area 1
@@ -172,6 +173,10 @@ def test_settle_moves_a_vertex_along_the_free_directions_only():
     # the cap merged another region's area into it: it stands for more than its target
     merged, _, moved = settle_vertices(V, F, Q, A * [2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4))
     assert np.array_equal(merged, V) and not moved.any()
+    # a fifth of its area more (a neighbour's sliver): settled only with the slack of no cap
+    assert not settle_vertices(V, F, Q, A * [1.2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4))[2].any()
+    assert settle_vertices(V, F, Q, A * [1.2, 1, 1, 1], label, target, root, 100.0, own=np.ones(4),
+                           slack=SETTLE_SLACK)[2][0]
     Q[0] = corner
     held = settle_vertices(V, F, Q, A, label, target, root, 0.1)[0]
     assert np.linalg.norm(held[0]) < 0.25 * np.linalg.norm(target[0])

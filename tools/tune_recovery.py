@@ -34,6 +34,8 @@ VARIANTS = {
     "lone only": dict(settle_crowded=False),     # the settle before the crowded regions' (issue 22)
     "no flips": dict(settle_flips=None),         # undone settle moves not made with edge flips (issue 22)
     "any flip": dict(settle_flips=-1.0),         # ... made with flips however their two faces meet
+    "slack 1.05": dict(settle_slack=1.05),       # only regions nothing was merged into settled
+    "slack 1.5": dict(settle_slack=1.5),         # ... half their area more
 }
 
 
