@@ -34,8 +34,8 @@ def move_with_flips(V, F, v, x, turned, flat: float = -1.0):
     at a cosine of at least ``flat`` (a flip across a ridge would cut it off); else the
     vertex stays. Only moves of at most :data:`MAX_MOVE` are tried: a vertex that
     crosses a near edge of a ring it should not have, not one dragged with its whole ring
-    across the surface (a region whose target is far from the vertex it kept). ``V`` is moved in place.
-    Returns the new ``F`` and ``(n,) bool``, the vertices moved here.
+    across the surface (a region whose target is far from the vertex it kept). ``V`` is
+    moved in place. Returns the new ``F`` and ``(n,) bool``, the vertices moved here.
 
     >>> V = np.array([[0., 0, 0], [2, 0, 0], [1, 2, 0], [1, -2, 0], [1, 0.4, 0]])
     >>> F = np.array([[0, 1, 4], [1, 2, 4], [2, 0, 4], [0, 3, 1]])

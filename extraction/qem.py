@@ -161,11 +161,12 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     ``weight``: one number or one per region (0: not settled). A move that would turn a
     face by more than 90° is undone. With ``own`` (each region's
     own area), only the regions whose merged area is at most ``slack`` times their own:
-    those the QEM merged nothing (or, with a larger ``slack``, little) into. With ``crowded``, also the region's vertex nearest its
-    target where the region kept several (a thin tube's region, which one vertex would
-    pinch). With ``flips`` (a cosine), a move undone that way is tried again with the flips
-    of :func:`.flips.move_with_flips`, each flip's two faces meeting at least at that cosine. Returns the new ``V`` and ``F`` (neither input is
-    modified) and ``(n,) bool``, the vertices moved."""
+    those the QEM merged nothing (or, with a larger ``slack``, little) into. With
+    ``crowded``, also the region's vertex nearest its target where the region kept several
+    (a thin tube's region, which one vertex would pinch). With ``flips`` (a cosine), a move
+    undone that way is tried again with the flips of :func:`.flips.move_with_flips`, each
+    flip's two faces meeting at least at that cosine. Returns the new ``V`` and ``F``
+    (neither input is modified) and ``(n,) bool``, the vertices moved."""
     V = np.array(V, np.float64, copy=True)
     used = np.unique(F)
     lab = label[used]
