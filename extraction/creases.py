@@ -30,7 +30,7 @@ from ..options import (CREASE_INSIDE, CREASE_MARKED_INSIDE, CREASE_MARKED_SLACK,
                        CREASE_LINE, CREASE_MERGE, CREASE_REGION_LENGTH, CREASE_SIDE, CREASE_SNAP, CREASE_STRIP,
                        CREASE_TOL, CREASE_TURN)
 from .metrics import _Edges, _face_normals, face_edges
-from .qem import move_unless_turned
+from .flips import move_unless_turned
 
 
 @dataclass

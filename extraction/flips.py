@@ -1,12 +1,15 @@
-"""Moves that edge flips make possible: a vertex taken to its target over an edge of its ring.
+"""Vertex moves that must not turn a face over, and those that edge flips make possible: a
+vertex taken to its target over an edge of its ring.
 
 Data form: a manifold triangle mesh ``V (n,3) float64``, ``F (m,3) int64`` (consistently
-wound), the vertices ``v (k,)`` to move and their destinations ``x (k,3)``.
+wound), the vertices ``v (k,)`` to move and their destinations ``x (k,3)``. The settle
+(:mod:`.qem`) and the hard-edge snap (:mod:`.creases`) move vertices this way.
 
 The settle (:func:`.qem.settle_vertices`) moves a region's vertex to its target and undoes
-the move where a face round it would turn over. A face ``(u, a, b)`` turns when ``u``
-crosses the line of its opposite edge ``ab``: the ring round ``u`` is not the artist's
-there, and the vertex across ``ab`` is the one ``u`` should be joined to. Flipping ``ab``
+the move where a face round it would turn over (:func:`move_unless_turned`). A face
+``(u, a, b)`` turns when ``u`` crosses the line of its opposite edge ``ab``: the ring round
+``u`` is not the artist's there, and the vertex across ``ab`` is the one ``u`` should be
+joined to. Flipping ``ab``
 into ``uc`` (the faces ``(u, a, b)``, ``(b, a, c)`` become ``(u, a, c)``, ``(u, c, b)``) joins
 them, and the move is tried again (issue 22: most *placement* losses of the recovery
 diagnosis were such undone moves).
@@ -23,15 +26,38 @@ MAX_FLIPS = 4
 MAX_MOVE = 16.0
 
 
-def move_with_flips(V, F, v, x, turned, flat: float = -1.0):
-    """Move each vertex of ``v`` that :func:`.qem.move_unless_turned` left in place
-    (``turned (n,) bool`` marks them; ``V`` as that left it) to ``x``, flipping the
-    opposite edges of the faces round it that would turn by 90° or more (at most
-    :data:`MAX_FLIPS` a vertex; a face's reference orientation is its normal as given,
-    a flipped pair's the sum of the two it replaced). A flip is made only where it
-    keeps the mesh manifold (``uc`` not already an edge) and every face round ``u``,
-    moved, keeps its orientation, and the two faces each flip made, with ``u`` moved, meet
-    at a cosine of at least ``flat`` (a flip across a ridge would cut it off); else the
+def area_normals(V, F) -> np.ndarray:
+    """``(m,3)`` each face's normal, its length twice the face's area."""
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def move_unless_turned(V, F, v, x) -> np.ndarray:
+    """Move the vertices ``v`` (sorted, unique) of ``V`` to ``x (k,3)`` in place, then undo
+    the moves round every face of ``F`` that turned by 90° or more (again until none does).
+    Returns ``(n,) bool``, the vertices that stayed moved."""
+    N0 = area_normals(V, F)
+    moved = np.zeros(len(V), bool)
+    moved[v] = True
+    old = V[v].copy()
+    V[v] = x
+    for _ in range(len(v)):
+        bad = np.einsum("ij,ij->i", area_normals(V, F), N0) <= 0
+        back = np.unique(F[bad][moved[F[bad]]])
+        if len(back) == 0:
+            break
+        V[back] = old[np.searchsorted(v, back)]
+        moved[back] = False
+    return moved
+
+
+def move_with_flips(V, F, v, x, flat: float = -1.0):
+    """Move each vertex of ``v`` (those :func:`move_unless_turned` left in place, ``V`` as
+    that left it) to ``x``, flipping the opposite edges of the faces round it that would
+    turn by 90° or more (at most :data:`MAX_FLIPS` a vertex; a face's reference orientation
+    is its normal as given, a flipped pair's the sum of the two it replaced). A flip is
+    made only where it keeps the mesh manifold (``uc`` not already an edge) and every face
+    round ``u``, moved, keeps its orientation, and the two faces each flip made, with ``u``
+    moved, meet at a cosine of at least ``flat`` (a flip across a ridge would cut it off); else the
     vertex stays. Only moves of at most :data:`MAX_MOVE` are tried: a vertex that
     crosses a near edge of a ring it should not have, not one dragged with its whole ring
     across the surface (a region whose target is far from the vertex it kept). ``V`` is
@@ -39,18 +65,18 @@ def move_with_flips(V, F, v, x, turned, flat: float = -1.0):
 
     >>> V = np.array([[0., 0, 0], [2, 0, 0], [1, 2, 0], [1, -2, 0], [1, 0.4, 0]])
     >>> F = np.array([[0, 1, 4], [1, 2, 4], [2, 0, 4], [0, 3, 1]])
-    >>> F2, moved = move_with_flips(V, F, np.array([4]), np.array([[1., -1, 0]]), np.array([0, 0, 0, 0, 1], bool))
+    >>> F2, moved = move_with_flips(V, F, np.array([4]), np.array([[1., -1, 0]]))
     >>> bool(moved[4]), V[4].tolist(), sorted(map(sorted, F2.tolist()))
     (True, [1.0, -1.0, 0.0], [[0, 2, 4], [0, 3, 4], [1, 2, 4], [1, 3, 4]])
     """
     F = np.array(F, np.int64, copy=True)
-    ref = _normals(V, F)
     moved = np.zeros(len(V), bool)
+    if len(v) == 0:
+        return F, moved
+    ref = area_normals(V, F)
     ring = _vertex_faces(F, len(V))
-    dest = dict(zip(np.asarray(v).tolist(), np.asarray(x, np.float64)))
-    for u in np.flatnonzero(turned).tolist():
-        if u in dest and _try(V, F, ref, ring, u, dest[u], flat):
-            moved[u] = True
+    for u, xu in zip(np.asarray(v).tolist(), np.asarray(x, np.float64)):
+        moved[u] = _try(V, F, ref, ring, u, xu, flat)
     return F, moved
 
 
@@ -113,13 +139,9 @@ def _turned(V, F, ref, f) -> bool:
 
 
 def _cosine(V, F, f, g) -> float:
-    n = np.cross(V[F[[f, g], 1]] - V[F[[f, g], 0]], V[F[[f, g], 2]] - V[F[[f, g], 0]])
+    n = area_normals(V, F[[f, g]])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     return float(np.dot(n[0], n[1]))
-
-
-def _normals(V, F):
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
 def _vertex_faces(F, n):

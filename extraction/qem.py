@@ -62,7 +62,7 @@ import numba as nb
 import numpy as np
 
 from . import heap
-from .flips import move_with_flips
+from .flips import area_normals, move_unless_turned, move_with_flips
 
 #: by default the settle places a region's vertex only where the region's merged area is at
 #: most this times its own: where the QEM merged no other region into it (it stands for one
@@ -146,7 +146,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
 
 def _region_areas(V, F, label, n) -> np.ndarray:
     """``(n,)`` each region's own area on the proxy (a third of each face to each corner)."""
-    a = 0.5 * np.linalg.norm(_normals(V, F), axis=1) / 3.0
+    a = 0.5 * np.linalg.norm(area_normals(V, F), axis=1) / 3.0
     return np.bincount(label[F].reshape(-1), np.repeat(a, 3), minlength=n)
 
 
@@ -192,33 +192,9 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     moved = move_unless_turned(V, F, v, x)
     if flips is None:
         return V, F, moved
-    undone = np.zeros(len(V), bool)
-    undone[v] = ~moved[v]
-    F, again = move_with_flips(V, F, v, x, undone, float(flips))
+    back = ~moved[v]
+    F, again = move_with_flips(V, F, v[back], x[back], float(flips))
     return V, F, moved | again
-
-
-def move_unless_turned(V, F, v, x) -> np.ndarray:
-    """Move the vertices ``v`` (sorted, unique) of ``V`` to ``x (k,3)`` in place, then undo
-    the moves round every face of ``F`` that turned by 90° or more (again until none does).
-    Returns ``(n,) bool``, the vertices that stayed moved."""
-    N0 = _normals(V, F)
-    moved = np.zeros(len(V), bool)
-    moved[v] = True
-    old = V[v].copy()
-    V[v] = x
-    for _ in range(len(v)):
-        bad = np.einsum("ij,ij->i", _normals(V, F), N0) <= 0
-        back = np.unique(F[bad][moved[F[bad]]])
-        if len(back) == 0:
-            break
-        V[back] = old[np.searchsorted(v, back)]
-        moved[back] = False
-    return moved
-
-
-def _normals(V, F):
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
 
 
 # Slots of the run's counters (``stats``), read back into QEMReport by name.
