@@ -2,8 +2,8 @@
 
 ``python tools/tune_creases.py [--variants NAME ...] [--names SUBSTRING ...]``
 
-Inputs: the 8 non-foliage-dominated meshes of the tuning subset (``--limit 40 --seed 1``,
-:data:`NAMES`), each artist mesh subdivided flat to at least :data:`MIN_TRIANGLES` triangles
+Inputs: the hard-surface meshes of the tuning subset (``--limit 40 --seed 1``, :data:`NAMES`)
+that are not among the judged 40 (``--seed 0``; 6 of the 8), each artist mesh subdivided flat to at least :data:`MIN_TRIANGLES` triangles
 (its creases kept exactly, so the input's sharp edges are the artist's). Per mesh the
 bundled networks' field is sampled once (``retopo(reuse=…)``), then per variant of
 :data:`VARIANTS` the extraction runs again in budget mode at the artist's triangle count
