@@ -7,8 +7,9 @@ input and field — ``networks`` (the bundled 64³ networks' sampled field: the 
 beat), ``exact`` (the artist mesh's own NVF at 256³) and ``vae`` (that field encoded to
 the VAE's posterior mean and decoded again, window by window: :func:`reconstruct`), and for
 a VAE whose decoder sees the SDF ``geometry`` (its field from a zero latent: what the SDF
-alone gives it, the floor a flow on its latents must beat) — each extracted as the panel does (budget = the artist's triangle count, the sampled field's
-extraction options) and measured by ``make evaluate``'s metrics.
+alone gives it, the floor a flow on its latents must beat) — each extracted as the panel
+does (budget = the artist's triangle count, the sampled field's extraction options) and
+measured by ``make evaluate``'s metrics.
 
 The VAE comes from a training config (``training/configs/nvf_vae256.json``): its
 checkpoint ``out/name.ckpt.pt`` (loaded with ``weights_only``) or, when training has
@@ -98,8 +99,9 @@ def gate_field(vae, V, F, resolution: int, size: int, margin: int, zero: bool = 
 
     def nvf(sdf):
         P = sdf.centres()
-        X, _ = mesh_nvf(sdf.frame.to_voxel(V), F, P)
-        t = reconstruct(vae, sdf.coords, sdf.values, X - P, sdf.frame.resolution, size, margin, zero)
+        # from a zero latent the exact field is not read: it need not be computed
+        T = np.zeros_like(P) if zero else mesh_nvf(sdf.frame.to_voxel(V), F, P)[0] - P
+        t = reconstruct(vae, sdf.coords, sdf.values, T, sdf.frame.resolution, size, margin, zero)
         return NVFGrid(np.asarray(sdf.coords, np.int32), P + t, sdf.frame, None)
     nvf.resolution = resolution
     return nvf

@@ -3,12 +3,13 @@
 ``python tools/tune_creases.py [--variants NAME ...] [--names SUBSTRING ...]``
 
 Inputs: the hard-surface meshes of the tuning subset (``--limit 40 --seed 1``, :data:`NAMES`)
-that are not among the judged 40 (``--seed 0``; 6 of the 8), each artist mesh subdivided flat to at least :data:`MIN_TRIANGLES` triangles
-(its creases kept exactly, so the input's sharp edges are the artist's). Per mesh the
-bundled networks' field is sampled once (``retopo(reuse=…)``), then per variant of
-:data:`VARIANTS` the extraction runs again in budget mode at the artist's triangle count
-(or a multiple of it) with Follow Hard Edges at 30° (or off). Prints per mesh and variant the share of the input's
-sharp-edge length within 1 voxel (256³) of a result edge
+that are not among the judged 40 (``--seed 0``; 6 of the 8), each artist mesh subdivided flat
+to at least :data:`MIN_TRIANGLES` triangles (its creases kept exactly, so the input's sharp
+edges are the artist's). Per mesh and budget the bundled networks' field is sampled once
+(``retopo(reuse=…)``), then per variant of :data:`VARIANTS` the extraction runs again in
+budget mode at the artist's triangle count (or a multiple of it) with Follow Hard Edges at
+30° (or off). Prints per mesh and variant the share of the input's sharp-edge length within
+1 voxel (256³) of a result edge
 (:func:`~triflow.extraction.metrics.sharp_edge_share`) and the Chamfer to the artist mesh;
 then per variant the median and mean share, the mean Chamfer and the median per-mesh
 Chamfer ratio to the first variant (compare variants at the same budget).
@@ -17,7 +18,6 @@ Chamfer ratio to the first variant (compare variants at the same budget).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import sys
 
@@ -37,15 +37,14 @@ NAMES = ("stonemine_large", "pine_maritime_4_needles", "celt_sb_shields", "gaul_
 MIN_TRIANGLES = 20_000
 ANGLE = 30.0
 
-#: name -> (RetopoOptions overrides, {"module.ATTRIBUTE": value} patched for the run, the
-#: budget as a multiple of the artist's triangle count)
+#: name -> (RetopoOptions overrides, the budget as a multiple of the artist's triangle count)
 VARIANTS = {
-    "off": ({"hard_edges": 0.0}, {}, 1.0),
-    "shipped": ({"hard_edges": ANGLE}, {}, 1.0),
-    "off 1.5x": ({"hard_edges": 0.0}, {}, 1.5),
-    "shipped 1.5x": ({"hard_edges": ANGLE}, {}, 1.5),
-    "off 2x": ({"hard_edges": 0.0}, {}, 2.0),
-    "shipped 2x": ({"hard_edges": ANGLE}, {}, 2.0),
+    "off": ({"hard_edges": 0.0}, 1.0),
+    "shipped": ({"hard_edges": ANGLE}, 1.0),
+    "off 1.5x": ({"hard_edges": 0.0}, 1.5),
+    "shipped 1.5x": ({"hard_edges": ANGLE}, 1.5),
+    "off 2x": ({"hard_edges": 0.0}, 2.0),
+    "shipped 2x": ({"hard_edges": ANGLE}, 2.0),
 }
 
 
@@ -57,32 +56,15 @@ def subdivided(V, F, least: int = MIN_TRIANGLES):
     return np.asarray(V, np.float64), np.asarray(F, np.int64)
 
 
-@contextlib.contextmanager
-def patched(changes: dict):
-    import importlib
-    old = []
-    try:
-        for path, value in changes.items():
-            mod, attr = path.rsplit(".", 1)
-            m = importlib.import_module(mod)
-            old.append((m, attr, getattr(m, attr)))
-            setattr(m, attr, value)
-        yield
-    finally:
-        for m, attr, value in reversed(old):
-            setattr(m, attr, value)
-
-
 def measure(path, names, models):
     V, F = check_mesh(*read_mesh(path))
     Vs, Fs = subdivided(V, F)
     reuse, rows = {}, {}
     voxel = float(np.ptp(V, axis=0).max()) / 256.0
     for name in names:
-        over, changes, scale = VARIANTS[name]
+        over, scale = VARIANTS[name]
         o = RetopoOptions.budget(int(round(scale * len(F))), resolution=256, **over)
-        with patched(changes):
-            r = retopo(Vs, Fs, o, models=models, reuse=reuse)
+        r = retopo(Vs, Fs, o, models=models, reuse=reuse)
         share = metrics.sharp_edge_share(Vs, Fs, r.V, r.F, voxel, ANGLE)
         ch = metrics.chamfer_hausdorff(r.V, r.F, V, F, n_samples=10000, seed=0)[0]
         rows[name] = dict(share=share, chamfer=ch, faces=len(r.F))
