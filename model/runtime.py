@@ -20,6 +20,7 @@ import json
 import math
 import struct
 
+import numba as nb
 import numpy as np
 from scipy import sparse as _sp
 from scipy.special import erf
@@ -65,22 +66,37 @@ def _keys(c: np.ndarray, R: int) -> np.ndarray:
 
 class Level:
     """One level of a band's pyramid: sorted ``coords (n,3)`` on grid ``R``, the 3×3×3
-    neighbour map ``nmap (27,n)`` (−1: none, which indexes the zero row appended to the
-    features) and, below the finest, ``parent`` — the row here of each finer voxel — and
+    neighbour map ``nmap (n,27)`` (−1: none, which indexes the zero row appended to the
+    features; a voxel's 27 in a row, so a chunk's gather reads them in one run) and, below the finest, ``parent`` — the row here of each finer voxel — and
     ``pool``, the sparse matrix that averages the finer features into this level."""
 
     def __init__(self, coords: np.ndarray, R: int, parent=None, pool=None):
         self.coords, self.R, self.parent, self.pool = coords, R, parent, pool
-        k = _keys(coords, R)
-        n = len(coords)
-        self.nmap = np.full((27, n), -1, np.int64)
-        for o, off in enumerate(_OFFSETS):
-            c = coords + off
-            inside = ((c >= 0) & (c < R)).all(1)
-            q = _keys(np.clip(c, 0, R - 1), R)
-            pos = np.minimum(np.searchsorted(k, q), max(n - 1, 0))
-            hit = inside & (k[pos] == q) if n else inside
-            self.nmap[o] = np.where(hit, pos, -1)
+        self.nmap = _neighbour_map(np.ascontiguousarray(coords, np.int64), _keys(coords, R), R, _OFFSETS)
+
+
+@nb.njit(parallel=True, cache=True)
+def _neighbour_map(coords, keys, R, offsets):  # pragma: no cover - numba
+    """``nmap (n,27)``: the row of each sorted voxel's neighbour at each offset, −1 where
+    none. One merge per offset: the keys of the in-grid neighbours, ``key + delta``, rise
+    with the keys, so one forward scan finds them all (a binary search each took ~40 % of a
+    256³ band's pyramid)."""
+    n, m = len(keys), len(offsets)
+    out = np.full((n, m), -1, np.int64)
+    for o in nb.prange(m):
+        dx, dy, dz = offsets[o, 0], offsets[o, 1], offsets[o, 2]
+        delta = (dx * R + dy) * R + dz
+        j = 0
+        for i in range(n):
+            x, y, z = coords[i, 0] + dx, coords[i, 1] + dy, coords[i, 2] + dz
+            if x < 0 or y < 0 or z < 0 or x >= R or y >= R or z >= R:
+                continue
+            q = keys[i] + delta
+            while j < n and keys[j] < q:
+                j += 1
+            if j < n and keys[j] == q:
+                out[i, o] = j
+    return out
 
 
 def sort_band(coords: np.ndarray, R: int) -> np.ndarray:
@@ -130,13 +146,42 @@ def silu(x):
     return x / (1.0 + np.exp(-x))
 
 
+def norm_silu(x: np.ndarray, w: dict, name: str) -> np.ndarray:
+    """``silu(layer_norm(x, w, name))`` for float32 rows in one pass (a 256³ band's
+    residual blocks spent a tenth of the networks' time in these two)."""
+    if x.dtype != np.float32 or x.ndim != 2:
+        return silu(layer_norm(x, w, name))
+    return _norm_silu(x, w[name + ".weight"].astype(np.float32), w[name + ".bias"].astype(np.float32))
+
+
+@nb.njit(parallel=True, fastmath=False, cache=True)
+def _norm_silu(x, g, b):  # pragma: no cover - numba
+    n, c = x.shape
+    y = np.empty_like(x)
+    for i in nb.prange(n):
+        mu = 0.0
+        for k in range(c):
+            mu += x[i, k]
+        mu /= c
+        var = 0.0
+        for k in range(c):
+            var += (x[i, k] - mu) ** 2
+        inv = 1.0 / np.sqrt(var / c + _LN_EPS)
+        for k in range(c):
+            v = np.float32((x[i, k] - mu) * inv) * g[k] + b[k]
+            y[i, k] = v / (np.float32(1.0) + np.exp(-v))
+    return y
+
+
 def gelu(x):
     return (0.5 * x * (1.0 + erf(x / math.sqrt(2.0)))).astype(x.dtype)
 
 
 #: a convolution gathers its 27 neighbours for this many floats' worth of rows at a time, so
-#: a 256³ band's million rows never need their whole (n, 27·C) gather at once
-_GATHER_FLOATS = 1 << 24
+#: a 256³ band's million rows never need their whole (n, 27·C) gather at once, and the GEMM
+#: reads each chunk from the cache (2 MiB: a 256³ band's fine convolutions took half the time
+#: of 64 MiB chunks)
+_GATHER_FLOATS = 1 << 19
 #: ... and its attention's padded score matrices are computed this many floats at a time
 _SCORE_FLOATS = 1 << 25
 
@@ -147,19 +192,24 @@ def conv(w: dict, name: str, x: np.ndarray, nmap: np.ndarray) -> np.ndarray:
     W = w[name + ".weight"]
     n, c = x.shape
     Wf = W.reshape(27 * c, W.shape[2])
-    pad = np.concatenate([x, np.zeros((1, c), x.dtype)])
-    y = np.empty((n, W.shape[2]), np.result_type(x.dtype, W.dtype))
+    dtype = np.result_type(x.dtype, W.dtype)
+    pad = np.concatenate([x, np.zeros((1, c), x.dtype)]).astype(dtype, copy=False)
+    Wf = Wf.astype(dtype, copy=False)
+    y = np.empty((n, W.shape[2]), dtype)
     step = max(1, _GATHER_FLOATS // (27 * c))
+    buf = np.empty((min(step, n) * 27, c), dtype)
     for a in range(0, n, step):
         b = min(n, a + step)
-        y[a:b] = pad[nmap[:, a:b].T.reshape(-1)].reshape(b - a, 27 * c) @ Wf
+        rows = buf[:(b - a) * 27]
+        np.take(pad, nmap[a:b].reshape(-1), axis=0, out=rows)
+        np.matmul(rows.reshape(b - a, 27 * c), Wf, out=y[a:b])
     bias = w.get(name + ".bias")
     return y if bias is None else y + bias
 
 
 def res_block(w, name, x, nmap):
-    h = conv(w, name + ".c1", silu(layer_norm(x, w, name + ".n1")), nmap)
-    h = conv(w, name + ".c2", silu(layer_norm(h, w, name + ".n2")), nmap)
+    h = conv(w, name + ".c1", norm_silu(x, w, name + ".n1"), nmap)
+    h = conv(w, name + ".c2", norm_silu(h, w, name + ".n2"), nmap)
     return x + h
 
 
