@@ -516,6 +516,25 @@ def markdown(net: dict | None, summ: list[dict], stage_times: dict, header: str,
     return "\n".join(lines) + "\n"
 
 
+def with_peer_rows(rows: list[dict], earlier: list[dict]) -> tuple[list[dict], list[str]]:
+    """``rows`` with, after each input's own, the rows of :data:`PEERS` that ``earlier`` (a
+    ``results.csv`` of the same inputs) holds for it, with the same budget and dense input, and
+    ``rows`` lack, marked faithful as the input is; and the inputs ``earlier`` has none for."""
+    by: dict = {}
+    for r in rows:
+        by.setdefault(r["input"], []).append(r)
+    out, lacking = [], []
+    for name, own in by.items():
+        have = {r["method"] for r in own}
+        same = lambda r: all(r.get(k) == own[0].get(k) for k in ("input", "budget", "dense_faces"))  # noqa: E731
+        add = [{**r, "faithful": own[0].get("faithful", False)} for r in earlier
+               if same(r) and r["method"] in PEERS and r["method"] not in have]
+        if not add and not have & set(PEERS):
+            lacking.append(name)
+        out += own + add
+    return out, lacking
+
+
 def _write_csv(path: str, rows: list[dict]) -> None:
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with open(path + ".tmp", "w", newline="") as fh:
@@ -564,13 +583,16 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=None, help="flow sampling steps (default: the weights' own)")
     p.add_argument("--temperature", type=float, default=None,
                    help="the flow's starting-noise scale (default: the weights' own)")
-    p.add_argument("--weights", default=None)
+    p.add_argument("--weights", default=None, help="a bundled set (fine, draft) or a weights folder")
     p.add_argument("--device", default="auto")
     p.add_argument("--cache", default="~/.cache/triflow/samples", help="prepared samples (networks part)")
     p.add_argument("--no-networks", action="store_true")
     p.add_argument("--no-sheets", action="store_true", help="skip the contact sheets")
     p.add_argument("--peers", default=None, help="comma-separated peers to run (default: all; "
                    "'none': TriFlow only)")
+    p.add_argument("--peer-rows", default=None, metavar="CSV",
+                   help="take the peers' rows from this earlier results.csv of the same inputs and --densify "
+                        "instead of running them (they do not depend on TriFlow's weights; most of a run's time)")
     p.add_argument("--tolerance", type=tolerance_arg, default=TOLERANCE,
                    help=f"budget rows: retopo's tolerance in model-grid voxels (default {TOLERANCE}; 'none')")
     p.add_argument("--no-control", action="store_true",
@@ -583,15 +605,21 @@ def main(argv=None) -> int:
     unknown = sorted(set(peers or []) - set(PEERS))
     if unknown:
         p.error(f"unknown peer {unknown[0]!r}; choose from {', '.join(PEERS)}")
+    if a.peer_rows and a.peers is not None:
+        p.error("--peer-rows takes the peers' rows from the file: not with --peers")
     if a.faces is not None and a.reference:
         p.error("--faces and --reference exclude each other")
     if a.faces is not None and a.ceiling:
         p.error("--ceiling needs the artist meshes: not with --faces")
     if a.faces is not None and a.faces < 4:
         p.error(f"--faces must be at least 4, got {a.faces}")
-    missing = [f for f in a.inputs if not os.path.exists(f)]
+    missing = [f for f in a.inputs if not os.path.exists(f)] + [
+        f for f in [a.peer_rows] if f is not None and not os.path.isfile(f)]
     if missing:
         p.error(f"no such file or folder: {missing[0]}")
+    earlier = None
+    if a.peer_rows:
+        earlier, peers = read_results(a.peer_rows), []
     from ..model.generate import load_models
     models = load_models(a.weights, a.device)
     if a.inputs:
@@ -629,6 +657,11 @@ def main(argv=None) -> int:
         print(f"[{k + 1}/{len(files)}] {os.path.basename(f)} budget {rs[0]['budget']}: " + "; ".join(
             f"{r['method']} {r.get('faces', 'FAILED')} f, ch {r.get('chamfer', float('nan')):.4f}, "
             f"q {r.get('quad_ratio', float('nan')):.2f}" for r in rs), file=sys.stderr, flush=True)
+    if earlier is not None:
+        rows, lacking = with_peer_rows(rows, earlier)
+        skipped += [f"peer rows from {a.peer_rows} (an earlier run of the same inputs)"] + [
+            f"no peer rows for {n} in {a.peer_rows}" for n in lacking]
+        _write_csv(results, rows)
     keys = list(dict.fromkeys(k for r in rows for k in r))
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
@@ -640,7 +673,7 @@ def main(argv=None) -> int:
     views = "one view" if models.views == 1 else f"{models.views} mirrored views averaged"
     header = (f"{what}; TriFlow extraction at {a.resolution}³, {a.steps or models.steps} steps, temperature {temp}, "
               f"{views}, budget tolerance {a.tolerance} model voxels; "
-              f"weights: {a.weights or 'bundled'} on {models.device}.")
+              f"weights: {a.weights or 'fine'} on {models.device}.")
     _, notes = available_peers()
     md = markdown(net, summarise(rows), stage, header, notes + skipped)
     if not a.no_sheets:

@@ -22,7 +22,7 @@ def test_rows_failures_sheet_and_summary(tmp_path, monkeypatch):
     def broken(V, F, faces):
         raise RuntimeError("this peer always fails")
     monkeypatch.setitem(evaluate.PEERS, "broken-peer", (broken, "numpy"))
-    rows = evaluate.evaluate_file(str(src), load_models(device="cpu"), densify_res=64, resolution=64,
+    rows = evaluate.evaluate_file(str(src), load_models("draft", "cpu"), densify_res=64, resolution=64,
                                   steps=3, sheet_dir=str(tmp_path / "sheets"))
     methods = [r["method"] for r in rows]
     assert methods[:5] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD]
@@ -110,13 +110,13 @@ def test_measured_sees_a_real_allocation():
     assert m2.peak_mib < 50.0
 
 
-def test_dense_inputs_and_resume(tmp_path):
+def test_dense_inputs_resume_and_earlier_peer_rows(tmp_path, monkeypatch):
     import csv
     from triflow.examples import sculpted
     V, F = sculpted(*beveled_cube(), subdivisions=2, seed=0)
     (tmp_path / "in").mkdir()
     write_mesh(str(tmp_path / "in" / "blob.ply"), V, F)
-    args = [str(tmp_path / "in"), "--faces", "60", "--resolution", "64", "--steps", "2",
+    args = [str(tmp_path / "in"), "--faces", "60", "--resolution", "64", "--steps", "2", "--weights", "draft",
             "--out", str(tmp_path / "out")]
     assert evaluate.main(args) == 0
     rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
@@ -127,6 +127,20 @@ def test_dense_inputs_and_resume(tmp_path):
     assert len(list(csv.DictReader(open(tmp_path / "out" / "results.csv")))) == n
     summary = (tmp_path / "out" / "summary.md").read_text()
     assert "every method asked for 60 triangles" in summary and "| blender quadriflow |" in summary
+    # the peers' rows of that run, taken instead of running the peers (here they would fail)
+    for name, (_, package) in list(evaluate.PEERS.items()):
+        monkeypatch.setitem(evaluate.PEERS, name, (lambda V, F, n: 1 / 0, package))
+    again = [*args[:-1], str(tmp_path / "again"), "--peer-rows", str(tmp_path / "out" / "results.csv")]
+    assert evaluate.main(again) == 0
+    first = {r["method"]: r for r in evaluate.read_results(str(tmp_path / "out" / "results.csv"))}
+    second = {r["method"]: r for r in evaluate.read_results(str(tmp_path / "again" / "results.csv"))}
+    assert set(second) == set(first)
+    for m in evaluate.PEERS:
+        if m in first:
+            assert "failed" not in second[m] and second[m]["chamfer"] == first[m]["chamfer"], m
+    assert "peer rows from" in (tmp_path / "again" / "summary.md").read_text()
+    with pytest.raises(SystemExit):
+        evaluate.main([*args, "--peer-rows", str(tmp_path / "none.csv")])
 
 
 def test_bad_arguments_are_refused(tmp_path, capsys):
@@ -145,7 +159,7 @@ def test_peers_can_be_chosen(tmp_path):
     V, F = beveled_cube()
     src = tmp_path / "cage.ply"
     write_mesh(str(src), V, F)
-    models = load_models(device="cpu")
+    models = load_models("draft", "cpu")
     only = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=64, steps=2,
                                   peers=["meshoptimizer"])
     assert [r["method"] for r in only] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD,
@@ -165,7 +179,7 @@ def test_ceiling_rows_extract_the_artist_meshs_own_field(tmp_path, capsys):
     V, F = beveled_cube()
     src = tmp_path / "cage.ply"
     write_mesh(str(src), V, F)
-    models = load_models(device="cpu")
+    models = load_models("draft", "cpu")
     rows = evaluate.evaluate_file(str(src), models, densify_res=64, resolution=48, steps=2, peers=[],
                                   ceiling=True)
     assert [r["method"] for r in rows] == [*evaluate.REFERENCE_ROWS, "triflow", evaluate.MATCHED, evaluate.NO_FIELD,
