@@ -7,7 +7,7 @@ export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
 
 DATA   ?= ../shared/data/train
 
-.PHONY: setup test demo bench train evaluate eval clean
+.PHONY: setup test demo bench train train-draft evaluate eval clean
 
 setup: $(STAMP)
 
@@ -34,7 +34,22 @@ out/meshes.npz: | setup
 	mkdir -p out
 	$(PY) -m triflow.training.data pack $(DATA) $@
 
+# the fine set (weights/, the default: 256³), each stage resumed from its checkpoint or weights in
+# training/runs/ (committed) to the step count shipped; from an empty training/runs/ it trains them
+# from scratch. Encoding the latents prepares the 256³ samples first. The flow's training goes on
+# past the shipped steps as flow256_geo_more (training/configs/flow256_geo_more.json).
+FINE_RUNS := sdf_ae256:sdf_ae nvf_vae256_geo:nvf_vae flow256_geo:flow
 train: setup out/meshes.npz
+	$(PY) -m triflow.training.train training/configs/sdf_ae256.json --steps 1860
+	$(PY) -m triflow.training.train training/configs/nvf_vae256.json --steps 2500
+	$(PY) -m triflow.training.train training/configs/nvf_vae256_geo.json --steps 3440
+	$(PY) -m triflow.training.latents training/configs/flow256_geo.json --prepare
+	$(PY) -m triflow.training.train training/configs/flow256_geo.json --steps 1080
+	for p in $(FINE_RUNS); do for e in safetensors json loss.png; do \
+	    cp training/runs/$${p%%:*}.$$e weights/$${p##*:}.$$e || exit 1; done; done
+
+# the draft set (weights/draft/: 64³)
+train-draft: setup out/meshes.npz
 	$(PY) -m triflow.training.train training/configs/sdf_ae.json
 	$(PY) -m triflow.training.train training/configs/nvf_vae.json
 	$(PY) -m triflow.training.train training/configs/flow.json
@@ -42,7 +57,7 @@ train: setup out/meshes.npz
 	$(PY) -m triflow.training.train training/configs/flow_decoded.json
 	$(PY) -m triflow.training.train training/configs/flow_root.json
 	$(PY) -m triflow.training.train training/configs/flow_root_more.json
-	cp out/flow-root-more/flow.safetensors out/flow-root-more/flow.json weights/
+	cp out/flow-root-more/flow.safetensors out/flow-root-more/flow.json weights/draft/
 
 evaluate: setup
 	$(PY) -m triflow.evaluation.evaluate --data $(DATA) --limit 40 --seed 0 --out out/eval

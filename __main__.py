@@ -139,7 +139,9 @@ def main(argv=None) -> int:
                    help="mirrored views of the input averaged, 1-4 (default: the weights' own)")
     r.add_argument("--up", default=R.up, choices=["y", "z"],
                    help="the input's up axis (the model learned y-up meshes; z-up ones are turned for it)")
-    r.add_argument("--weights", default=None, help="directory of other weights (default: bundled)")
+    r.add_argument("--weights", default=None,
+                   help="the bundled 'fine' (default: the field at 256³) or 'draft' set (at 64³: faster, "
+                        "coarser), or a folder of other weights")
     r.add_argument("--tau", type=float, default=R.tau, help="root threshold in voxels")
     r.add_argument("--lambda-t", type=float, default=R.lambda_t,
                    help=f"pull towards the sampled targets (default {R.lambda_t:g}: the surface fit places vertices)")

@@ -124,6 +124,10 @@ CREASE_LINE = 10.0
 #: the polygons once triangle pairs are joined into quads (:mod:`~.extraction.quads`; what
 #: Blender's statistics show with the panel's *Join Triangles into Quads* on).
 COUNTS = ("triangles", "polygons")
+#: The bundled weight sets ``weights`` may name (else it is a folder of other weights):
+#: ``fine``, the default, predicts the field on the extraction's 256³ grid; ``draft`` on a
+#: 64³ one, faster and coarser (model/generate.py).
+WEIGHT_SETS = ("fine", "draft")
 #: Mirror planes a result can be made symmetric across: the plane where that coordinate is 0.
 SYMMETRY = ("x", "y", "z")
 #: The panel's first Target Faces, in polygons: about what the 2,000 triangles of
@@ -241,7 +245,8 @@ class RetopoOptions:
     count the model is conditioned on instead (``None``: from ``faces``), so that a redo
     with a new budget re-extracts the field already sampled. ``hard_edges`` (degrees; 0: off):
     the input's creases sharper than that are followed by the result's edges
-    (:mod:`~.extraction.creases`)."""
+    (:mod:`~.extraction.creases`). ``weights``: a bundled set (:data:`WEIGHT_SETS`; ``None``:
+    ``fine``) or a folder of other weights."""
 
     faces: int = 2000
     max_faces: int | None = None
@@ -289,6 +294,8 @@ class RetopoOptions:
         if not _is_int(self.seed) or self.seed < 0:
             raise TriflowError(f"seed must be an integer >= 0, got {self.seed!r}")
         check_device(self.device)
+        if self.weights is not None and (not isinstance(self.weights, str) or not self.weights):
+            raise TriflowError(f"weights must be {', '.join(WEIGHT_SETS)} or a folder, got {self.weights!r}")
         if not isinstance(self.up, str) or self.up not in UP_AXES:
             raise TriflowError(f"up must be 'y' or 'z', got {self.up!r}")
         check_flag("match_faces", self.match_faces)

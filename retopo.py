@@ -56,6 +56,18 @@ def thin_warning(sdf) -> list[str]:
             f"and may merge or vanish; raise the resolution (512 resolves half as thin)"]
 
 
+def few_faces_warning(ex: Extraction, pairs, o: RetopoOptions) -> list[str]:
+    """A warning when the field alone (no ``match_faces``) gave under half the faces asked,
+    counted as ``o.count`` counts (``pairs``: the joined quads): the fine set's field on a
+    smooth shape can imply a handful."""
+    faces = len(ex.F) - (len(pairs) if o.count == "polygons" and pairs is not None else 0)
+    want = min(o.faces, o.max_faces or o.faces)
+    if o.match_faces or faces >= 0.5 * want:
+        return []
+    return [f"the field alone implies {faces:,} faces, far fewer than the {want:,} asked; for a face "
+            f"budget match them (match_faces; --max-faces {want} --match-faces: the panel's mode)"]
+
+
 def parts_warning(ex: Extraction, resolution: int) -> list[str]:
     """Warnings for the parts the extraction dropped (specks, and parts over a cap)."""
     out = []
@@ -82,9 +94,11 @@ def from_y_up(V: np.ndarray, up: str) -> np.ndarray:
 def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None,
          progress=None, marked=None) -> list[Retopo]:
     """One mesh per budget in ``budgets`` (counting what the options' ``count`` says): each
-    sampled for its own face count and capped at it (the options' ``faces``, ``max_faces``,
+    sampled for its own face count, matched to it and capped at it, as the panel's budget
+    (:meth:`~.options.RetopoOptions.as_budget`: the fine set's field alone can imply far
+    fewer faces than a LOD's budget; the options' ``faces``, ``max_faces``,
     ``match_faces`` and ``condition`` are the budget's; the rest, ``marked`` too, as in
-    :func:`retopo`), all reusing the two band SDFs and the proxy."""
+    :func:`retopo`), all reusing the band SDFs and the proxy."""
     from .model.generate import load_models, predict_nvf
 
     o = options
@@ -99,7 +113,8 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     used = V[np.unique(F)]
     progress("sdf", 0.0)
     sdf_m = voxel_sdf(V, F, frame=Frame.fit(used, models.resolution), open_sheets=o.one_sheet)
-    sdf_e = voxel_sdf(V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet)
+    sdf_e = (sdf_m if models.resolution == o.resolution       # the fine networks' band is the extraction's
+             else voxel_sdf(V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet))
     progress("sdf", 1.0)
     progress("proxy", 0.0)
     proxy, surface = proxy_and_surface(V, F, sdf_e, o.one_sheet, marked)
@@ -108,7 +123,7 @@ def lods(V, F, budgets, options: RetopoOptions = RetopoOptions(), *, models=None
     for k, b in enumerate(budgets):
         progress(f"LOD{k}", 0.0)
         t0 = time.perf_counter()
-        ob = o.replace(faces=b, max_faces=b, match_faces=False, condition=None)
+        ob = o.replace(faces=b, condition=None).as_budget()
         grid = predict_nvf(models, sdf_m, ob.conditioned_on, o.quad_ratio, o.steps, np.random.default_rng(o.seed),
                            o.temperature, o.views)
         ex, fit_warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, ob, progress=None)
@@ -398,6 +413,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
         sdf_e, grid, proxy, warnings = reuse["sdf_e"], reuse["grid"], reuse["proxy"], list(reuse["warnings"])
         ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, reuse["surface"], o, progress=progress)
         ex.V = from_y_up(ex.V, o.up)
+        warn += few_faces_warning(ex, pairs, o)
         return Retopo(ex.V, ex.F, ex, warnings + warn, dict(ex.timings), pairs)
     used = V[np.unique(F)]
     if cached:                           # the field alone (load_reuse): the band and proxy again
@@ -423,6 +439,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
         reuse.update(key=key, sdf_e=sdf_e, grid=grid, proxy=proxy, surface=surface, warnings=list(warnings))
     timings.update(ex.timings)
     ex.V = from_y_up(ex.V, o.up)
+    warn += few_faces_warning(ex, pairs, o)
     return Retopo(ex.V, ex.F, ex, warnings + warn, timings, pairs)
 
 

@@ -3,8 +3,8 @@ field, run through the extraction in budget mode, against the networks' budget r
 
 Data form: validation meshes in (their artist meshes; the dense input is the marching
 cubes of their SDF at the extraction grid, as ``make evaluate``'s); rows out, one per
-input and field — ``networks`` (the bundled 64³ networks' sampled field: the row to
-beat), ``exact`` (the artist mesh's own NVF at 256³) and ``vae`` (that field encoded to
+input and field — ``networks`` (the bundled draft set's sampled field, the 64³ networks the
+gate was set against: the row to beat), ``exact`` (the artist mesh's own NVF at 256³) and ``vae`` (that field encoded to
 the VAE's posterior mean and decoded again, window by window: :func:`reconstruct`), and for
 a VAE whose decoder sees the SDF ``geometry`` (its field from a zero latent: what the SDF
 alone gives it, the floor a flow on its latents must beat) — each extracted as the panel
@@ -124,7 +124,7 @@ def run(files, vae, cfg, resolution: int = 256, fields=FIELDS) -> list[dict]:
     from ..model.generate import load_models
 
     size, margin = int(cfg["crop"]["size"]), int(cfg["crop"]["margin"])
-    models = load_models(None, "cpu")
+    models = load_models("draft", "cpu")
     rows = []
     for path in files:
         V, F = check_mesh(*read_mesh(path))

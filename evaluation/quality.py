@@ -167,7 +167,7 @@ def main(argv=None) -> int:
     from ..training.split import DEFAULT_DATA
     from ..model.generate import load_models
     p = argparse.ArgumentParser(prog="python -m triflow.evaluation.quality", description=__doc__.splitlines()[0])
-    p.add_argument("--weights", default=None, help="a weights folder (default: the bundled weights)")
+    p.add_argument("--weights", default=None, help="a bundled set (fine, draft) or a weights folder (default: fine)")
     p.add_argument("--data", default=DEFAULT_DATA)
     p.add_argument("--cache", default="~/.cache/triflow/samples")
     p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation samples")
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     views = models.views if a.views is None else a.views
     res = network_quality(models, samples, a.steps, a.seed, temp, views)
     md = markdown(res, f"NVF skill on {len(samples)} filtered validation samples at {models.resolution}³ "
-                       f"(weights: {a.weights or 'bundled'}, {a.steps or models.steps} steps, temperature {temp}, "
+                       f"(weights: {a.weights or 'fine'}, {a.steps or models.steps} steps, temperature {temp}, "
                        f"{views} view{'s' if views > 1 else ''}, seed {a.seed})")
     print(md)
     if a.out:

@@ -32,12 +32,18 @@ import numpy as np
 
 from ..errors import TriflowError
 from ..extraction.field import NVFGrid
-from ..options import DEVICES, MIRRORS, check_device, check_temperature, check_views  # noqa: F401  (re-exported)
+from ..options import (DEVICES, MIRRORS, WEIGHT_SETS, check_device, check_temperature,  # noqa: F401  (re-exported)
+                       check_views)
 from . import flow, runtime
 from .weights import checked_files
 
-#: The bundled weights (``sdf_ae``, ``nvf_vae``, ``flow``) ship in the package.
+#: The bundled weights (``sdf_ae``, ``nvf_vae``, ``flow``) ship in the package: the default
+#: set here, the draft set in its ``draft`` folder.
 BUNDLED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
+#: The bundled sets by the name ``RetopoOptions.weights`` gives them (:data:`~..options.WEIGHT_SETS`):
+#: ``fine`` (the default) predicts the field on the extraction's own 256³ grid; ``draft`` on a
+#: 64³ grid, the band 16× smaller and the surface coarser (docs/model-card.md).
+SETS = dict(zip(WEIGHT_SETS, (BUNDLED, os.path.join(BUNDLED, "draft"))))
 NAMES = ("sdf_ae", "nvf_vae", "flow")
 CLASSES = {"sdf_ae": "SDFAutoencoder", "nvf_vae": "NVFVAE", "flow": "LatentFlow"}
 
@@ -138,10 +144,19 @@ class Models:
         return self.nets if isinstance(self.nets, TorchNetworks) else TorchNetworks(self.directory, "torch-cpu")
 
 
+def weights_dir(weights: str | None) -> str:
+    """The folder of ``weights``: a bundled set's name (:data:`SETS`; ``None``: ``fine``) or a
+    folder of other weights; a :class:`TriflowError` for a name that is neither."""
+    d = SETS.get(weights or "fine", weights)
+    if not os.path.isdir(d):
+        raise TriflowError(f"weights {weights!r} is neither a bundled set ({', '.join(SETS)}) nor a folder")
+    return d
+
+
 def load_models(directory: str | None = None, device: str = "auto") -> Models:
-    """The three networks from ``directory`` (default: the bundled weights), sha256-checked,
-    on the runtime of ``device`` (:func:`pick_device`)."""
-    directory = directory or BUNDLED
+    """The three networks from ``directory`` (a bundled set's name, :data:`SETS`, or a folder;
+    default: the ``fine`` set), sha256-checked, on the runtime of ``device`` (:func:`pick_device`)."""
+    directory = weights_dir(directory)
     dev = pick_device(device)
     configs, files = {}, {}
     for n in NAMES:

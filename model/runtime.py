@@ -6,7 +6,8 @@ straight from ``name.safetensors`` (its header and raw little-endian buffers: no
 is unpickled) after the sha256 check of :func:`.weights.checked_files`. The modules
 mirror :mod:`.sparse`, :mod:`.nets` and :mod:`.flownet` name for name (``enc.blocks.0.c1``
 …), so a checkpoint written by the trainer runs here unchanged; the index maps
-(neighbours, parents, attention windows) are computed once per band in numpy.
+(neighbours, parents, attention windows) are computed once per band in numpy (the
+neighbours in numba).
 
 This is what Blender runs: its Python (3.11 in 4.2–5.0, 3.13 in 5.1+) has numpy and
 scipy from the extension's wheels on every platform, where torch has no CPU build for
@@ -201,7 +202,7 @@ def conv(w: dict, name: str, x: np.ndarray, nmap: np.ndarray) -> np.ndarray:
     for a in range(0, n, step):
         b = min(n, a + step)
         rows = buf[:(b - a) * 27]
-        np.take(pad, nmap[a:b].reshape(-1), axis=0, out=rows)
+        np.take(pad, nmap[a:b].reshape(-1), axis=0, out=rows, mode="wrap")   # −1: the zero row; no bounds copy
         np.matmul(rows.reshape(b - a, 27 * c), Wf, out=y[a:b])
     bias = w.get(name + ".bias")
     return y if bias is None else y + bias

@@ -22,6 +22,7 @@ def scene():
     bpy.ops.wm.read_factory_settings(use_empty=True)
     s = bpy.context.scene.triflow
     s.resolution, s.steps, s.faces = 64, 3, 300
+    s.weights = "DRAFT"        # the operators' plumbing at the draft networks' speed (test_extension: fine)
     s.join_quads = False
     return bpy.context.scene
 
@@ -472,7 +473,7 @@ class _Run:
         from triflow.triflow_addon import jobs, operators
         dg = context.evaluated_depsgraph_get()
         V, F, _ = operators.bridge.mesh_arrays(_suzanne3(), dg)
-        params = {"faces": 300, "max_faces": 300, "resolution": 256}
+        params = {"faces": 300, "max_faces": 300, "resolution": 256, "weights": "draft"}
         self.op = type("Op", (operators._TriflowOperator,), {"report": lambda s, kind, text: self.reports.append(text)})()
         self.op._job = jobs.Job("retopo", params, {"V": V, "F": F}).start()
         self.op._timer, self.op._aborted, self.op._mode = None, None, operators._Mode(context)

@@ -37,6 +37,7 @@ def test_batch_mixed_formats_reports_the_broken_file(tmp_path):
     before = {p.name: p.read_bytes() for p in d.iterdir()}
     out = tmp_path / "out"
     r = _run("--input", str(d), "--output", str(out), "--faces", "300", "--resolution", "64", "--steps", "3",
+             "--weights", "draft",
              "--triangles")                     # trimesh reads them back (its PLY reader takes no quads)
     assert r.returncode == 1, r.stdout + r.stderr
     assert "FAILED" in r.stdout and "broken.obj" in r.stdout
@@ -54,7 +55,7 @@ def test_batch_shards_and_lods(tmp_path):
     out = tmp_path / "out"
     r = _run("--input", str(d / "a.obj"), str(d / "b.ply"), str(d / "c.stl"), "--output", str(out),
              "--lods", "200,60", "--resolution", "64", "--steps", "3", "--shard", "1/2", "--triangles",
-             "--hard-edges", "30")
+             "--hard-edges", "30", "--weights", "draft")
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["b_LOD0.ply", "b_LOD1.ply"]
     assert len(read_mesh(str(out / "b_LOD1.ply"))[1]) <= 60
@@ -76,6 +77,7 @@ def test_batch_per_object_output_options_and_any_failure(tmp_path):
                                  b"property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")   # no faces
     out = tmp_path / "out"
     r = _run("--input", str(d), "--output", str(out), "--faces", "300", "--resolution", "64", "--steps", "3",
+             "--weights", "draft",
              "--per-object")
     assert r.returncode == 1, r.stdout + r.stderr
     names = sorted(p.name for p in out.iterdir())
@@ -87,7 +89,7 @@ def test_batch_per_object_output_options_and_any_failure(tmp_path):
     quads = [ln for ln in (out / one[0]).read_text().splitlines() if ln.startswith("f ") and len(ln.split()) == 5]
     assert quads
     r2 = _run("--input", str(d / "one.obj"), "--output", str(tmp_path / "tri"), "--faces", "300",
-              "--resolution", "64", "--steps", "3", "--triangles")
+              "--resolution", "64", "--steps", "3", "--triangles", "--weights", "draft")
     assert r2.returncode == 0, r2.stdout + r2.stderr
     faces = [ln.split() for ln in (tmp_path / "tri" / "one_retopo.obj").read_text().splitlines() if ln.startswith("f ")]
     assert faces and all(len(f) == 4 for f in faces)

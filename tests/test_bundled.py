@@ -1,5 +1,6 @@
-"""The bundled weights: they load, pass their checksums, fit the size limits, and a
-corrupted or truncated copy is refused; ``python -m triflow retopo`` runs with them."""
+"""The bundled weights, both sets (``fine`` at 256³, the default, and ``draft`` at 64³): they
+load, pass their checksums, fit the size limits, and a corrupted or truncated copy is
+refused; ``python -m triflow retopo`` runs with the default set."""
 
 import json
 import os
@@ -7,33 +8,45 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from triflow.errors import TriflowError
 from triflow.extraction import metrics
 from triflow.extraction.meshfile import read_mesh
 from triflow.model import weights
-from triflow.model.generate import BUNDLED, NAMES, load_models
+from triflow.options import RetopoOptions
+from triflow.model.generate import BUNDLED, NAMES, SETS, load_models, weights_dir
 
 
-def test_bundled_weights_load_and_are_documented():
-    m = load_models(device="cpu")
-    assert m.resolution == 64
+@pytest.mark.parametrize("name, resolution", [("fine", 256), ("draft", 64)])
+def test_bundled_weights_load_and_are_documented(name, resolution):
+    m = load_models(name, device="cpu")
+    assert m.resolution == resolution and m.directory == SETS[name]
     total = 0
     for n in NAMES:
-        size = os.path.getsize(os.path.join(BUNDLED, f"{n}.safetensors"))
+        size = os.path.getsize(os.path.join(SETS[name], f"{n}.safetensors"))
         assert size <= 16 * 2 ** 20
-        total += size + os.path.getsize(os.path.join(BUNDLED, f"{n}.json"))
+        total += size + os.path.getsize(os.path.join(SETS[name], f"{n}.json"))
         cfg = m.configs[n]
         for key in ("class", "args", "resolution", "sha256", "data", "steps", "hardware", "samples"):
             assert key in cfg, (n, key)
-        assert cfg["steps"] > 0 and cfg["sha256"] == weights.sha256_file(os.path.join(BUNDLED, f"{n}.safetensors"))
-    assert total <= 50e6
+        assert cfg["steps"] > 0 and cfg["sha256"] == weights.sha256_file(os.path.join(SETS[name], f"{n}.safetensors"))
+    assert total <= 25e6
     assert 4 <= m.faces_range[0] < m.faces_range[1]
     # the sampler's defaults are the ones recorded with the flow weights
     flow = m.configs["flow"]
     assert m.steps == flow.get("sampling_steps", 25) and m.temperature == flow.get("temperature", 1.0)
     assert m.views == flow.get("views", 1)
+
+
+def test_the_default_is_the_fine_set_and_a_folder_is_a_folder(tmp_path):
+    assert weights_dir(None) == weights_dir("fine") == BUNDLED and load_models(device="cpu").resolution == 256
+    assert weights_dir(str(tmp_path)) == str(tmp_path)
+    with pytest.raises(TriflowError, match="weights must be fine, draft or a folder, got ''"):
+        RetopoOptions(weights="")
+    with pytest.raises(TriflowError, match=r"weights 'fien' is neither a bundled set \(fine, draft\) nor a folder"):
+        load_models("fien", "cpu")
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "truncate-and-rehash"])
@@ -67,7 +80,7 @@ def test_cli_retopo_with_the_bundled_model(tmp_path):
     before = src.read_bytes()
     out = tmp_path / "retopo.obj"
     r = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(src), str(out), "--faces", "300",
-                        "--resolution", "64", "--steps", "5", "--device", "cpu"],
+                        "--resolution", "64", "--device", "cpu"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "model" in r.stderr and "qem" in r.stderr        # the per-stage progress
@@ -77,3 +90,18 @@ def test_cli_retopo_with_the_bundled_model(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(src), str(tmp_path / "x.obj"),
                           "--faces", "2"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "faces must be an integer >= 4" in bad.stderr
+
+
+def test_lods_of_the_fine_set_meet_their_budgets():
+    """At 128³: the fine networks' field alone implies far fewer faces than these budgets on a
+    smooth blob (its unconstrained extraction: 4 faces for 400 asked, measured); each LOD is
+    matched to 90–100 % of its budget and capped at it, as the panel's budget is."""
+    import trimesh
+    from triflow.retopo import lods, retopo
+    m = trimesh.creation.icosphere(subdivisions=5)
+    V, F = m.vertices * (1.0, 0.6, 0.8), np.asarray(m.faces)
+    models = load_models("fine", "cpu")
+    free = retopo(V, F, RetopoOptions(faces=400, resolution=128), models=models)
+    assert len(free.F) < 0.5 * 400 and any("--max-faces 400 --match-faces" in w for w in free.warnings)
+    for b, r in zip((400, 150), lods(V, F, [400, 150], RetopoOptions(resolution=128), models=models)):
+        assert 0.9 * b <= len(r.F) <= b and metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0.0

@@ -33,7 +33,7 @@ def test_example_then_transfer(tmp_path):
     # the learned retopology as the demo runs it (the Blender panel's budget), here at 64³
     out = tmp_path / "budget.obj"
     r = run("retopo", str(dense), str(out), "--faces", "200", "--max-faces", "200", "--match-faces",
-            "--resolution", "64", cwd=tmp_path)
+            "--resolution", "64", "--weights", "draft", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     m = trimesh.load(out, force="mesh", process=False)
     assert 180 <= len(m.faces) <= 200 and m.is_watertight

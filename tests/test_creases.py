@@ -122,7 +122,7 @@ def test_the_helmets_rim_is_followed():
     vox = np.ptp(Va, axis=0).max() / 256
     reuse, out = {}, []
     for angle in (0.0, 30.0):
-        r = retopo(m.vertices, m.faces, RetopoOptions.budget(len(Fa), hard_edges=angle), reuse=reuse)
+        r = retopo(m.vertices, m.faces, RetopoOptions.budget(len(Fa), hard_edges=angle, weights="draft"), reuse=reuse)
         assert len(r.F) <= len(Fa) and metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0.0
         out.append((metrics.sharp_edge_share(Va, Fa, r.V, r.F, vox), metrics.chamfer_hausdorff(r.V, r.F, Va, Fa)[0]))
     (share0, d0), (share1, d1) = out
@@ -138,7 +138,7 @@ def test_hard_edges_is_checked_and_on_the_command_line(tmp_path):
     write_mesh(str(tmp_path / "in.ply"), m.vertices, m.faces)
     out = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(tmp_path / "in.ply"), str(tmp_path / "out.obj"),
                           "--faces", "100", "--max-faces", "100", "--match-faces", "--resolution", "128",
-                          "--hard-edges", "30"], capture_output=True, text=True)
+                          "--hard-edges", "30", "--weights", "draft"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     Vo, Fo = read_mesh(str(tmp_path / "out.obj"))
     assert len(Fo) <= 100 and metrics.sharp_edge_share(m.vertices, m.faces, Vo, Fo, 2.0 / 128) > 0.95
@@ -169,7 +169,7 @@ def test_marked_edges_are_followed_on_a_smooth_sphere():
     vox = np.ptp(V, axis=0).max() / 256
     out = []
     for marked in (None, ring):
-        r = retopo(V, F, RetopoOptions.budget(600, hard_edges=30.0), marked=marked)
+        r = retopo(V, F, RetopoOptions.budget(600, hard_edges=30.0, weights="draft"), marked=marked)
         out.append((_followed(r.V, r.F, V[ring[:, 0]], V[ring[:, 1]], vox), metrics.chamfer_hausdorff(r.V, r.F, V, F)[0]))
     (s0, d0), (s1, d1) = out
     assert s0 < 0.3 and s1 > 0.9 and d1 < 1.25 * d0

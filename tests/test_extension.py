@@ -156,7 +156,8 @@ def test_zip_contents(built, blender):
     name_set = set(names)
     for need in ("__init__.py", "__main__.py", "errors.py", "retopo.py", "tasks.py", "examples.py",
                  "extraction/__init__.py", "extraction/pipeline.py", "model/__init__.py", "model/runtime.py",
-                 *(f"weights/{n}.{ext}" for n in ("flow", "nvf_vae", "sdf_ae") for ext in ("safetensors", "json"))):
+                 *(f"weights/{d}{n}.{ext}" for d in ("", "draft/") for n in ("flow", "nvf_vae", "sdf_ae")
+                   for ext in ("safetensors", "json"))):
         assert need in name_set, need
     assert any(n.startswith("triflow_addon/") for n in names)
     # no evaluation, training, benchmark or renderer module, no dev file

@@ -53,7 +53,7 @@ def progress_lines(job):
 
 
 def test_retopo_by_file_path_reports_progress(tmp_path):
-    job = Job("retopo", {"faces": 200, "resolution": 64}, {"V": V, "F": F},
+    job = Job("retopo", {"faces": 200, "resolution": 64, "weights": "draft"}, {"V": V, "F": F},
               workdir=tmp_path / "job")
     assert job.command()[1] == jobs.WORKER and os.path.basename(jobs.WORKER) == "worker.py"
     job.start()
@@ -161,7 +161,7 @@ def test_python_exception_is_a_crash_with_traceback(tmp_path):
 
 def test_lods_stage_list_and_fraction_from_log(tmp_path):
     assert jobs.expected_stages("lods", {"budgets": [100, 300]}) == ["sdf", "proxy", "LOD0", "LOD1"]
-    job = Job("lods", {"budgets": [100, 300]}, {"V": V, "F": F}, workdir=tmp_path / "job")
+    job = Job("lods", {"budgets": [100, 300], "weights": "draft"}, {"V": V, "F": F}, workdir=tmp_path / "job")
     os.makedirs(job.workdir)
     with open(os.path.join(job.workdir, "progress.jsonl"), "w") as f:
         for s in ("sdf", "proxy", "LOD0"):

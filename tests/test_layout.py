@@ -78,7 +78,7 @@ import sys, numpy as np
 from triflow.examples import beveled_cube, sculpted
 from triflow.tasks import run_task
 V, F = sculpted(*beveled_cube(), subdivisions=2, seed=0)
-r = run_task("retopo", {"faces": 200, "resolution": 64, "device": "cpu"}, {"V": V, "F": F})
+r = run_task("retopo", {"faces": 200, "resolution": 64, "device": "cpu", "weights": "draft"}, {"V": V, "F": F})
 assert len(r["F"]) >= 4
 print(sorted(m for m in sys.modules if m.startswith(("triflow.training", "triflow.evaluation", "torch"))))
 """

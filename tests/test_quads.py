@@ -85,9 +85,9 @@ def blob():
 
 @pytest.mark.parametrize("faces", [150, 400])
 def test_counting_polygons_lands_within_5_percent_under_the_cap(blob, faces):
-    """At 128³ with the bundled networks: the joined result's polygons, not its triangles."""
+    """At 128³ with the bundled draft networks: the joined result's polygons, not its triangles."""
     from triflow.retopo import retopo
-    r = retopo(*blob, RetopoOptions.budget(faces, resolution=128, count="polygons"))
+    r = retopo(*blob, RetopoOptions.budget(faces, resolution=128, count="polygons", weights="draft"))
     n = len(r.F) - len(r.pairs)
     assert 0.95 * faces <= n <= faces and len(r.F) > faces
     assert np.array_equal(r.pairs, join_quads(r.V, r.F))

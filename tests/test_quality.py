@@ -47,7 +47,7 @@ def test_baselines_on_a_real_sample(sample):
 
 def test_network_quality_with_the_bundled_weights(sample):
     from triflow.model.generate import load_models
-    res = quality.network_quality(load_models(device="cpu"), [sample], steps=3, seed=0)
+    res = quality.network_quality(load_models("draft", "cpu"), [sample], steps=3, seed=0)
     assert res["samples"] == 1 and 0.0 < res["sdf_error_voxels"] < 2.0
     for p in quality.PREDICTORS:
         assert all(-1.0 <= res[p][m] <= 1.0 for m in ("all", "near", "tangential")), p

@@ -1,5 +1,6 @@
 """The bundled runtime against its references: the numpy networks against torch on the
-bundled weights (the field, and the mesh ``retopo`` makes of it), and libigl's marching
+bundled weights (the draft set's field and the mesh ``retopo`` makes of it; the fine set's
+field on a window of its 256³ band), and libigl's marching
 cubes in PyMCubes' order against PyMCubes itself (an evaluation peer, installed with
 ``.[peers]``)."""
 
@@ -12,7 +13,7 @@ from triflow.extraction.meshin import Frame
 from triflow.extraction.proxy import marching_cubes
 from triflow.extraction.sdf import voxel_sdf
 from triflow.model import runtime
-from triflow.model.generate import BUNDLED, load_models, predict_nvf
+from triflow.model.generate import BUNDLED, load_models, predict_nvf, sample_offsets
 from triflow.options import RetopoOptions
 from triflow.retopo import retopo
 
@@ -21,7 +22,7 @@ torch = pytest.importorskip("torch", reason="torch is the reference: pip install
 
 @pytest.fixture(scope="module")
 def both():
-    return load_models(device="cpu"), load_models(device="torch-cpu")
+    return load_models("draft", "cpu"), load_models("draft", "torch-cpu")
 
 
 def test_bundled_weights_give_torchs_field_and_mesh(both):
@@ -40,6 +41,23 @@ def test_bundled_weights_give_torchs_field_and_mesh(both):
     rb = retopo(V, F, RetopoOptions(faces=300, max_faces=300, match_faces=True, resolution=128), models=torch_models)
     assert np.array_equal(ra.F, rb.F)
     np.testing.assert_allclose(ra.V, rb.V, atol=1e-6)
+
+
+def test_fine_weights_give_torchs_field_on_a_window_of_their_band():
+    """The fine set at 256³, on the band's voxels in a 64 × 128 × 128 window through one side
+    of the shape (a whole band's torch pass takes minutes on a 2-core CPU): the two runtimes'
+    offsets agree to 1e-3 voxel."""
+    a, b = load_models(device="cpu"), load_models(device="torch-cpu")
+    assert a.resolution == 256 and a.views == 1
+    V, F = sculpted(*beveled_cube(), subdivisions=3, seed=0)
+    sdf = voxel_sdf(V, F, frame=Frame.fit(V, 256))
+    c = np.asarray(sdf.coords, np.int64)
+    keep = (c[:, 0] < 64) & (c[:, 1] >= 64) & (c[:, 1] < 192) & (c[:, 2] >= 64) & (c[:, 2] < 192)
+    assert keep.sum() > 10000
+    ta, tb = (sample_offsets(m, c[keep], sdf.values[keep], 300, 0.95, None, np.random.default_rng(0))
+              for m in (a, b))
+    err = np.abs(ta - tb).max()
+    assert 0 < err < 1e-3 and np.abs(ta).max() > 0.5, err
 
 
 def test_weights_are_read_without_unpickling_and_checked(tmp_path):

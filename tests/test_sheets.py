@@ -115,12 +115,12 @@ def test_a_strand_thinner_than_a_voxel_is_not_cut_away():
 def test_budget_mode_counts_the_faces_of_the_one_sheet():
     from triflow.retopo import retopo
     V, F = leaf(n=16)
-    r = retopo(V, F, RetopoOptions.budget(200, resolution=128, steps=3))
+    r = retopo(V, F, RetopoOptions.budget(200, resolution=128, steps=3, weights="draft"))
     st = metrics.edge_stats(r.F)
     assert 0.9 * 200 <= len(r.F) <= 200
     assert st["boundary_edge_ratio"] > 0 and st["nonmanifold_edge_ratio"] == 0.0
     assert _normals_agree(r.V, r.F, V, F) > 0.95      # a few folds of the sampled field's shell remain
-    shell = retopo(V, F, RetopoOptions.budget(200, resolution=128, steps=3, one_sheet=False))
+    shell = retopo(V, F, RetopoOptions.budget(200, resolution=128, steps=3, one_sheet=False, weights="draft"))
     assert metrics.edge_stats(shell.F)["boundary_edge_ratio"] == 0.0
     assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < metrics.chamfer_hausdorff(shell.V, shell.F, V, F)[0]
 
@@ -155,6 +155,6 @@ def test_budget_mode_never_leaves_a_sheet_out_for_the_cut():
     parts = [leaf(n=3, bend=0.3) for _ in range(8)]
     V = np.concatenate([p[0] * 0.4 + [3.0 * (k % 4), 3.0 * (k // 4), 0.0] for k, p in enumerate(parts)])
     F = np.concatenate([p[1] + 16 * k for k, p in enumerate(parts)])
-    r = retopo(V, F, RetopoOptions.budget(len(F), resolution=128, steps=3))
+    r = retopo(V, F, RetopoOptions.budget(len(F), resolution=128, steps=3, weights="draft"))
     assert len(r.F) <= len(F) and not any("left out" in w for w in r.warnings)
     assert metrics.components(r.F) == 8

@@ -60,7 +60,8 @@ def test_retopo_in_a_local_frame_is_symmetric_there_and_meets_the_budget(count):
     R = trimesh.transformations.rotation_matrix(0.7, [0.3, 1.0, 0.2])
     R[:3, 3] = (2.0, -1.0, 0.5)
     W = V @ R[:3, :3].T + R[:3, 3]                             # the blob placed in the world by R
-    o = RetopoOptions.budget(300, resolution=128, count=count, symmetry="x", local_frame=tuple(R.ravel()), up="z")
+    o = RetopoOptions.budget(300, resolution=128, count=count, symmetry="x", local_frame=tuple(R.ravel()), up="z",
+                             weights="draft")
     r = retopo(W, F, o)
     Rinv = np.linalg.inv(R)
     L = r.V @ Rinv[:3, :3].T + Rinv[:3, 3]
@@ -78,7 +79,7 @@ def test_the_command_line_makes_it_symmetric(tmp_path):
     write_mesh(str(tmp_path / "in.ply"), V, F)
     out = subprocess.run([sys.executable, "-m", "triflow", "retopo", str(tmp_path / "in.ply"), str(tmp_path / "out.obj"),
                           "--faces", "200", "--max-faces", "200", "--match-faces", "--resolution", "128",
-                          "--symmetry", "z"], capture_output=True, text=True)
+                          "--symmetry", "z", "--weights", "draft"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     Vo, Fo = read_mesh(str(tmp_path / "out.obj"))
     assert len(Fo) <= 200 and _mirror_gap(Vo, 2) < 1e-6 * np.ptp(Vo, axis=0).max()

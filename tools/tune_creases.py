@@ -1,11 +1,12 @@
 """Choose the hard-edge handling on a tuning subset (not the meshes the evaluation judges on).
 
-``python tools/tune_creases.py [--variants NAME ...] [--names SUBSTRING ...]``
+``python tools/tune_creases.py [--variants NAME ...] [--names SUBSTRING ...] [--weights SET]``
 
 Inputs: the hard-surface meshes of the tuning subset (``--limit 40 --seed 1``, :data:`NAMES`)
 that are not among the judged 40 (``--seed 0``; 6 of the 8), each artist mesh subdivided flat
 to at least :data:`MIN_TRIANGLES` triangles (its creases kept exactly, so the input's sharp
-edges are the artist's). Per mesh and budget the bundled networks' field is sampled once
+edges are the artist's). Per mesh and budget the networks' field (``--weights``: the draft
+set by default, the one the committed table was measured with) is sampled once
 (``retopo(reuse=…)``), then per variant of :data:`VARIANTS` the extraction runs again in
 budget mode at the artist's triangle count (or a multiple of it) with Follow Hard Edges at
 30° (or off). Prints per mesh and variant the share of the input's sharp-edge length within
@@ -76,11 +77,12 @@ def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--variants", nargs="*", default=list(VARIANTS))
     p.add_argument("--names", nargs="*", default=list(NAMES), help="substrings of the meshes' names")
+    p.add_argument("--weights", default="draft", help="a bundled set (fine, draft) or a weights folder")
     a = p.parse_args(argv)
     judged = set(validation_files(DEFAULT_DATA, 40, 0))
     files = [f for f in validation_files(DEFAULT_DATA, 40, 1)
              if f not in judged and any(n in os.path.basename(f) for n in a.names)]
-    models = load_models(None, "cpu")
+    models = load_models(a.weights, "cpu")
     all_rows = []
     for f in files:
         rows = measure(f, a.variants, models)

@@ -150,7 +150,8 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=None, help="mirrored views averaged, 1-4 (default: the weights' own)")
     p.add_argument("--seed", type=int, default=R.seed)
     p.add_argument("--device", default=R.device)
-    p.add_argument("--weights", default=None)
+    p.add_argument("--weights", default=None,
+                   help="the bundled 'fine' (default) or 'draft' set, or a folder of other weights")
     p.add_argument("--shard", default=None, help="K/N: take every N-th asset from K")
     p.add_argument("--format", default=".glb", help="output format for scene objects")
     p.add_argument("--sheets", choices=["one", "shell"], default="one" if R.one_sheet else "shell",

@@ -58,7 +58,7 @@ def _common(context):
     o = props.options(context.scene.triflow, getattr(context.window_manager, "triflow", None))
     pr = prefs.get(context)
     if pr is not None and pr.weights:
-        o = o.replace(weights=bpy.path.abspath(pr.weights))
+        o = o.replace(weights=os.path.abspath(bpy.path.abspath(pr.weights)))   # a folder, never a set's name
     if pr is not None and o.device == "auto":
         o = o.replace(device=pr.device.lower())
     return o

@@ -30,6 +30,7 @@ class TRIFLOW_PT_main(bpy.types.Panel):
         col.prop(s, "faces")
         col.prop(s, "quad_ratio", slider=True)
         col.prop(s, "resolution")
+        col.prop(s, "weights")
         col.prop(context.window_manager.triflow, "device")
         col.prop(s, "seed")
         col.prop(s, "symmetry", expand=True)

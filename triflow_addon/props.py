@@ -46,6 +46,13 @@ class TriflowSettings(bpy.types.PropertyGroup):
                                           "(triangle pairs), from 0 (triangles) to 1")
     resolution: IntProperty(name="Resolution", default=DEFAULTS["resolution"], min=64, max=512,
                             description="Extraction grid (voxels per side)")
+    weights: EnumProperty(name="Model", default="FINE",
+                          items=[("FINE", "Fine", "The networks that predict the field on the extraction's "
+                                                  "256³ grid: the surface closest to the input", 0),
+                                 ("DRAFT", "Draft", "The networks at 64³: several times faster, the surface "
+                                                    "coarser (for trying settings)", 1)],
+                          description="Which bundled networks predict the field (a Weights Folder in the "
+                                      "preferences replaces both)")
     seed: IntProperty(name="Seed", default=DEFAULTS["seed"], min=0,
                       description="The sampled field's random seed: the same seed gives the same mesh")
     tau: FloatProperty(name="τ (root threshold)", default=DEFAULTS["tau"], min=0.05, max=4.0,
@@ -102,6 +109,7 @@ def options(s: TriflowSettings, session: TriflowSession | None = None):
     from ..options import RetopoOptions
     return RetopoOptions(faces=int(s.faces), quad_ratio=float(s.quad_ratio), resolution=int(s.resolution),
                          device=session.device.lower() if session is not None else "auto", seed=int(s.seed),
+                         weights=s.weights.lower(),
                          tau=float(s.tau),
                          lambda_t=float(s.lambda_t), steps=int(s.steps) or None, views=int(s.views) or None,
                          up="z",                                  # Blender's world is z-up
