@@ -60,15 +60,20 @@ def main(argv=None) -> int:
     tiny = _object(*midpoint_sculpt(*beveled_cube(), subdivisions=2, seed=0), name="tiny")
     s = bpy.context.scene.triflow
     s.resolution, s.faces, s.join_quads = 64, 100, False
-    _select(tiny)
-    bpy.ops.triflow.retopologize()
+    for model in ("DRAFT", "FINE"):
+        s.weights = model
+        _select(tiny)
+        bpy.ops.triflow.retopologize()
 
     s.resolution, s.faces = a.resolution, a.target
-    _select(src)
-    t0 = time.perf_counter()
-    bpy.ops.triflow.retopologize()
-    rows.append(("TriFlow Retopologize (execute)", time.perf_counter() - t0,
-                 _tris(bpy.data.objects["dense_retopo"])))
+    for model, label in (("FINE", ""), ("DRAFT", ", Draft model")):
+        s.weights = model
+        before = set(bpy.data.objects)
+        _select(src)
+        t0 = time.perf_counter()
+        bpy.ops.triflow.retopologize()
+        made = [o for o in bpy.data.objects if o not in before]
+        rows.append((f"TriFlow Retopologize{label} (execute)", time.perf_counter() - t0, _tris(made[0])))
 
     dec = src.copy()
     dec.data = src.data.copy()
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
         rows.append(("Blender QuadriFlow remesh (½ budget in quads)", time.perf_counter() - t0, _tris(qf)))
     except RuntimeError as exc:
         rows.append((f"Blender QuadriFlow remesh: refused ({str(exc).strip()[:60]})", time.perf_counter() - t0, 0))
-    base = rows[1][1]
+    base = rows[2][1]
     lines = [f"# Click to new object: {len(F):,}-triangle input, target {a.target:,} triangles, "
              f"TriFlow at {a.resolution}³", "",
              "| method | seconds | × Decimate | triangles out |", "|---|---|---|---|"]
