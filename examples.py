@@ -57,3 +57,11 @@ def midpoint_sculpt(V, F, subdivisions, amplitude=0.01, seed=0):
     r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-12)
     Vd = V + r * (amplitude * ext * bump)[:, None]
     return np.ascontiguousarray(Vd, np.float64), np.ascontiguousarray(F, np.int64)
+
+
+def dense_cube(faces: int):
+    """The bevelled cube :func:`midpoint_sculpt`-ed to at least ``faces`` triangles (the
+    fewest subdivisions that reach it): ``make bench-blender``'s input."""
+    V, F = beveled_cube()
+    k = int(np.ceil(np.log(faces / len(F)) / np.log(4.0)))
+    return midpoint_sculpt(V, F, subdivisions=k, seed=0)

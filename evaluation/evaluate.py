@@ -613,8 +613,9 @@ def main(argv=None) -> int:
         p.error("--ceiling needs the artist meshes: not with --faces")
     if a.faces is not None and a.faces < 4:
         p.error(f"--faces must be at least 4, got {a.faces}")
-    missing = [f for f in a.inputs if not os.path.exists(f)] + [
-        f for f in [a.peer_rows] if f is not None and not os.path.isfile(f)]
+    missing = [f for f in a.inputs if not os.path.exists(f)]
+    if a.peer_rows and not os.path.isfile(a.peer_rows):
+        missing.append(a.peer_rows)
     if missing:
         p.error(f"no such file or folder: {missing[0]}")
     earlier = None

@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from triflow.evaluation.evaluate import measured
-    from triflow.examples import beveled_cube, midpoint_sculpt
+    from triflow.examples import beveled_cube, dense_cube
     from triflow.extraction.meshfile import read_mesh
     from triflow.extraction.meshin import Frame, check_mesh
     from triflow.extraction.pipeline import densify
@@ -44,8 +44,7 @@ def main(argv=None) -> int:
     rows = {s: [] for s in a.sets}
     for name, f in inputs:
         if f is None:
-            k = int(np.ceil(np.log(500000 / len(F0)) / np.log(4.0)))
-            Vd, Fd = midpoint_sculpt(V0, F0, subdivisions=k, seed=0)
+            Vd, Fd = dense_cube(500000)
             faces = 5000
         else:
             V, F = check_mesh(*read_mesh(f))

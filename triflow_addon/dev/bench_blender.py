@@ -13,14 +13,8 @@ import time
 import bpy
 import numpy as np
 
-from ...examples import beveled_cube, midpoint_sculpt
+from ...examples import beveled_cube, dense_cube, midpoint_sculpt
 from .. import bridge
-
-
-def _dense(faces: int):
-    V, F = beveled_cube()
-    k = int(np.ceil(np.log(faces / len(F)) / np.log(4.0)))
-    return midpoint_sculpt(V, F, subdivisions=k, seed=0)
 
 
 def _object(V, F, name="dense"):
@@ -52,7 +46,7 @@ def main(argv=None) -> int:
     import triflow
     bpy.ops.wm.read_factory_settings(use_empty=True)
     triflow.register()
-    V, F = _dense(a.faces)
+    V, F = dense_cube(a.faces)
     src = _object(V, F)
     rows = []
 
