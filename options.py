@@ -245,7 +245,8 @@ class RetopoOptions:
     count the model is conditioned on instead (``None``: from ``faces``), so that a redo
     with a new budget re-extracts the field already sampled. ``hard_edges`` (degrees; 0: off):
     the input's creases sharper than that are followed by the result's edges
-    (:mod:`~.extraction.creases`). ``weights``: a bundled set (:data:`WEIGHT_SETS`; ``None``:
+    (:mod:`~.extraction.creases`). ``swaps``: the fit also swaps edges towards the
+    input (:mod:`~.extraction.swaps`). ``weights``: a bundled set (:data:`WEIGHT_SETS`; ``None``:
     ``fine``) or a folder of other weights."""
 
     faces: int = 2000
@@ -272,6 +273,7 @@ class RetopoOptions:
     symmetry: str | None = None
     local_frame: tuple | None = None
     hard_edges: float = 0.0
+    swaps: bool = True
 
     def __post_init__(self):
         if self.symmetry is not None and self.symmetry not in SYMMETRY:
@@ -300,6 +302,7 @@ class RetopoOptions:
             raise TriflowError(f"up must be 'y' or 'z', got {self.up!r}")
         check_flag("match_faces", self.match_faces)
         check_flag("one_sheet", self.one_sheet)
+        check_flag("swaps", self.swaps)
         check_temperature(self.temperature)
         check_views(self.views)
         check_tolerance(self.tolerance)
@@ -389,7 +392,8 @@ class ExtractOptions:
     filter; ``fit`` the surface fit; ``settle`` the final placement's pull to the targets
     (:data:`SETTLE`; 0: where the collapses left each vertex); ``anchor`` how strongly the fit
     holds the settled vertices there (:data:`ANCHOR`); ``reach`` the watershed's
-    farthest extra root (:data:`REACH`)."""
+    farthest extra root (:data:`REACH`); ``swaps`` the fit's edge swaps towards ``surface``
+    (:mod:`~.extraction.swaps`; topology transfer keeps the guide's faces without them)."""
 
     tau: float = TAU
     lambda_t: float = TRANSFER_LAMBDA_T
@@ -402,9 +406,11 @@ class ExtractOptions:
     settle: float = SETTLE
     anchor: float = ANCHOR
     reach: float = REACH
+    swaps: bool = True
 
     def __post_init__(self):
         _check_common(self, resolution=False)
+        check_flag("swaps", self.swaps)
         if self.min_faces is not None and (not _is_int(self.min_faces) or self.min_faces < 0):
             raise TriflowError(f"min_faces must be an integer >= 0, got {self.min_faces!r}")
         if not _is_number(self.max_error) or not self.max_error > 0:

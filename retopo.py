@@ -16,8 +16,8 @@ import numpy as np
 from .errors import TriflowError
 from .extraction.creases import follow_creases, surface_creases
 from .extraction.meshin import Frame, check_mesh
-from .extraction.fit import fit_surface, input_surface
-from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, proxy_parts, stager
+from .extraction.fit import input_surface
+from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, fit_and_swap, proxy_parts, stager
 from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .extraction.symmetry import mirror_half
@@ -159,6 +159,7 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
             creases = creases.moved(surface.frame, sdf_e.frame)
     kw = {"progress": progress, "proxy": proxy, "surface": surface, "creases": creases}
     best = ex = extract(sdf_e, grid, eo, **kw)
+    alone = len(ex.F)
     t = o.tau
     while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
         t *= 2
@@ -169,8 +170,16 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
         ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw)
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
+    best.field_faces = alone
     return best
 
+
+#: under a budget the field alone meets less than this share of, the extraction without the
+#: field (every proxy vertex its own region: a plain quadric decimation to the budget) is
+#: one more candidate, kept where it lies nearer the input (:func:`_fit`): the vertices the
+#: match adds to a weak field's few regions stand where those regions put them, farther off
+#: than the decimation's (docs/experiments.md)
+FIELD_SHORT = 0.5
 
 #: under a cap that the cap phase's collapses stop above (their facing test refuses every
 #: one left), finishing passes that refuse only faces turned more than 120° from the
@@ -202,6 +211,8 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     (each 1/√2 of the last, down to 32³, where small handles close; until one fits the
     cap whole, no part left out) the extraction, and where it stops at the floor also
     the one whose cap collapses finish with a looser facing test (:data:`CAP_FINISH`).
+    Under a budget (``match``) the field alone meets less than :data:`FIELD_SHORT` of, the
+    extraction without the field is a candidate too (a warning says when it is kept).
     Of those within the cap, the one nearest that surface (sampled two-sided mean
     distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
     when none is within it, the one with the fewest faces."""
@@ -209,7 +220,16 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
     ex = _extract(sdf_e, grid, proxy, surface, faces, o, **kw)
-    cands = [(ex, resolution)]
+    cands, plain = [(ex, resolution)], None
+    if kw["match"] and max_faces is not None and ex.field_faces < FIELD_SHORT * faces:
+        try:
+            plain = extract(sdf_e, None, ExtractOptions(max_faces=min(faces, max_faces), fit=False),
+                            progress=progress, proxy=proxy, surface=surface)
+        except TriflowError:         # a budget the decimation cannot meet: the field's extraction alone
+            plain = None
+        if plain is not None:
+            plain.field_faces = ex.field_faces
+            cands.append((plain, resolution))
     if max_faces is not None and len(ex.F) > max_faces:
         r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
         while True:
@@ -233,8 +253,9 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
             creases = surface_creases(surface, o.hard_edges)
             Ve, e.F, on = stager(t, progress)("hard edges", follow_creases, Ve, e.F, creases, surface)
             held = np.where(on, np.maximum(held, CREASE_ANCHOR), held)
-        Ve = stager(t, progress)("fit", fit_surface, Ve, e.F, surface, anchor=np.flatnonzero(held),
-                                 w_anchor=held[held > 0]).V
+        keep = _crease_edges(e.F, on) if o.hard_edges else None
+        Ve, e.F = stager(t, progress)("fit", fit_and_swap, Ve, e.F, surface, swaps=o.swaps, keep=keep,
+                                      anchor=np.flatnonzero(held), w_anchor=held[held > 0])
         spent.append(sum(t.values()))
         return Ve
 
@@ -250,12 +271,22 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
         Vfit = fitted(ex)
     ex.timings["fit"] = sum(spent)
     warn = parts_warning(ex, at)
+    if ex is plain:
+        warn.append(f"the field alone gives {ex.field_faces:,} faces of the {min(faces, max_faces):,} asked: "
+                    "the result is the extraction without it (a plain quadric decimation), which "
+                    "lies nearer the input than the field's regions matched to the budget")
     ex.V = sdf_e.frame.to_world(Vfit)
     if at != resolution:
         warn.append(f"at {resolution}³ the shape needs more than {max_faces} faces (its handles and "
                     f"parts); it was extracted at {at}³, where the smaller ones close"
                     + ("" if len(ex.F) <= max_faces else f", and still needs {len(ex.F)}"))
     return ex, warn
+
+
+def _crease_edges(F, on) -> np.ndarray:
+    """``(k,2)``: the edges of ``F`` whose two ends follow a crease (``on (n,) bool``)."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    return np.unique(E[on[E[:, 0]] & on[E[:, 1]]], axis=0)
 
 
 #: counting polygons under a cap, the joined result is aimed at POLYGON_AIM of the budget

@@ -37,10 +37,10 @@ from scipy.spatial import cKDTree
 
 from ..extraction.cleanup import clean_mesh, keep_largest_parts
 from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
-from ..extraction.fit import fit_surface, input_surface
+from ..extraction.fit import input_surface
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf
-from ..extraction.pipeline import densify, proxy_parts, uncapped_settle
+from ..extraction.pipeline import densify, fit_and_swap, proxy_parts, uncapped_settle
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.watershed import watershed
@@ -167,7 +167,7 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
     surface = input_surface(p.Vd, p.Fd, Vp, Fp, p.sheet_faces, one_sheet=False)
     held = np.flatnonzero(rep.settled[src])
-    Vo = fit_surface(Vc, Fc, surface, anchor=held, w_anchor=anchor).V if fit else Vc
+    Vo, Fc = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor) if fit else (Vc, Fc)
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     resolvable = p.resolvable

@@ -25,6 +25,7 @@ from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
 from .sheets import back_share, one_sheet
 from .sdf import SparseSDF, voxel_sdf
+from .swaps import REFIT_ROUNDS, swap_edges
 from .watershed import Regions, watershed
 
 
@@ -41,7 +42,7 @@ def stager(timings: dict, progress=None):
         progress(name, 0.0)
         t0 = time.perf_counter()
         out = fn(*args, **kw)
-        timings[name] = time.perf_counter() - t0
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
         progress(name, 1.0)
         return out
     return stage
@@ -64,6 +65,7 @@ class Extraction:
     settled: np.ndarray           # (n,) bool, vertices settled on exact targets (the fit holds them)
     back_faces: int = 0           # faces of the shells' back layers cut away (one sheet)
     timings: dict = field(default_factory=dict)
+    field_faces: int = -1         # faces the field alone gave (before a budget's match; −1: not told)
 
 
 #: a proxy part whose area is below that of a cube this many voxels a side is a speck
@@ -144,12 +146,27 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         src = src[kept]
     settled = rep.settled[src] & trusted[lab[src]]
     if o.fit:
-        Vc = stage("fit", fit_surface, Vc, Fc, Surface(Vp, Fp) if surface is None else surface,
-                   anchor=np.flatnonzero(settled), w_anchor=o.anchor).V
+        Vc, Fc = stage("fit", fit_and_swap, Vc, Fc, Surface(Vp, Fp) if surface is None else surface,
+                       swaps=o.swaps, anchor=np.flatnonzero(settled), w_anchor=o.anchor)
     return Extraction(V=sdf.frame.to_world(Vc), F=Fc, region_ids=reg.ids[lab[src]],
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
                       thickened=sdf.thickened, back_faces=back, settled=settled, timings=timings)
+
+
+def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, anchor=None, w_anchor=0.0):
+    """The surface fit (:func:`~.fit.fit_surface`) of voxel-unit ``V, F`` to ``surface``
+    (``anchor`` held with ``w_anchor``), then with ``swaps`` the edge swaps towards it
+    (:func:`~.swaps.swap_edges`; ``keep``: edges never swapped) and, where any was made, a
+    shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`) → ``(V, F)``: the one
+    stage *fit*."""
+    V = fit_surface(V, F, surface, anchor=anchor, w_anchor=w_anchor).V
+    if not swaps or len(F) < 2:
+        return V, F
+    G = swap_edges(V, F, surface, keep=keep)
+    if (G != F).any():
+        V = fit_surface(V, G, surface, rounds=REFIT_ROUNDS, anchor=anchor, w_anchor=w_anchor).V
+    return V, G
 
 
 def _settle_weights(reg, grid, settle: float):
@@ -289,7 +306,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     progress("proxy", 1.0)
     ex = extract(sdf, grid, ExtractOptions(tau=options.tau, lambda_t=options.lambda_t, max_faces=options.max_faces,
                                            settle=options.settle, anchor=options.anchor,
-                                           reach=options.reach),
+                                           reach=options.reach, swaps=False),
                  progress=progress, proxy=proxy, surface=surface)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)

@@ -294,3 +294,79 @@ def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
     big, far = 15 * V, 15 * target
     far[4] = [15.0, -15.0, 0.0]
     assert not settle_vertices(big, F, Q, A, label, far, root, 100.0, flips=0.9)[2].any()
+
+
+def _shuffled_sphere(seed=0):
+    """A 320-face icosphere (radius 20 voxels) with a third of its edges swapped off the
+    sphere's own triangulation (the swap that keeps both triangles facing out)."""
+    from triflow.extraction.swaps import _candidates
+    m = trimesh.creation.icosphere(subdivisions=2, radius=20.0)
+    V, F = np.asarray(m.vertices), np.array(m.faces, np.int64)
+    rng = np.random.default_rng(seed)
+    used = np.zeros(len(F), bool)
+    for f, g, a, b, c, d in rng.permutation(_candidates(F, len(V), set())):
+        if not (used[f] or used[g]) and rng.random() < 0.7:
+            F[f], F[g] = (c, a, d), (d, b, c)
+            used[f] = used[g] = True
+    return V, F
+
+
+def test_swaps_give_a_sphere_its_triangulation_back():
+    """The sphere's own faces from a shuffled triangulation of its vertices: every swap the
+    shuffle made is undone (the fine sphere is the surface), the mesh stays closed, wound
+    one way and of genus 0, and nearer the surface."""
+    from triflow.extraction.swaps import swap_edges
+    V, F = _shuffled_sphere()
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=20.0)
+    surface = fit.Surface(fine.vertices, fine.faces)
+    own = np.sort(trimesh.creation.icosphere(subdivisions=2, radius=20.0).faces, axis=1)
+    key = lambda F: set(map(tuple, np.sort(F, axis=1).tolist()))    # noqa: E731
+    assert len(key(F) - key(own)) > 40
+    G = swap_edges(V, F, surface)
+    assert key(G) == key(own)
+    t = trimesh.Trimesh(V, G, process=False)
+    assert t.is_watertight and t.is_winding_consistent and t.euler_number == 2
+    assert chamfer_hausdorff(V, G, fine.vertices, fine.faces)[0] < chamfer_hausdorff(V, F, fine.vertices, fine.faces)[0]
+
+
+def test_swaps_keep_the_edges_they_are_told_to():
+    from triflow.extraction.swaps import swap_edges
+    V, F = _shuffled_sphere()
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=20.0)
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    free = swap_edges(V, F, fit.Surface(fine.vertices, fine.faces))
+    gone = {tuple(e) for e in E.tolist()} - {tuple(e) for e in np.sort(np.concatenate(
+        [free[:, [0, 1]], free[:, [1, 2]], free[:, [2, 0]]]), axis=1).tolist()}
+    keep = np.array(sorted(gone)[:10])
+    held = swap_edges(V, F, fit.Surface(fine.vertices, fine.faces), keep=keep)
+    H = {tuple(e) for e in np.sort(np.concatenate([held[:, [0, 1]], held[:, [1, 2]], held[:, [2, 0]]]), axis=1).tolist()}
+    assert all(tuple(e) in H for e in keep.tolist())
+    assert (held != F).any()
+
+
+def test_a_flat_pair_is_not_swapped():
+    """On a plane both splits are the same surface: no swap, however thin a triangle."""
+    from triflow.extraction.swaps import swap_edges
+    V = np.array([[0, 0, 0], [10, 0, 0], [10, 1, 0], [0, 1, 0.]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    plane = fit.Surface(np.array([[-5, -5, 0], [15, -5, 0], [15, 5, 0], [-5, 5, 0.]]), np.array([[0, 1, 2], [0, 2, 3]]))
+    assert (swap_edges(V, F, plane) == F).all()
+
+
+def test_retopo_swaps_bring_a_torus_nearer():
+    """The draft set at 64³, 300 faces of a fine torus: the fit's swaps (the default) give a
+    result nearer the input than the same extraction without them (measured 0.00288
+    against 0.00330 two-sided mean, box units), and change faces."""
+    import meshes
+    from triflow.model.generate import load_models
+    from triflow.options import RetopoOptions
+    from triflow.retopo import retopo
+    V, F = (np.asarray(a) for a in meshes.torus(major_sections=96, minor_sections=48))
+    models, reuse = load_models("draft", "cpu"), {}
+    o = RetopoOptions.budget(300, resolution=64, weights="draft")
+    off = retopo(V, F, o.replace(swaps=False), models=models, reuse=reuse)
+    on = retopo(V, F, o, models=models, reuse=reuse)
+    assert len(on.F) == len(off.F) == 300
+    assert chamfer_hausdorff(on.V, on.F, V, F)[0] < 0.95 * chamfer_hausdorff(off.V, off.F, V, F)[0]
+    t = trimesh.Trimesh(on.V, on.F, process=False)
+    assert t.is_watertight and t.is_winding_consistent

@@ -239,11 +239,14 @@ def _cylinder_and_box_field():
     return (V, F, exact_field(*meshes.box_cage()))
 
 
-def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
+def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny, monkeypatch):
     # a cylinder whose field points at only the 8 corners of a box cage (a few faces at
     # any root threshold): budget mode still gives 90–100 % of 200 faces, the extra
     # vertices where the region collapses would cost most (at 96³, without the
-    # tolerance; measured: 4 faces, Chamfer 0.105, against 200 faces, 0.0002)
+    # tolerance; measured: 4 faces, Chamfer 0.105, against 200 faces, 0.0002); the
+    # extraction without the field, the other candidate, left out here
+    import triflow.retopo as rt
+    monkeypatch.setattr(rt, "FIELD_SHORT", 0.0)
     V, F, nvf = _cylinder_and_box_field()
     models = load_models(tiny, "cpu")
     free = retopo(V, F, RetopoOptions(faces=200, resolution=96), models=models, nvf=nvf)
@@ -253,6 +256,24 @@ def test_budget_mode_fills_a_budget_the_field_falls_short_of(tiny):
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
     assert metrics.winding_consistency(r.F) == 1.0
     assert metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] < 0.2 * metrics.chamfer_hausdorff(free.V, free.F, V, F)[0]
+
+
+def test_budget_mode_keeps_the_nearer_of_the_field_and_the_plain_decimation(tiny, monkeypatch):
+    # the same weak field: under a budget it meets less than FIELD_SHORT of, the extraction
+    # without the field is a candidate too, and the one nearer the input is kept (a warning
+    # names it: here the decimation, at 96³)
+    import triflow.retopo as rt
+    V, F, nvf = _cylinder_and_box_field()
+    models = load_models(tiny, "cpu")
+    o = RetopoOptions(faces=200, resolution=96, max_faces=200, match_faces=True)
+    both = retopo(V, F, o, models=models, nvf=nvf)
+    monkeypatch.setattr(rt, "FIELD_SHORT", 0.0)
+    field = retopo(V, F, o, models=models, nvf=nvf)
+    plain = [w for w in both.warnings if "extraction without it" in w]
+    d_both, d_field = (metrics.chamfer_hausdorff(r.V, r.F, V, F)[0] for r in (both, field))
+    assert 180 <= len(both.F) <= 200 and metrics.edge_stats(both.F)["nonmanifold_edge_ratio"] == 0
+    assert plain and d_both < 0.8 * d_field         # measured 7.9e-5 against 1.7e-4
+    assert not any("extraction without it" in w for w in field.warnings)
 
 
 def test_under_a_cap_regions_keep_vertices_beyond_the_tolerance(tiny):

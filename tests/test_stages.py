@@ -11,7 +11,7 @@ import meshes
 from triflow import options
 from triflow.options import ExtractOptions, TransferOptions
 from triflow.extraction import (cleanup, creases, field, fit, heap, meshin, metrics, nvf, pipeline, proxy, qem, quads,
-                                sdf, symmetry, uvs, watershed)
+                                sdf, swaps, symmetry, uvs, watershed)
 from triflow.extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
 from triflow.errors import TriflowError
 from triflow.extraction.meshin import Frame
@@ -23,7 +23,7 @@ from triflow.extraction.watershed import watershed as run_watershed
 
 
 @pytest.mark.parametrize("mod", [meshin, nvf, sdf, proxy, field, watershed, qem, cleanup,
-                                 fit, pipeline, metrics, heap, options, quads, symmetry, uvs, creases])
+                                 fit, pipeline, metrics, heap, options, quads, symmetry, uvs, creases, swaps])
 def test_docstring_examples(mod):
     """Each stage's docstring example runs as written; a module without one fails."""
     res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)

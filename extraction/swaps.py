@@ -1,0 +1,187 @@
+"""Edge swaps towards the input surface: the connectivity half of the surface fit.
+
+Data form: voxel-unit ``V (n,3) float64``, ``F (m,3) int64`` (an extraction's triangle
+mesh; its vertices never move here) and the reference :class:`~.fit.Surface`; out, the
+faces with some interior edges swapped, same shape.
+
+The fit (:func:`~.fit.fit_surface`) moves vertices and keeps the faces; but a quad of
+four well-placed vertices can still be split along the wrong diagonal: a ridge where the
+input has a valley, a fold across a cylinder's strip where the artist ran the edge along
+it. Hoppe et al. (1993) fit with both moves; :func:`swap_edges` is the second one: an
+interior edge ``a–b`` between ``(a, b, c)`` and ``(b, a, d)`` becomes ``c–d`` when the
+two new triangles lie closer to the surface (the integral of the squared distance of
+fixed barycentric samples, exact closest points) by a clear margin, neither folds
+against the pair it replaces, and neither is a new sliver. A face that already pairs
+with a neighbour into a flat quad (the quad ratio's 5°) keeps its edges: swapping it away
+would trade a quad for the distance. Independent swaps are made in rounds, the largest
+gains first, until none is left.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: barycentric sample points of a triangle (the centre, three inner and three edge points):
+#: the squared distance to the surface is integrated over these
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3],
+                  [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
+                  [1 / 2, 1 / 2, 0.0], [0.0, 1 / 2, 1 / 2], [1 / 2, 0.0, 1 / 2]])
+#: a swap must lower the pair's squared-distance integral by this share of it ...
+GAIN = 0.2
+#: ... and by at least this much (voxel⁴: area × squared distance), so that pairs on
+#: near-flat parts stay as they are
+MIN_GAIN = 0.01
+#: smallest angle (degrees) a swap may create where the pair it replaces had none smaller
+SLIVER_DEG = 10.0
+#: a face that meets a neighbour within this dihedral (degrees) is in a quad of the result
+#: (the quad ratio's 5°): its edges are not swapped (``None``: every pair's may be)
+QUAD_DEG = 5.0
+#: most rounds of independent swaps
+ROUNDS = 10
+#: the fit's rounds after the swaps (:func:`~.pipeline.fit_and_swap`): the vertices follow
+#: the new faces
+REFIT_ROUNDS = 5
+
+
+def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,
+               sliver_deg: float = SLIVER_DEG, rounds: int = ROUNDS, keep=None,
+               quad_deg: float | None = QUAD_DEG) -> np.ndarray:
+    """``F (m,3)`` with interior edges swapped where the swapped pair lies nearer
+    ``surface`` (see the module). ``keep`` (``(k,2)`` vertex pairs, or ``None``): edges
+    never swapped away (the hard edges followed). Returns a new array; the input is not
+    modified.
+
+    A bent square split along the diagonal the surface does not fold along is swapped:
+
+    >>> import numpy as np
+    >>> from triflow.extraction.fit import Surface
+    >>> V = np.array([[0, 0, 1], [4, 0, 0], [4, 4, 1], [0, 4, 0.]])      # folded along 0–2
+    >>> F = swap_edges(V, [[0, 1, 3], [1, 2, 3]], Surface(V, np.array([[0, 1, 2], [0, 2, 3]])))
+    >>> sorted(map(tuple, np.sort(F, axis=1).tolist()))
+    [(0, 1, 2), (0, 2, 3)]
+    """
+    V = np.asarray(V, np.float64)
+    F = np.array(F, np.int64, copy=True)
+    keep_keys = set() if keep is None or len(keep) == 0 else set(_keys(np.sort(np.asarray(keep, np.int64), 1),
+                                                                       len(V)).tolist())
+    cos_sliver = np.cos(np.radians(sliver_deg))
+    stale = np.ones(len(F), bool)       # faces whose pairs may have a swap to make
+    for _ in range(rounds):
+        cand = _candidates(F, len(V), keep_keys)
+        cand = cand[stale[cand[:, 0]] | stale[cand[:, 1]]]
+        if len(cand) == 0:
+            break
+        f, g, a, b, c, d = cand.T
+        if quad_deg is not None:
+            in_quad = _in_flat_pair(V, F, np.cos(np.radians(quad_deg)))
+        t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
+        old = _error(V, t0, surface) + _error(V, t1, surface)
+        new = _error(V, t2, surface) + _error(V, t3, surface)
+        ok = (old - new > np.maximum(gain * old, min_gain)) & _unfolded(V, a, b, c, d)
+        if quad_deg is not None:         # a face already in a flat quad stays in it
+            ok &= ~(in_quad[f] | in_quad[g])
+        ok &= ~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) | \
+            _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver)
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(old[idx] - new[idx])[::-1]]
+        stale[:] = False
+        made = _independent(idx, f, g, c, d, len(F), len(V), stale)
+        if len(made) == 0:
+            break
+        F[f[made]], F[g[made]] = t2[made], t3[made]
+    return F
+
+
+def _independent(idx, f, g, c, d, m, n, stale) -> np.ndarray:
+    """Of the swaps ``idx`` (best first), those that share no face and make no edge twice;
+    the faces of the others are marked ``stale`` (tried again next round), and so are the
+    faces swapped."""
+    used = np.zeros(m, bool)
+    made, edges = [], set()
+    for i in idx:
+        key = min(c[i], d[i]) * n + max(c[i], d[i])
+        if used[f[i]] or used[g[i]] or key in edges:
+            stale[f[i]] = stale[g[i]] = True
+            continue
+        used[f[i]] = used[g[i]] = True
+        edges.add(key)
+        made.append(i)
+    made = np.array(made, np.int64)
+    stale[f[made]] = stale[g[made]] = True
+    return made
+
+
+def _keys(E, n):
+    return E[:, 0] * n + E[:, 1]
+
+
+def _candidates(F, n, keep_keys, fresh: bool = True) -> np.ndarray:
+    """``(k,6)``: ``f, g, a, b, c, d`` for each manifold interior edge ``a–b`` of faces
+    ``f = (a, b, c)`` and ``g = (b, a, d)`` (consistently wound) whose swap ``c–d`` is not
+    an edge already (``fresh``; else every such pair)."""
+    m = len(F)
+    he = np.stack([F, np.roll(F, -1, 1), np.roll(F, -2, 1)], 2).reshape(-1, 3)    # (a, b, opposite)
+    face = np.repeat(np.arange(m), 3)
+    und = _keys(np.sort(he[:, :2], 1), n)
+    order = np.argsort(und, kind="stable")
+    u = und[order]
+    start = np.r_[0, np.flatnonzero(np.diff(u)) + 1]
+    count = np.diff(np.r_[start, len(u)])
+    two = start[count == 2]
+    i, j = order[two], order[two + 1]
+    a, b, c = he[i].T
+    d = he[j, 2]
+    ok = (he[j, 0] == b) & (he[j, 1] == a) & (c != d)
+    if fresh:
+        cd = _keys(np.sort(np.stack([c, d], 1), 1), n)
+        ok &= ~np.isin(cd, u)
+    if keep_keys:
+        ok &= ~np.isin(u[two], np.fromiter(keep_keys, np.int64, len(keep_keys)))
+    return np.stack([face[i], face[j], a, b, c, d], 1)[ok]
+
+
+def _error(V, T, surface) -> np.ndarray:
+    """``(k,)``: each triangle's area × the mean squared distance of its samples to the surface."""
+    P = np.einsum("sj,kjd->ksd", _BARY, V[T])
+    C = surface.project(P.reshape(-1, 3))[0].reshape(P.shape)
+    sq = ((P - C) ** 2).sum(-1).mean(1)
+    area = 0.5 * np.linalg.norm(np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]]), axis=1)
+    return area * sq
+
+
+def _normal(V, a, b, c):
+    return np.cross(V[b] - V[a], V[c] - V[a])
+
+
+def _unfolded(V, a, b, c, d) -> np.ndarray:
+    """The swap keeps both new triangles facing the way the pair did (the quad is convex
+    seen along the pair's normal) and neither degenerate."""
+    n_old = _normal(V, a, b, c) + _normal(V, b, a, d)
+    n1, n2 = _normal(V, c, a, d), _normal(V, d, b, c)
+    tiny = 1e-12 * np.maximum((n_old ** 2).sum(1), 1e-300)
+    return ((n1 * n_old).sum(1) > 0) & ((n2 * n_old).sum(1) > 0) & ((n1 ** 2).sum(1) > tiny) & \
+        ((n2 ** 2).sum(1) > tiny)
+
+
+def _in_flat_pair(V, F, cos_min) -> np.ndarray:
+    """``(m,) bool``: the faces that meet a neighbour across an edge at a dihedral whose
+    cosine is at least ``cos_min`` (a quad of the quad ratio's, convex or not)."""
+    E = _candidates(F, len(V), set(), fresh=False)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    flat = (n[E[:, 0]] * n[E[:, 1]]).sum(1) >= cos_min
+    out = np.zeros(len(F), bool)
+    out[E[flat, 0]] = out[E[flat, 1]] = True
+    return out
+
+
+def _has_sliver(V, T, cos_max) -> np.ndarray:
+    """Whether a triangle has an angle smaller than the one whose cosine is ``cos_max``."""
+    out = np.zeros(len(T), bool)
+    for k in range(3):
+        p, q, r = V[T[:, k]], V[T[:, (k + 1) % 3]], V[T[:, (k + 2) % 3]]
+        u, w = q - p, r - p
+        nu, nw = np.linalg.norm(u, axis=1), np.linalg.norm(w, axis=1)
+        cos = (u * w).sum(1) / np.maximum(nu * nw, 1e-300)
+        out |= cos > cos_max
+    return out
