@@ -16,6 +16,7 @@ import numpy as np
 from .errors import TriflowError
 from .extraction.creases import follow_creases, surface_creases
 from .extraction.meshin import Frame, check_mesh
+from .extraction.metrics import chamfer_hausdorff, face_edges
 from .extraction.fit import input_surface
 from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, fit_and_swap, proxy_parts, stager
 from .extraction.quads import join_quads
@@ -216,8 +217,6 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     Of those within the cap, the one nearest that surface (sampled two-sided mean
     distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
     when none is within it, the one with the fewest faces."""
-    from .extraction.metrics import chamfer_hausdorff
-
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
     ex = _extract(sdf_e, grid, proxy, surface, faces, o, **kw)
     cands, plain = [(ex, resolution)], None
@@ -226,8 +225,8 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
             plain = extract(sdf_e, None, ExtractOptions(max_faces=min(faces, max_faces), fit=False),
                             progress=progress, proxy=proxy, surface=surface)
         except TriflowError:         # a budget the decimation cannot meet: the field's extraction alone
-            plain = None
-        if plain is not None:
+            pass
+        else:
             plain.field_faces = ex.field_faces
             cands.append((plain, resolution))
     if max_faces is not None and len(ex.F) > max_faces:
@@ -285,7 +284,7 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
 
 def _crease_edges(F, on) -> np.ndarray:
     """``(k,2)``: the edges of ``F`` whose two ends follow a crease (``on (n,) bool``)."""
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    E = np.sort(face_edges(F), axis=1)
     return np.unique(E[on[E[:, 0]] & on[E[:, 1]]], axis=0)
 
 

@@ -42,7 +42,7 @@ def stager(timings: dict, progress=None):
         progress(name, 0.0)
         t0 = time.perf_counter()
         out = fn(*args, **kw)
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        timings[name] = time.perf_counter() - t0
         progress(name, 1.0)
         return out
     return stage

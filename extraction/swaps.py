@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .metrics import _Edges, _face_normals
+
 #: barycentric sample points of a triangle (the centre, three inner and three edge points):
 #: the squared distance to the surface is integrated over these
 _BARY = np.array([[1 / 3, 1 / 3, 1 / 3],
@@ -62,30 +64,31 @@ def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,
     """
     V = np.asarray(V, np.float64)
     F = np.array(F, np.int64, copy=True)
-    keep_keys = set() if keep is None or len(keep) == 0 else set(_keys(np.sort(np.asarray(keep, np.int64), 1),
-                                                                       len(V)).tolist())
+    n = len(V)
+    keep = np.zeros(0, np.int64) if keep is None or len(keep) == 0 else \
+        _key(*np.asarray(keep, np.int64).T, n)
     cos_sliver = np.cos(np.radians(sliver_deg))
     stale = np.ones(len(F), bool)       # faces whose pairs may have a swap to make
     for _ in range(rounds):
-        cand = _candidates(F, len(V), keep_keys)
-        cand = cand[stale[cand[:, 0]] | stale[cand[:, 1]]]
+        pairs, fresh, key = _pairs(F, n)
+        sel = fresh & ~np.isin(key, keep) & (stale[pairs[:, 0]] | stale[pairs[:, 1]])
+        if quad_deg is not None:         # a face already in a flat quad stays in it
+            in_quad = _in_flat_pair(V, F, pairs, np.cos(np.radians(quad_deg)))
+            sel &= ~(in_quad[pairs[:, 0]] | in_quad[pairs[:, 1]])
+        cand = pairs[sel]
         if len(cand) == 0:
             break
         f, g, a, b, c, d = cand.T
-        if quad_deg is not None:
-            in_quad = _in_flat_pair(V, F, np.cos(np.radians(quad_deg)))
         t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
         old = _error(V, t0, surface) + _error(V, t1, surface)
         new = _error(V, t2, surface) + _error(V, t3, surface)
         ok = (old - new > np.maximum(gain * old, min_gain)) & _unfolded(V, a, b, c, d)
-        if quad_deg is not None:         # a face already in a flat quad stays in it
-            ok &= ~(in_quad[f] | in_quad[g])
         ok &= ~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) | \
             _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver)
         idx = np.flatnonzero(ok)
         idx = idx[np.argsort(old[idx] - new[idx])[::-1]]
         stale[:] = False
-        made = _independent(idx, f, g, c, d, len(F), len(V), stale)
+        made = _independent(idx, f, g, c, d, len(F), n, stale)
         if len(made) == 0:
             break
         F[f[made]], F[g[made]] = t2[made], t3[made]
@@ -111,33 +114,21 @@ def _independent(idx, f, g, c, d, m, n, stale) -> np.ndarray:
     return made
 
 
-def _keys(E, n):
-    return E[:, 0] * n + E[:, 1]
+def _key(a, b, n):
+    """The undirected edge ``a–b``'s key among ``n`` vertices."""
+    return np.minimum(a, b) * n + np.maximum(a, b)
 
 
-def _candidates(F, n, keep_keys, fresh: bool = True) -> np.ndarray:
-    """``(k,6)``: ``f, g, a, b, c, d`` for each manifold interior edge ``a–b`` of faces
-    ``f = (a, b, c)`` and ``g = (b, a, d)`` (consistently wound) whose swap ``c–d`` is not
-    an edge already (``fresh``; else every such pair)."""
-    m = len(F)
-    he = np.stack([F, np.roll(F, -1, 1), np.roll(F, -2, 1)], 2).reshape(-1, 3)    # (a, b, opposite)
-    face = np.repeat(np.arange(m), 3)
-    und = _keys(np.sort(he[:, :2], 1), n)
-    order = np.argsort(und, kind="stable")
-    u = und[order]
-    start = np.r_[0, np.flatnonzero(np.diff(u)) + 1]
-    count = np.diff(np.r_[start, len(u)])
-    two = start[count == 2]
-    i, j = order[two], order[two + 1]
-    a, b, c = he[i].T
-    d = he[j, 2]
-    ok = (he[j, 0] == b) & (he[j, 1] == a) & (c != d)
-    if fresh:
-        cd = _keys(np.sort(np.stack([c, d], 1), 1), n)
-        ok &= ~np.isin(cd, u)
-    if keep_keys:
-        ok &= ~np.isin(u[two], np.fromiter(keep_keys, np.int64, len(keep_keys)))
-    return np.stack([face[i], face[j], a, b, c, d], 1)[ok]
+def _pairs(F, n):
+    """``(pairs (k,6), fresh (k,) bool, key (k,))``: ``f, g, a, b, c, d`` for each manifold
+    interior edge ``a–b`` of faces ``f = (a, b, c)`` and ``g = (b, a, d)`` (wound one way,
+    ``c ≠ d``); whether its swap ``c–d`` is not an edge already; and its edge's key."""
+    E = _Edges(F)
+    h, k = E.pairs()
+    a, b, c, d = E.frm[h], E.to[h], E.opp[h], E.opp[k]
+    ok = (E.frm[k] == b) & (E.to[k] == a) & (c != d)
+    fresh = ~np.isin(_key(c, d, n), _key(E.frm, E.to, n))
+    return np.stack([E.face[h], E.face[k], a, b, c, d], 1)[ok], fresh[ok], _key(a, b, n)[ok]
 
 
 def _error(V, T, surface) -> np.ndarray:
@@ -163,15 +154,14 @@ def _unfolded(V, a, b, c, d) -> np.ndarray:
         ((n2 ** 2).sum(1) > tiny)
 
 
-def _in_flat_pair(V, F, cos_min) -> np.ndarray:
-    """``(m,) bool``: the faces that meet a neighbour across an edge at a dihedral whose
-    cosine is at least ``cos_min`` (a quad of the quad ratio's, convex or not)."""
-    E = _candidates(F, len(V), set(), fresh=False)
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    flat = (n[E[:, 0]] * n[E[:, 1]]).sum(1) >= cos_min
+def _in_flat_pair(V, F, pairs, cos_min) -> np.ndarray:
+    """``(m,) bool``: the faces that meet a neighbour across one of ``pairs``
+    (:func:`_pairs`) at a dihedral whose cosine is at least ``cos_min`` (a quad of the quad
+    ratio's, convex or not)."""
+    N = _face_normals(V, F)[0]
+    flat = (N[pairs[:, 0]] * N[pairs[:, 1]]).sum(1) >= cos_min
     out = np.zeros(len(F), bool)
-    out[E[flat, 0]] = out[E[flat, 1]] = True
+    out[pairs[flat, 0]] = out[pairs[flat, 1]] = True
     return out
 
 

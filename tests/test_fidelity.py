@@ -299,12 +299,13 @@ def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
 def _shuffled_sphere(seed=0):
     """A 320-face icosphere (radius 20 voxels) with a third of its edges swapped off the
     sphere's own triangulation (the swap that keeps both triangles facing out)."""
-    from triflow.extraction.swaps import _candidates
+    from triflow.extraction.swaps import _pairs
     m = trimesh.creation.icosphere(subdivisions=2, radius=20.0)
     V, F = np.asarray(m.vertices), np.array(m.faces, np.int64)
     rng = np.random.default_rng(seed)
     used = np.zeros(len(F), bool)
-    for f, g, a, b, c, d in rng.permutation(_candidates(F, len(V), set())):
+    pairs, fresh, _ = _pairs(F, len(V))
+    for f, g, a, b, c, d in rng.permutation(pairs[fresh]):
         if not (used[f] or used[g]) and rng.random() < 0.7:
             F[f], F[g] = (c, a, d), (d, b, c)
             used[f] = used[g] = True
