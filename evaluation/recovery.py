@@ -43,6 +43,7 @@ from ..extraction.nvf import mesh_nvf
 from ..extraction.pipeline import densify, fit_and_swap, proxy_parts, uncapped_settle
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
+from ..extraction.swaps import REFIT_HOLD
 from ..extraction.watershed import watershed
 from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
 
@@ -141,9 +142,11 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
 
 
 def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
-           fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR, **qem) -> Recovery:
+           fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
+           refit_hold: float = REFIT_HOLD, **qem) -> Recovery:
     """:func:`diagnose`'s stages from the watershed on, on a mesh from :func:`prepare` (as the
-    pipeline: the named roots only without a cap); ``qem`` more options of
+    pipeline: the named roots only without a cap; ``refit_hold`` as
+    :func:`..extraction.pipeline.fit_and_swap`'s); ``qem`` more options of
     :func:`..extraction.qem.constrained_qem`."""
     ids, Vv, Vp, Fp = p.ids, p.Vv, p.Vp, p.Fp
     reg = watershed(Vp, Fp, p.X, p.tau, ids, p.reach, max_faces is None)
@@ -167,7 +170,8 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
     surface = input_surface(p.Vd, p.Fd, Vp, Fp, p.sheet_faces, one_sheet=False)
     held = np.flatnonzero(rep.settled[src])
-    Vo, Fc = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor) if fit else (Vc, Fc)
+    Vo, Fc = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor,
+                          refit_hold=refit_hold) if fit else (Vc, Fc)
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     resolvable = p.resolvable

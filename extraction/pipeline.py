@@ -25,7 +25,7 @@ from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
 from .sheets import back_share, one_sheet
 from .sdf import SparseSDF, voxel_sdf
-from .swaps import REFIT_ROUNDS, swap_edges
+from .swaps import REFIT_HOLD, REFIT_ROUNDS, swap_edges
 from .watershed import Regions, watershed
 
 
@@ -154,18 +154,20 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
                       thickened=sdf.thickened, back_faces=back, settled=settled, timings=timings)
 
 
-def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, anchor=None, w_anchor=0.0):
+def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, anchor=None, w_anchor=0.0,
+                 refit_hold: float = REFIT_HOLD):
     """The surface fit (:func:`~.fit.fit_surface`) of voxel-unit ``V, F`` to ``surface``
     (``anchor`` held with ``w_anchor``), then with ``swaps`` the edge swaps towards it
     (:func:`~.swaps.swap_edges`; ``keep``: edges never swapped) and, where any was made, a
-    shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`) → ``(V, F)``: the one
-    stage *fit*."""
+    shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`; ``anchor`` held ``refit_hold``
+    times as hard) → ``(V, F)``: the one stage *fit*."""
     V = fit_surface(V, F, surface, anchor=anchor, w_anchor=w_anchor).V
     if not swaps or len(F) < 2:
         return V, F
     G = swap_edges(V, F, surface, keep=keep)
     if (G != F).any():
-        V = fit_surface(V, G, surface, rounds=REFIT_ROUNDS, anchor=anchor, w_anchor=w_anchor).V
+        V = fit_surface(V, G, surface, rounds=REFIT_ROUNDS, anchor=anchor,
+                        w_anchor=np.asarray(w_anchor, np.float64) * refit_hold).V
     return V, G
 
 

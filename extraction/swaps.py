@@ -43,6 +43,9 @@ ROUNDS = 10
 #: the fit's rounds after the swaps (:func:`~.pipeline.fit_and_swap`): the vertices follow
 #: the new faces
 REFIT_ROUNDS = 5
+#: ... holding the settled vertices (an exact field's, at the artist's) this many times as
+#: hard as the first fit: their new faces otherwise slide them off (issue 22's recovery)
+REFIT_HOLD = 10.0
 
 
 def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,

@@ -354,6 +354,26 @@ def test_a_flat_pair_is_not_swapped():
     assert (swap_edges(V, F, plane) == F).all()
 
 
+def test_the_refit_after_the_swaps_leaves_the_settled_vertices_where_they_are():
+    """A shuffled sphere fitted to an ellipsoid, a third of its vertices held (an exact
+    field's settled ones, anchor 3): the swaps' refit moves them under 0.01 voxel from where
+    the first fit held them; held only as hard as in the first fit, up to 0.16 (the judged
+    recovery's *lost at fit*, issue 22)."""
+    from triflow.extraction.pipeline import fit_and_swap
+    V, F = _shuffled_sphere()
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=20.0)
+    surface = fit.Surface(fine.vertices * [1.0, 1.0, 1.15], fine.faces)
+    held = np.arange(0, len(V), 3)
+    first = fit.fit_surface(V, F, surface, anchor=held, w_anchor=3.0).V[held]
+    moved = {}
+    for hold in (None, 1.0):
+        kw = {} if hold is None else {"refit_hold": hold}
+        W, G = fit_and_swap(V, F, surface, anchor=held, w_anchor=3.0, **kw)
+        assert (G != F).any()
+        moved[hold] = np.linalg.norm(W[held] - first, axis=1).max()
+    assert moved[None] < 0.01 < 0.1 < moved[1.0]
+
+
 def test_retopo_swaps_bring_a_torus_nearer():
     """The draft set at 64³, 300 faces of a fine torus: the fit's swaps (the default) give a
     result nearer the input than the same extraction without them (measured 0.00288
