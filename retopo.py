@@ -8,8 +8,12 @@ band SDF at the extraction grid → :func:`extract`.
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -18,7 +22,8 @@ from .extraction.creases import follow_creases, surface_creases
 from .extraction.meshin import Frame, check_mesh
 from .extraction.metrics import chamfer_hausdorff, face_edges
 from .extraction.fit import input_surface
-from .extraction.pipeline import MIN_PART_VOXELS, Extraction, extract, fit_and_swap, proxy_parts, stager
+from .extraction.pipeline import (MIN_PART_VOXELS, Extraction, extract, field_on_proxy, fit_and_swap, proxy_parts,
+                                  stager)
 from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .extraction.symmetry import mirror_half
@@ -144,12 +149,15 @@ def max_error(sdf_e, grid, max_faces, tolerance) -> float:
 
 
 def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces, match, progress,
-             cap_finish=None):
+             cap_finish=None, plain=False):
     """The extraction of ``grid`` for ``faces`` under ``o``'s tau, lambda_t and tolerance
     (its ``max_error`` on ``sdf_e``'s grid), cut to one sheet where ``surface`` marks open
     sheets (:func:`proxy_and_surface`; not fitted to it); with ``match``, also with larger root
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
-    the one nearest ``faces`` kept."""
+    the one nearest ``faces`` kept. With ``plain`` under a cap the field alone meets less
+    than :data:`FIELD_SHORT` of, also the extraction without the field. Those after the
+    first run at once (:func:`_at_once`) and are chosen as if run one after another.
+    → ``(extraction, the one without the field or None)``."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
                         max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, anchor=o.anchor,
                         reach=o.reach)
@@ -158,21 +166,67 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
         creases = surface_creases(surface, o.hard_edges)
         if surface.frame is not None and surface.frame is not sdf_e.frame:
             creases = creases.moved(surface.frame, sdf_e.frame)
-    kw = {"progress": progress, "proxy": proxy, "surface": surface, "creases": creases}
-    best = ex = extract(sdf_e, grid, eo, **kw)
-    alone = len(ex.F)
-    t = o.tau
-    while match and len(best.F) < 0.9 * faces and t * 2 <= 4.0:
-        t *= 2
-        ex = extract(sdf_e, grid, eo.replace(tau=t), **kw)
-        if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
-            best = ex
-    if match and len(best.F) < 0.9 * faces:
-        ex = extract(sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw)
+    timings = {}
+    on = None if grid is None else field_on_proxy(grid, proxy[0], sdf_e.frame, eo.smooth, stager(timings, progress))
+    kw = {"progress": _locked(progress), "proxy": proxy, "surface": surface, "creases": creases, "on_proxy": on}
+    best = extract(sdf_e, grid, eo, **kw)
+    alone = len(best.F)
+    taus, jobs, short = [], [], match and alone < 0.9 * faces
+    while short and o.tau * 2 ** (len(taus) + 1) <= 4.0:
+        taus.append(o.tau * 2 ** (len(taus) + 1))
+    jobs = [partial(extract, sdf_e, grid, eo.replace(tau=t), **kw) for t in taus]
+    if short:
+        jobs.append(partial(extract, sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw))
+    if plain and match and max_faces is not None and alone < FIELD_SHORT * faces:
+        jobs.append(partial(_without_field, sdf_e, proxy, surface, min(faces, max_faces), kw["progress"]))
+    done = _at_once(jobs)
+    for ex in done[:len(taus) + short]:      # the order the loop of one after another tries them in
+        if len(best.F) >= 0.9 * faces:
+            break
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     best.field_faces = alone
-    return best
+    best.timings.update(timings)
+    without = done[-1] if len(done) > len(taus) + short else None
+    if without is not None:
+        without.field_faces = alone
+    return best, without
+
+
+def _without_field(sdf_e, proxy, surface, faces, progress):
+    """The extraction without a field for ``faces`` (a plain quadric decimation of the proxy),
+    or ``None`` where the decimation cannot meet them."""
+    try:
+        return extract(sdf_e, None, ExtractOptions(max_faces=faces, fit=False), progress=progress,
+                       proxy=proxy, surface=surface)
+    except TriflowError:
+        return None
+
+
+#: extractions run at once by :func:`_at_once` (a budget's root thresholds, its min-faces and
+#: plain candidates; their kernels release the GIL): one a core
+WORKERS = os.cpu_count() or 1
+
+
+def _at_once(jobs) -> list:
+    """The results of ``jobs`` (callables without arguments), in their order, computed by up
+    to :data:`WORKERS` threads."""
+    if WORKERS <= 1 or len(jobs) <= 1:
+        return [job() for job in jobs]
+    with ThreadPoolExecutor(min(WORKERS, len(jobs))) as pool:
+        return list(pool.map(lambda job: job(), jobs))
+
+
+def _locked(progress):
+    """``progress`` called by one thread at a time (``None`` stays ``None``)."""
+    if progress is None:
+        return None
+    lock = threading.Lock()
+
+    def report(*args):
+        with lock:
+            progress(*args)
+    return report
 
 
 #: under a budget the field alone meets less than this share of, the extraction without the
@@ -218,28 +272,19 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
     when none is within it, the one with the fewest faces."""
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
-    ex = _extract(sdf_e, grid, proxy, surface, faces, o, **kw)
-    cands, plain = [(ex, resolution)], None
-    if kw["match"] and max_faces is not None and ex.field_faces < FIELD_SHORT * faces:
-        try:
-            plain = extract(sdf_e, None, ExtractOptions(max_faces=min(faces, max_faces), fit=False),
-                            progress=progress, proxy=proxy, surface=surface)
-        except TriflowError:         # a budget the decimation cannot meet: the field's extraction alone
-            pass
-        else:
-            plain.field_faces = ex.field_faces
-            cands.append((plain, resolution))
+    ex, plain = _extract(sdf_e, grid, proxy, surface, faces, o, plain=True, **kw)
+    cands = [(ex, resolution)] + ([(plain, resolution)] if plain is not None else [])
     if max_faces is not None and len(ex.F) > max_faces:
         r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
         while True:
             if ex.qem.reached == "floor":
-                cands.append((_extract(sdf_r, grid, proxy_r, surface, faces, o, cap_finish=CAP_FINISH, **kw), r))
+                cands.append((_extract(sdf_r, grid, proxy_r, surface, faces, o, cap_finish=CAP_FINISH, **kw)[0], r))
             if r <= 32:
                 break
             r = max(32, int(round(r / 2 ** 0.5)))
             sdf_r = voxel_sdf(V, F, frame=Frame.fit(used, r), open_sheets=o.one_sheet)
             proxy_r = proxy_parts(sdf_r)
-            ex = _extract(sdf_r, grid, proxy_r, surface, faces, o, **kw)
+            ex = _extract(sdf_r, grid, proxy_r, surface, faces, o, **kw)[0]
             cands.append((ex, r))
             if len(ex.F) <= max_faces and not ex.dropped_parts:
                 break

@@ -45,7 +45,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import TriflowError
-from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples, lone_edges
+from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples, lone_edges, row_keys
 
 
 @dataclass
@@ -206,8 +206,7 @@ def _repeated(V, F) -> np.ndarray:
     """``(m,) bool``: faces whose corners' positions (to 1e-4 voxel) are an earlier face's:
     the back of a double-sided card, whose two opposite windings would claim both sides."""
     _, weld = np.unique(np.round(V / 1e-4), axis=0, return_inverse=True)
-    key = np.sort(weld.reshape(-1)[F], axis=1)
-    _, first = np.unique(key, axis=0, return_index=True)
+    _, first = np.unique(row_keys(np.sort(weld.reshape(-1)[F], axis=1)), return_index=True)
     out = np.ones(len(F), bool)
     out[first] = False
     return out

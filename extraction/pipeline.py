@@ -87,7 +87,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
-            progress=None, proxy=None, surface=None, creases=None) -> Extraction:
+            progress=None, proxy=None, surface=None, creases=None, on_proxy=None) -> Extraction:
     """Mesh from a (predicted or exact) NVF grid and the input's band SDF, as ``options``
     say (:class:`~triflow.options.ExtractOptions`, checked when built).
 
@@ -103,8 +103,9 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     :func:`~.fit.input_surface`), without it onto the proxy; ``creases`` (a
     :class:`~.creases.Creases` in the same voxel units) cut regions of their own along the
     input's hard edges (:func:`~.creases.crease_regions`); ``proxy`` an already computed ``proxy_parts(sdf)``
-    (``(Vp, Fp, specks)``, reused across LODs); ``cap_finish`` the cap's finishing
-    passes (:func:`~.qem.constrained_qem`).
+    (``(Vp, Fp, specks)``, reused across LODs); ``on_proxy`` an already computed
+    :func:`field_on_proxy` of ``grid`` on it (reused across the extractions of one field);
+    ``cap_finish`` the cap's finishing passes (:func:`~.qem.constrained_qem`).
 
     ``grid=None`` is the control without a field: every proxy vertex its own region,
     so the QEM is a plain decimation to ``max_faces`` (which it then needs).
@@ -130,9 +131,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         reg = Regions(label=np.arange(len(Vp)), target=Vp, root=np.arange(len(Vp)),
                       ids=np.full(len(Vp), -1, np.int64), unreached=0, is_root=np.zeros(len(Vp), bool))
     else:
-        if o.smooth:
-            grid = stage("smoothing", smooth_targets, grid)
-        X, ids = stage("transfer", transfer_to_proxy, grid, Vp, sdf.frame)
+        X, ids = on_proxy if on_proxy is not None else field_on_proxy(grid, Vp, sdf.frame, o.smooth, stage)
         # under a face cap the extra regions only raise the floor the cap stops at (the
         # parts left out to meet it then cost far more than the vertices bring)
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None)
@@ -152,6 +151,17 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
                       regions=reg.count, unreached_regions=reg.unreached,
                       proxy_faces=len(Fp), qem=rep, specks=specks, dropped_parts=dropped,
                       thickened=sdf.thickened, back_faces=back, settled=settled, timings=timings)
+
+
+def field_on_proxy(grid: NVFGrid, Vp, frame, smooth: bool = True, stage=None):
+    """``grid``'s targets bilaterally filtered (with ``smooth``; :func:`~.field.smooth_targets`)
+    and carried onto the proxy vertices ``Vp`` (:func:`~.field.transfer_to_proxy`) → ``(X (n,3)
+    float64, ids (n,) int64)``: what :func:`extract` needs of the field, the same for every
+    root threshold and budget."""
+    stage = stage or stager({})
+    if smooth:
+        grid = stage("smoothing", smooth_targets, grid)
+    return stage("transfer", transfer_to_proxy, grid, Vp, frame)
 
 
 def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, anchor=None, w_anchor=0.0,

@@ -486,7 +486,7 @@ def _repush(u, F, refs, vstart, vcount, pushed, mark, V, Q, A, label, target, ro
     return hc, ha, hb, size
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)   # threads run several extractions at once (retopo)
 def _run(V, F, label, target, root, lam, relax, cap, least, max_error, max_passes, flip_cos, finish_cos,
          stats, extra):  # pragma: no cover - numba
     """The region phase, then (under a cap) the cap phase; each runs passes of cheapest-

@@ -160,7 +160,7 @@ def _find(parent, a):  # pragma: no cover - numba
     return a
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)   # threads run several extractions at once (retopo)
 def _grow(indptr, nbr, X, tlen, is_root, tau, pairs):  # pragma: no cover - numba
     n = X.shape[0]
     # 1) root clusters: the given root pairs (targets within tau, positions within

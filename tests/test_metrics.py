@@ -458,3 +458,19 @@ def test_sharp_edges_and_the_share_of_them_a_result_follows():
     share = metrics.sharp_edge_share(V, F, P, ico.faces, within=0.01)
     assert share < 0.3
     assert metrics.sharp_edge_share(V, F, P, ico.faces, within=10.0) == pytest.approx(1.0)
+
+
+def test_row_keys_tell_rows_apart_as_unique_does():
+    """Equal keys exactly where the rows are equal: as digits, and by ranks past 63 bits."""
+    rng = np.random.default_rng(0)
+    for A in (rng.integers(0, 6, (2000, 3)), rng.integers(0, 3, (500, 2))):
+        B = A.copy()
+        B[0, 0] = 2 ** 40                         # 2^120 past digits: the ranks
+        for X in (A, B):
+            k = metrics.row_keys(X)
+            assert k.dtype == np.int64
+            _, inv = np.unique(X, axis=0, return_inverse=True)
+            same = inv.reshape(-1)[:, None] == inv.reshape(-1)[None, :]
+            assert np.array_equal(same, k[:, None] == k[None, :])
+    with pytest.raises(ValueError, match="row_keys needs a"):
+        metrics.row_keys(np.arange(3))
