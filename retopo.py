@@ -210,7 +210,8 @@ WORKERS = os.cpu_count() or 1
 
 def _at_once(jobs) -> list:
     """The results of ``jobs`` (callables without arguments), in their order, computed by up
-    to :data:`WORKERS` threads."""
+    to :data:`WORKERS` threads. The jobs must not call numba's ``parallel=True`` kernels (the
+    SDF's scan, the field's smoothing): its default threading layer is not thread-safe."""
     if WORKERS <= 1 or len(jobs) <= 1:
         return [job() for job in jobs]
     with ThreadPoolExecutor(min(WORKERS, len(jobs))) as pool:
