@@ -19,12 +19,18 @@ reason when a value is out of range; the pipeline below trusts what it is given.
 
 from __future__ import annotations
 
+import os
+
 import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import TriflowError
+
+#: extractions run at once (``retopo._at_once``: a budget's root thresholds, its min-faces and
+#: plain candidates; their kernels release the GIL): one a core; ``set_threads`` sets it
+WORKERS = os.cpu_count() or 1
 
 #: Axes mirrored by each of the sampler's views: none, x, y, x and y (model/generate.py).
 MIRRORS = ((), (0,), (1,), (0, 1))

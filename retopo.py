@@ -8,7 +8,6 @@ band SDF at the extraction grid → :func:`extract`.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -27,6 +26,7 @@ from .extraction.pipeline import (MIN_PART_VOXELS, Extraction, extract, field_on
 from .extraction.quads import join_quads
 from .extraction.sdf import thin_voxels, voxel_sdf
 from .extraction.symmetry import mirror_half
+from . import options as _options
 from .options import CREASE_ANCHOR, ExtractOptions, RetopoOptions, check_faces
 
 
@@ -203,18 +203,14 @@ def _without_field(sdf_e, proxy, surface, faces, progress):
         return None
 
 
-#: extractions run at once by :func:`_at_once` (a budget's root thresholds, its min-faces and
-#: plain candidates; their kernels release the GIL): one a core
-WORKERS = os.cpu_count() or 1
-
-
 def _at_once(jobs) -> list:
     """The results of ``jobs`` (callables without arguments), in their order, computed by up
-    to :data:`WORKERS` threads. The jobs must not call numba's ``parallel=True`` kernels (the
+    to :data:`~.options.WORKERS` threads. The jobs must not call numba's ``parallel=True`` kernels (the
     SDF's scan, the field's smoothing): its default threading layer is not thread-safe."""
-    if WORKERS <= 1 or len(jobs) <= 1:
+    workers = _options.WORKERS         # read at each call: set_threads sets it
+    if workers <= 1 or len(jobs) <= 1:
         return [job() for job in jobs]
-    with ThreadPoolExecutor(min(WORKERS, len(jobs))) as pool:
+    with ThreadPoolExecutor(min(workers, len(jobs))) as pool:
         return list(pool.map(lambda job: job(), jobs))
 
 

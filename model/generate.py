@@ -74,15 +74,15 @@ def pick_device(name: str = "auto") -> str:
 
 def set_threads(n: int) -> None:
     """Run the CPU work on ``n`` threads: numba's kernels, the extractions a budget runs at
-    once (:data:`triflow.retopo.WORKERS`) and, where torch is loaded, torch's (it is not
+    once (:data:`triflow.options.WORKERS`) and, where torch is loaded, torch's (it is not
     imported for this). The numpy runtime's BLAS reads ``OMP_NUM_THREADS`` once, when numpy
     loads: the worker process gets it in its environment (``triflow_addon/operators.py``)."""
     import numba
 
-    from .. import retopo
+    from .. import options
     n = max(1, int(n))
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    retopo.WORKERS = n
+    options.WORKERS = n
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(n)
 

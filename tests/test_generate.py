@@ -278,8 +278,9 @@ def test_budget_mode_keeps_the_nearer_of_the_field_and_the_plain_decimation(tiny
 
 def test_a_budgets_extractions_run_at_once_and_choose_as_one_after_another(tiny, monkeypatch):
     # the same weak field under a budget: the root thresholds, the min-faces and the plain
-    # candidates after the first extraction run in threads (retopo.WORKERS); the result is
+    # candidates after the first extraction run in threads (options.WORKERS); the result is
     # the one they give run one at a time, face for face
+    import triflow.options as opts
     import triflow.retopo as rt
     V, F, nvf = _cylinder_and_box_field()
     models = load_models(tiny, "cpu")
@@ -288,14 +289,14 @@ def test_a_budgets_extractions_run_at_once_and_choose_as_one_after_another(tiny,
     real = rt._at_once
     monkeypatch.setattr(rt, "_at_once", lambda jobs: calls.append(len(jobs)) or real(jobs))
     for workers in (1, 3):
-        monkeypatch.setattr(rt, "WORKERS", workers)
+        monkeypatch.setattr(opts, "WORKERS", workers)
         runs[workers] = retopo(V, F, o, models=models, nvf=nvf)
     assert calls[0] >= 3 and calls[0] == calls[len(calls) // 2]
     assert np.array_equal(runs[1].F, runs[3].F) and np.array_equal(runs[1].V, runs[3].V)
     assert runs[1].warnings == runs[3].warnings
     from triflow.model.generate import set_threads
     set_threads(2)                                   # the preferences' Threads, the worker's TRIFLOW_THREADS
-    assert rt.WORKERS == 2
+    assert opts.WORKERS == 2
 
 
 def test_under_a_cap_regions_keep_vertices_beyond_the_tolerance(tiny):

@@ -4,7 +4,7 @@
 [--weights fine] [--bpy]``: ``make bench-blender``'s input (:func:`triflow.examples.dense_cube`),
 sampled once (``retopo(reuse=…)``, so each timed run is the extraction grid's SDF, proxy, the
 extractions and the fits, not the model), then ``--rounds`` times each ``--workers`` count of
-:data:`triflow.retopo.WORKERS` in turn: the total and the :func:`triflow.retopo._extract` calls'
+:data:`triflow.options.WORKERS` in turn: the total and the :func:`triflow.retopo._extract` calls'
 seconds per run, and the median ratio of each count to the first. ``--bpy`` imports Blender's
 module first, as inside Blender. The runs must give the same faces (checked). Not a test: the
 numbers go in docs/experiments.md, *A budget's extractions at once*.
@@ -27,6 +27,7 @@ def main(argv=None) -> int:
         import bpy  # noqa: F401
     import numpy as np
 
+    import triflow.options as opts
     import triflow.retopo as rt
     from triflow.examples import dense_cube
     from triflow.options import RetopoOptions
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     totals = {w: [] for w in a.workers}
     for _ in range(a.rounds):
         for w in a.workers:
-            rt.WORKERS, spent[:] = w, []
+            opts.WORKERS, spent[:] = w, []
             t0 = time.perf_counter()
             r = rt.retopo(V, F, o, reuse=reuse)
             totals[w].append(time.perf_counter() - t0)
