@@ -19,9 +19,8 @@ reason when a value is out of range; the pipeline below trusts what it is given.
 
 from __future__ import annotations
 
-import os
-
 import dataclasses
+import os
 from dataclasses import dataclass
 
 import numpy as np

@@ -171,23 +171,24 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
     kw = {"progress": _locked(progress), "proxy": proxy, "surface": surface, "creases": creases, "on_proxy": on}
     best = extract(sdf_e, grid, eo, **kw)
     alone = len(best.F)
-    taus, jobs, short = [], [], match and alone < 0.9 * faces
-    while short and o.tau * 2 ** (len(taus) + 1) <= 4.0:
-        taus.append(o.tau * 2 ** (len(taus) + 1))
-    jobs = [partial(extract, sdf_e, grid, eo.replace(tau=t), **kw) for t in taus]
+    jobs, short, t = [], match and alone < 0.9 * faces, o.tau
+    while short and t * 2 <= 4.0:
+        t *= 2
+        jobs.append(partial(extract, sdf_e, grid, eo.replace(tau=t), **kw))
     if short:
         jobs.append(partial(extract, sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw))
+    tried = len(jobs)
     if plain and match and max_faces is not None and alone < FIELD_SHORT * faces:
         jobs.append(partial(_without_field, sdf_e, proxy, surface, min(faces, max_faces), kw["progress"]))
     done = _at_once(jobs)
-    for ex in done[:len(taus) + short]:      # the order the loop of one after another tries them in
+    for ex in done[:tried]:                  # the order the loop of one after another tries them in
         if len(best.F) >= 0.9 * faces:
             break
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
     best.field_faces = alone
     best.timings.update(timings)
-    without = done[-1] if len(done) > len(taus) + short else None
+    without = done[tried] if len(done) > tried else None
     if without is not None:
         without.field_faces = alone
     return best, without

@@ -294,9 +294,13 @@ def test_a_budgets_extractions_run_at_once_and_choose_as_one_after_another(tiny,
     assert calls[0] >= 3 and calls[0] == calls[len(calls) // 2]
     assert np.array_equal(runs[1].F, runs[3].F) and np.array_equal(runs[1].V, runs[3].V)
     assert runs[1].warnings == runs[3].warnings
+    import numba
+
     from triflow.model.generate import set_threads
-    set_threads(2)                                   # the preferences' Threads, the worker's TRIFLOW_THREADS
-    assert opts.WORKERS == 2
+    n = numba.get_num_threads()                      # set back as it was: numba's count is global
+    monkeypatch.setattr(opts, "WORKERS", n + 1)
+    set_threads(n)                                   # the preferences' Threads, the worker's TRIFLOW_THREADS
+    assert opts.WORKERS == n
 
 
 def test_under_a_cap_regions_keep_vertices_beyond_the_tolerance(tiny):

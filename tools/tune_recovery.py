@@ -36,7 +36,8 @@ VARIANTS = {
     "any flip": dict(settle_flips=-1.0),         # ... made with flips however their two faces meet
     "slack 1.05": dict(settle_slack=1.05),       # only regions nothing was merged into settled
     "slack 1.5": dict(settle_slack=1.5),         # ... half their area more
-    "hold 3": dict(refit_hold=3.0),              # the refit after the swaps holds the settled 3x harder
+    "hold 1": dict(refit_hold=1.0),              # the refit after the swaps holds the settled as the fit
+    "hold 3": dict(refit_hold=3.0),              # ... 3x harder (shipped: 10, swaps.REFIT_HOLD)
     "hold 10": dict(refit_hold=10.0),
     "hold 30": dict(refit_hold=30.0),
 }
