@@ -285,8 +285,11 @@ def exact_field(V, F, resolution: int | None = None):
     from ..extraction.nvf import mesh_nvf
 
     def nvf(sdf):
-        X, vid = mesh_nvf(sdf.frame.to_voxel(V), F, sdf.centres())
-        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid)
+        Vv = sdf.frame.to_voxel(V)
+        X, vid = mesh_nvf(Vv, F, sdf.centres())
+        points = np.full(Vv.shape, np.nan)
+        points[np.unique(F)] = Vv[np.unique(F)]
+        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid, points=points)
     nvf.resolution = resolution
     return nvf
 

@@ -94,7 +94,8 @@ def resolvable_vertices(Vv, F, dense_Vv, dense_F) -> np.ndarray:
 class Prepared:
     """The stages of :func:`diagnose` before the watershed, for one artist mesh (voxel units):
     the artist mesh ``Vv, F``, its resolvable vertices, the dense input ``Vd, Fd``, the proxy
-    ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``); ``frame``
+    ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``; ``points``
+    each artist vertex's own position, NaN for one in no face); ``frame``
     the extraction grid's."""
 
     Vv: np.ndarray
@@ -107,6 +108,7 @@ class Prepared:
     sheet_faces: np.ndarray
     X: np.ndarray
     ids: np.ndarray
+    points: np.ndarray
     tau: float
     reach: float
     frame: Frame
@@ -123,10 +125,13 @@ def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float =
     Vdv = sdf.frame.to_voxel(Vd)
     resolvable = resolvable_vertices(Vv, F, Vdv, Fd)
     targets, vid = mesh_nvf(Vv, F, sdf.centres())
-    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
+    points = np.full(Vv.shape, np.nan)
+    points[np.unique(F)] = Vv[np.unique(F)]
+    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid, points=points))
     Vp, Fp, _ = proxy_parts(sdf)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, tau, reach, sdf.frame)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, points, tau, reach,
+                    sdf.frame)
 
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
@@ -143,13 +148,15 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
 
 def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
            fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
-           refit_hold: float = REFIT_HOLD, **qem) -> Recovery:
+           refit_hold: float = REFIT_HOLD, unnamed_roots: bool = True, **qem) -> Recovery:
     """:func:`diagnose`'s stages from the watershed on, on a mesh from :func:`prepare` (as the
     pipeline: the named roots only without a cap; ``refit_hold`` as
-    :func:`..extraction.pipeline.fit_and_swap`'s); ``qem`` more options of
+    :func:`..extraction.pipeline.fit_and_swap`'s; ``unnamed_roots``: the watershed knows
+    the artist vertices' positions, as topology transfer's does); ``qem`` more options of
     :func:`..extraction.qem.constrained_qem`."""
     ids, Vv, Vp, Fp = p.ids, p.Vv, p.Vp, p.Fp
-    reg = watershed(Vp, Fp, p.X, p.tau, ids, p.reach, max_faces is None)
+    points = p.points if unnamed_roots else None
+    reg = watershed(Vp, Fp, p.X, p.tau, ids, p.reach, max_faces is None, points)
     n = len(Vv)
     had_root = np.zeros(n, bool)
     had_root[ids[reg.is_root & (ids >= 0)]] = True

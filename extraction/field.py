@@ -30,6 +30,12 @@ class NVFGrid:
     ids: np.ndarray | None = None  # (k,) int64 guide-vertex ids or None
     exact: np.ndarray | None = None  # (g,) bool per guide vertex: its target is where it
     #                                  stands (a guide off the new surface: not; None: all)
+    points: np.ndarray | None = None  # (g,3) float64 per guide vertex: its target (`frame`
+    #                 voxel units; NaN: none), so one no voxel points at still gets a region
+
+    def points_in(self, frame: Frame) -> np.ndarray | None:
+        """:attr:`points` in ``frame``'s voxel units (None without them)."""
+        return None if self.points is None else frame.to_voxel(self.frame.to_world(self.points))
 
 
 def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float = 1.0,
@@ -52,7 +58,7 @@ def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float =
         X = _bilateral(sk, coords, X, R, radius, sigma_space, sigma_range)
     out = np.empty_like(X)
     out[order] = X
-    return NVFGrid(grid.coords, out, grid.frame, grid.ids, grid.exact)
+    return NVFGrid(grid.coords, out, grid.frame, grid.ids, grid.exact, grid.points)
 
 
 @nb.njit(parallel=True, cache=True)

@@ -134,7 +134,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         X, ids = on_proxy if on_proxy is not None else field_on_proxy(grid, Vp, sdf.frame, o.smooth, stage)
         # under a face cap the extra regions only raise the floor the cap stops at (the
         # parts left out to meet it then cost far more than the vertices bring)
-        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None)
+        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None,
+                    grid.points_in(sdf.frame))
         if creases is not None:
             reg = stage("crease regions", crease_regions, Vp, Fp, reg, creases)
     settle, trusted = _settle_weights(reg, grid, o.settle)
@@ -308,7 +309,11 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
         exact[vid[np.linalg.norm(targets - snapped[vid], axis=1) > EXACT_SNAP]] = False
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
-    grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact)
+    # a guide vertex farther from the new surface than an extra root reaches is none of it
+    # (snapped, a hidden part's vertex would land on the skin)
+    near = np.sqrt(d2) <= max(3 * options.tau, options.reach)
+    grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact,
+                   points=_in_faces(np.where(near[:, None], snapped, np.nan), gF))
     progress("proxy", 0.0)
     t0 = time.perf_counter()
     proxy = proxy_parts(sdf)
@@ -322,6 +327,14 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
                  progress=progress, proxy=proxy, surface=surface)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)
+
+
+def _in_faces(P, F) -> np.ndarray:
+    """``P (g,3)`` with NaN rows for the points no face of ``F`` uses (a copy)."""
+    out = np.full(P.shape, np.nan)
+    used = np.unique(F)
+    out[used] = P[used]
+    return out
 
 
 def _on_surface(gF, snap) -> np.ndarray:

@@ -16,7 +16,11 @@ just outside the ``τ`` box, e.g. at a corner rounded by marching cubes). Where 
 names its vertices (``ids``, an exact field), each vertex no root points at also gets
 one: the proxy vertex pointing at it with the smallest ``‖t_d‖``, within the same reach
 (the vertices pointing at a thin part's vertex may be no local minimum; ``named_roots``,
-which the pipeline asks for only without a face cap). Growth pops
+which the pipeline asks for only without a face cap). Where the field also knows each
+vertex's position (``points``), a vertex that no proxy vertex within the reach points at
+is pointed at by the proxy vertex nearest it, if within the reach, which becomes its root:
+a foliage card's corner beside another card, or a vertex on another part's face, whose
+voxels are all nearer that face and go to its vertices. Growth pops
 the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
 without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
@@ -60,13 +64,16 @@ def vertex_adjacency(F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
-              ids: np.ndarray | None = None, reach: float = REACH, named_roots: bool = True) -> Regions:
+              ids: np.ndarray | None = None, reach: float = REACH, named_roots: bool = True,
+              points: np.ndarray | None = None) -> Regions:
     """Cluster proxy vertices into regions, one per predicted target vertex.
 
     ``V (n,3)``, ``F (m,3)``: the proxy; ``X (n,3)``: each vertex's target (proxy voxel
     units); ``tau``: the root threshold (voxels); ``ids (n,)``: the target's vertex id;
     ``reach``: the farthest extra root (:data:`~triflow.options.REACH`); ``named_roots``: a root
-    for each vertex of ``ids`` no root points at (module doc).
+    for each vertex of ``ids`` no root points at (module doc); ``points (g,3)``: with
+    ``named_roots``, each id's position (NaN: no vertex of the mesh), so a vertex that no
+    proxy vertex near enough points at gets a root too.
     A box's proxy with the box's exact field splits into the box's 8 corners:
 
     >>> import trimesh
@@ -85,6 +92,21 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     """
     n = len(V)
     indptr, nbr = vertex_adjacency(F, n)
+    seeds = np.zeros(0, np.int64)
+    if ids is not None and named_roots and points is not None:
+        X, ids, seeds = _point_at_unnamed(V, X, ids, points, max(3 * tau, reach))
+    label, rep, is_root = _regions(indptr, nbr, V, X, ids, tau, reach, named_roots, seeds)
+    target = X[rep]
+    vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
+    seeded = int(np.count_nonzero(~is_root[rep]))
+    is_root[rep] = True
+    return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
+                   is_root=is_root)
+
+
+def _regions(indptr, nbr, V, X, ids, tau, reach, named_roots, seeds):
+    """The roots (eq. 6 and the extra ones of the module doc, ``seeds`` among them) and
+    the growth from them → ``(label (n,), a root per region (r,), is_root (n,))``."""
     t = X - V
     tinf = np.abs(t).max(axis=1)
     tlen = np.linalg.norm(t, axis=1)
@@ -99,6 +121,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
         is_root[cand] = True
     if ids is not None and named_roots:
         is_root |= _id_roots(ids, tlen, tinf, is_root, max(3 * tau, reach))
+        is_root[seeds] = True
     # roots that point at the same place (targets within τ) and lie within 3 voxels
     # of each other seed one region: adjacent roots, and also the two patches where
     # the τ box meets the proxy at a crease rounded by marching cubes
@@ -110,12 +133,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
             near = np.linalg.norm(V[r_idx[pr[:, 0]]] - V[r_idx[pr[:, 1]]], axis=1) <= 3.0
             pairs = r_idx[pr[near]].astype(np.int64)
     label, rep = _grow(indptr, nbr, X, tlen, is_root, float(tau), pairs)
-    target = X[rep]
-    vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
-    seeded = int(np.count_nonzero(~is_root[rep]))
-    is_root[rep] = True
-    return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
-                   is_root=is_root)
+    return label, rep, is_root
 
 
 def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
@@ -135,6 +153,36 @@ def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
     _, first = np.unique(ids[cand][order], return_index=True)       # each vertex's smallest |t|
     out[cand[order[first]]] = True
     return out
+
+
+def _point_at_unnamed(V, X, ids, points, reach):
+    """``(X, ids, re-pointed proxy vertices)``: for each vertex of ``points`` (finite) that no
+    proxy vertex of ``ids`` within ``reach`` (‖t‖∞) points at, nearest first, the proxy
+    vertex of ``V`` nearest it within ``reach`` is re-pointed at it, unless that one is the
+    last pointing at its own vertex or was re-pointed already. ``X``, ``ids`` are copies."""
+    known = ids >= 0
+    nearest = np.full(len(points), np.inf)       # the nearest proxy vertex pointing at each
+    np.minimum.at(nearest, ids[known], np.abs(X[known] - V[known]).max(axis=1))
+    named = nearest <= reach
+    todo = np.flatnonzero(~named & np.isfinite(points).all(axis=1))
+    if len(todo) == 0 or len(V) == 0:
+        return X, ids, np.zeros(0, np.int64)
+    dist, near = cKDTree(V).query(points[todo], distance_upper_bound=reach)
+    ok = np.isfinite(dist)
+    todo, dist, near = todo[ok], dist[ok], near[ok]
+    X, ids = X.copy(), ids.copy()
+    pointing = np.bincount(ids[ids >= 0], minlength=len(points))
+    taken = np.zeros(len(V), bool)
+    out = []
+    for k in np.argsort(dist, kind="stable"):
+        v, g = near[k], todo[k]
+        if taken[v] or (ids[v] >= 0 and pointing[ids[v]] <= 1):
+            continue
+        if ids[v] >= 0:
+            pointing[ids[v]] -= 1
+        ids[v], X[v], taken[v] = g, points[g], True
+        out.append(v)
+    return X, ids, np.asarray(out, np.int64)
 
 
 @nb.njit(cache=True)

@@ -241,6 +241,42 @@ def test_a_vertex_whose_proxy_is_no_local_minimum_still_gets_its_root():
     assert watershed(V, F, X, 0.5, ids, EXACT_REACH, named_roots=False).count == len(V) - 1   # under a cap
 
 
+def test_a_vertex_no_voxel_points_at_still_gets_its_region():
+    """A vertex on another part's face (a hidden part touching the skin, a foliage card's
+    corner beside another card): every voxel round it is nearer that face, so the exact
+    field names only the face's own vertices. Knowing the vertex's position, the watershed
+    roots it at the proxy vertex nearest it and the extraction keeps it: the box comes back
+    with it on its top (32³; its region is one proxy vertex inside a corner's, which keeps
+    a second vertex round it)."""
+    from triflow.extraction.field import NVFGrid, transfer_to_proxy
+    from triflow.extraction.nvf import mesh_nvf
+    from triflow.extraction.pipeline import extract
+    from triflow.extraction.watershed import watershed
+    from triflow.options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TRANSFER_LAMBDA_T, ExtractOptions
+    box = trimesh.creation.box((2, 2, 2))
+    sdf = voxel_sdf(box.vertices, box.faces, 32)
+    Vb = sdf.frame.to_voxel(box.vertices)
+    t, vid = mesh_nvf(Vb, box.faces, sdf.centres())
+    apex = sdf.frame.to_voxel(np.array([[0.3, -0.2, 1.0]]))
+    points = np.concatenate([Vb, apex])                  # vertex 8: on the top face
+    Vp, Fp = proxy_mesh(sdf)
+    X, ids = transfer_to_proxy(NVFGrid(sdf.coords, t, sdf.frame, vid), Vp, sdf.frame)
+    assert 8 not in ids                                  # no voxel points at it
+    r = watershed(Vp, Fp, X, 0.5, ids, EXACT_REACH, True, points)
+    assert sorted(r.ids.tolist()) == list(range(9))
+    assert np.allclose(r.target[r.ids.tolist().index(8)], apex[0])
+    assert watershed(Vp, Fp, X, 0.5, ids, EXACT_REACH, True).count == 8              # no points
+    assert watershed(Vp, Fp, X, 0.5, ids, EXACT_REACH, False, points).count == 8     # under a cap
+    o = ExtractOptions(tau=0.5, lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, anchor=EXACT_ANCHOR,
+                       reach=EXACT_REACH)
+    ex = extract(sdf, NVFGrid(sdf.coords, t, sdf.frame, vid, points=points), o)
+    assert 9 <= len(ex.V) <= 10 and 8 in ex.region_ids
+    assert np.linalg.norm(sdf.frame.to_voxel(ex.V) - apex, axis=1).min() < 0.5
+    assert np.abs(np.abs(ex.V) - 1).min(axis=1).max() < 0.01     # every vertex on the box
+    without = extract(sdf, NVFGrid(sdf.coords, t, sdf.frame, vid), o)
+    assert len(without.V) == 8 and np.linalg.norm(sdf.frame.to_voxel(without.V) - apex, axis=1).min() > 5
+
+
 def test_settle_places_a_crowded_regions_nearest_vertex():
     """A region that kept two vertices (a thin tube's, which one vertex would pinch): the
     one nearer the target settles on it, the other stays; without ``crowded`` neither."""

@@ -40,6 +40,7 @@ VARIANTS = {
     "hold 3": dict(refit_hold=3.0),              # ... 3x harder (shipped: 10, swaps.REFIT_HOLD)
     "hold 10": dict(refit_hold=10.0),
     "hold 30": dict(refit_hold=30.0),
+    "no unnamed": dict(unnamed_roots=False),     # a vertex no proxy vertex points at gets no root (issue 22)
 }
 
 
