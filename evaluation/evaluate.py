@@ -281,15 +281,13 @@ def exact_field(V, F, resolution: int | None = None):
     """``nvf(sdf) → NVFGrid`` for :func:`.retopo.retopo`: the exact NVF of the mesh
     ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres, on the
     model's grid or (``resolution``) on that one."""
-    from ..extraction.field import NVFGrid
+    from ..extraction.field import NVFGrid, vertex_points
     from ..extraction.nvf import mesh_nvf
 
     def nvf(sdf):
         Vv = sdf.frame.to_voxel(V)
         X, vid = mesh_nvf(Vv, F, sdf.centres())
-        points = np.full(Vv.shape, np.nan)
-        points[np.unique(F)] = Vv[np.unique(F)]
-        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid, points=points)
+        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid, points=vertex_points(Vv, F))
     nvf.resolution = resolution
     return nvf
 

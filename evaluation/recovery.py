@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..extraction.cleanup import clean_mesh, keep_largest_parts
-from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy
+from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy, vertex_points
 from ..extraction.fit import input_surface
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf
@@ -125,13 +125,11 @@ def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float =
     Vdv = sdf.frame.to_voxel(Vd)
     resolvable = resolvable_vertices(Vv, F, Vdv, Fd)
     targets, vid = mesh_nvf(Vv, F, sdf.centres())
-    points = np.full(Vv.shape, np.nan)
-    points[np.unique(F)] = Vv[np.unique(F)]
-    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid, points=points))
+    grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
     Vp, Fp, _ = proxy_parts(sdf)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, points, tau, reach,
-                    sdf.frame)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, vertex_points(Vv, F),
+                    tau, reach, sdf.frame)
 
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,

@@ -38,6 +38,15 @@ class NVFGrid:
         return None if self.points is None else frame.to_voxel(self.frame.to_world(self.points))
 
 
+def vertex_points(P: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """:attr:`NVFGrid.points` of a mesh's vertices ``P (g,3)``: a copy with NaN rows for
+    those no face of ``F`` uses."""
+    out = np.full(np.shape(P), np.nan)
+    used = np.unique(F)
+    out[used] = P[used]
+    return out
+
+
 def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float = 1.0,
                    radius: int = 1, iterations: int = 1) -> NVFGrid:
     """Bilateral filter of target positions over the sparse grid.

@@ -17,7 +17,7 @@ from ..errors import TriflowError
 from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, SETTLE_SLACK, ExtractOptions, TransferOptions
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .creases import crease_regions
-from .field import NVFGrid, smooth_targets, transfer_to_proxy
+from .field import NVFGrid, smooth_targets, transfer_to_proxy, vertex_points
 from .fit import Surface, fit_surface, input_surface
 from .meshin import Frame, check_mesh, check_resolution
 from .nvf import mesh_nvf, offset_to_shell
@@ -313,7 +313,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     # (snapped, a hidden part's vertex would land on the skin)
     near = np.sqrt(d2) <= max(3 * options.tau, options.reach)
     grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact,
-                   points=_in_faces(np.where(near[:, None], snapped, np.nan), gF))
+                   points=vertex_points(np.where(near[:, None], snapped, np.nan), gF))
     progress("proxy", 0.0)
     t0 = time.perf_counter()
     proxy = proxy_parts(sdf)
@@ -327,14 +327,6 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
                  progress=progress, proxy=proxy, surface=surface)
     ex.timings = {"sdf": t_sdf, "nvf": t_nvf, "proxy": t_proxy, **ex.timings}
     return _match_guide(gV, gF, ex)
-
-
-def _in_faces(P, F) -> np.ndarray:
-    """``P (g,3)`` with NaN rows for the points no face of ``F`` uses (a copy)."""
-    out = np.full(P.shape, np.nan)
-    used = np.unique(F)
-    out[used] = P[used]
-    return out
 
 
 def _on_surface(gF, snap) -> np.ndarray:

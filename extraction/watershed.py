@@ -95,18 +95,6 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     seeds = np.zeros(0, np.int64)
     if ids is not None and named_roots and points is not None:
         X, ids, seeds = _point_at_unnamed(V, X, ids, points, max(3 * tau, reach))
-    label, rep, is_root = _regions(indptr, nbr, V, X, ids, tau, reach, named_roots, seeds)
-    target = X[rep]
-    vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
-    seeded = int(np.count_nonzero(~is_root[rep]))
-    is_root[rep] = True
-    return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
-                   is_root=is_root)
-
-
-def _regions(indptr, nbr, V, X, ids, tau, reach, named_roots, seeds):
-    """The roots (eq. 6 and the extra ones of the module doc, ``seeds`` among them) and
-    the growth from them → ``(label (n,), a root per region (r,), is_root (n,))``."""
     t = X - V
     tinf = np.abs(t).max(axis=1)
     tlen = np.linalg.norm(t, axis=1)
@@ -133,7 +121,12 @@ def _regions(indptr, nbr, V, X, ids, tau, reach, named_roots, seeds):
             near = np.linalg.norm(V[r_idx[pr[:, 0]]] - V[r_idx[pr[:, 1]]], axis=1) <= 3.0
             pairs = r_idx[pr[near]].astype(np.int64)
     label, rep = _grow(indptr, nbr, X, tlen, is_root, float(tau), pairs)
-    return label, rep, is_root
+    target = X[rep]
+    vids = ids[rep] if ids is not None else np.full(len(rep), -1, np.int64)
+    seeded = int(np.count_nonzero(~is_root[rep]))
+    is_root[rep] = True
+    return Regions(label=label, target=target, root=rep, ids=vids, unreached=seeded,
+                   is_root=is_root)
 
 
 def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
@@ -171,7 +164,7 @@ def _point_at_unnamed(V, X, ids, points, reach):
     ok = np.isfinite(dist)
     todo, dist, near = todo[ok], dist[ok], near[ok]
     X, ids = X.copy(), ids.copy()
-    pointing = np.bincount(ids[ids >= 0], minlength=len(points))
+    pointing = np.bincount(ids[known], minlength=len(points))
     taken = np.zeros(len(V), bool)
     out = []
     for k in np.argsort(dist, kind="stable"):
