@@ -93,6 +93,15 @@ REACH = 1.5
 #: ... 2.5 for an exact one: a sharp tip that marching cubes rounds twice (the dense input,
 #: then the proxy of it) leaves the proxy up to ~2 voxels short of its vertex.
 EXACT_REACH = 2.5
+#: A vertex that no proxy vertex within the reach points at (an exact field that knows
+#: where its vertices stand, :attr:`~.extraction.field.NVFGrid.points`: those within the
+#: reach of the input) takes as its root one of the proxy vertices nearest it this near
+#: (voxels): the proxy of a foliage card's thin shell stops up to ~4 voxels short of the
+#: card's corner…
+UNNAMED_REACH = 4.0
+#: ... the first free one of this many nearest (where several vertices of a leaf cluster
+#: share a nearest proxy vertex, each takes another)
+UNNAMED_CANDIDATES = 8
 #: Hard edges (:mod:`~.extraction.creases`): a crease of the input counts where the input is
 #: flat on both hands this many voxels from it (a marching-cubes step is one voxel wide)…
 CREASE_PROBE = 1.5
@@ -139,6 +148,12 @@ SYMMETRY = ("x", "y", "z")
 #: ``RetopoOptions.faces`` show once joined, and inside the triangle counts the bundled
 #: networks learned at the default quad ratio.
 PANEL_FACES = 1500
+
+
+def root_reach(tau: float, reach: float) -> float:
+    """How far (‖t‖∞, voxels) a proxy vertex may stand from its target and still be a root:
+    ``max(3τ, reach)`` (:data:`REACH`)."""
+    return max(3.0 * tau, reach)
 
 
 def _is_int(x) -> bool:

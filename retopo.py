@@ -240,13 +240,14 @@ FIELD_SHORT = 0.5
 CAP_FINISH = -0.5
 
 
-def proxy_and_surface(V, F, sdf_e, one_sheet: bool = True, marked=None):
-    """The proxy of ``sdf_e`` (:func:`~.extraction.pipeline.proxy_parts`) and the surface
+def proxy_and_surface(V, F, sdf_e, one_sheet: bool = True, marked=None, grid=None):
+    """The proxy of ``sdf_e`` (:func:`~.extraction.pipeline.proxy_parts`, keeping the specks
+    ``grid``'s vertices stand on) and the surface
     the extractions are fitted to (:func:`~.extraction.fit.input_surface`: the input's own
     triangles, its open sheets marked for ``one_sheet``; without it the proxy where open
     parts were thickened), with the edges ``marked`` as hard edges, made once per input and
     band: every extraction of it (LODs, redo) re-uses both."""
-    proxy = proxy_parts(sdf_e)
+    proxy = proxy_parts(sdf_e, keep=None if grid is None else grid.points_in(sdf_e.frame))
     surface = input_surface(sdf_e.frame.to_voxel(V), F, proxy[0], proxy[1], sdf_e.sheet_faces,
                             one_sheet=one_sheet, frame=sdf_e.frame)
     surface.marked = marked
@@ -505,7 +506,7 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
              else stage("sdf", voxel_sdf, V, F, frame=Frame.fit(used, o.resolution), open_sheets=o.one_sheet))
     if not cached:
         warnings += thin_warning(sdf_e)
-    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet, marked)
+    proxy, surface = stage("proxy", proxy_and_surface, V, F, sdf_e, o.one_sheet, marked, grid)
     ex, warn, pairs = _counted(V, F, sdf_e, grid, proxy, surface, o, progress=progress)
     if reuse is not None:
         reuse.clear()

@@ -219,7 +219,7 @@ def evaluate_file(path, models, densify_res=256, resolution=256, steps=None, see
                        reuse=reuse_x, nvf=exact)
             return r.V, r.F, {}
         for names, at in ((EXACT, None), (exact_rows(resolution), resolution)):
-            exact, reuse_x = exact_field(Vref, Fref, at), {}
+            exact, reuse_x = exact_field(Vref, Fref, at, (Vd, Fd)), {}
             for method, cap in zip(names, ({}, {"max_faces": budget, "match_faces": True})):
                 run(method, lambda exact=exact, reuse_x=reuse_x, cap=cap: ceiling_run(exact, reuse_x, cap),
                     TriflowError)
@@ -277,17 +277,22 @@ def chamfer_ratios(rows, method: str, faithful_only: bool = False) -> np.ndarray
                      and (bool(r.get("faithful")) or not faithful_only)], float)
 
 
-def exact_field(V, F, resolution: int | None = None):
+def exact_field(V, F, resolution: int | None = None, dense=None):
     """``nvf(sdf) → NVFGrid`` for :func:`.retopo.retopo`: the exact NVF of the mesh
     ``V (n,3) float64, F (m,3) int64`` (world units) at the band's voxel centres, on the
-    model's grid or (``resolution``) on that one."""
+    model's grid or (``resolution``) on that one; its vertex points (the roots of the
+    vertices no voxel points at) on ``dense`` (the input ``(Vd, Fd)`` the band is
+    of; default the mesh itself): those within the exact field's reach of it, as they stand."""
     from ..extraction.field import NVFGrid, vertex_points
     from ..extraction.nvf import mesh_nvf
+    from ..options import EXACT_REACH, TAU, root_reach
+    Vd, Fd = (V, F) if dense is None else dense
 
     def nvf(sdf):
         Vv = sdf.frame.to_voxel(V)
         X, vid = mesh_nvf(Vv, F, sdf.centres())
-        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid, points=vertex_points(Vv, F))
+        points = vertex_points(Vv, F, sdf.frame.to_voxel(Vd), Fd, root_reach(TAU, EXACT_REACH), snap=False)
+        return NVFGrid(np.asarray(sdf.coords, np.int32), X, sdf.frame, vid, points=points)
     nvf.resolution = resolution
     return nvf
 

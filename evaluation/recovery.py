@@ -40,12 +40,12 @@ from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy, verte
 from ..extraction.fit import input_surface
 from ..extraction.meshin import Frame, check_mesh
 from ..extraction.nvf import mesh_nvf
-from ..extraction.pipeline import densify, fit_and_swap, proxy_parts, uncapped_settle
+from ..extraction.pipeline import capped_proxy, densify, fit_and_swap, proxy_parts, uncapped_settle
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.swaps import REFIT_HOLD
 from ..extraction.watershed import watershed
-from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T
+from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T, root_reach
 
 #: an artist vertex is resolvable when all its edges are at least this long (voxels)
 MIN_EDGE = 2.0
@@ -95,7 +95,7 @@ class Prepared:
     """The stages of :func:`diagnose` before the watershed, for one artist mesh (voxel units):
     the artist mesh ``Vv, F``, its resolvable vertices, the dense input ``Vd, Fd``, the proxy
     ``Vp, Fp`` and the field transferred onto it (targets ``X``, vertex ``ids``; ``points``
-    each artist vertex's own position, NaN for one in no face); ``frame``
+    each artist vertex within the reach of the dense input, NaN for the others); ``frame``
     the extraction grid's."""
 
     Vv: np.ndarray
@@ -126,10 +126,10 @@ def prepare(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float =
     resolvable = resolvable_vertices(Vv, F, Vdv, Fd)
     targets, vid = mesh_nvf(Vv, F, sdf.centres())
     grid = smooth_targets(NVFGrid(sdf.coords, targets, sdf.frame, vid))
-    Vp, Fp, _ = proxy_parts(sdf)
+    points = vertex_points(Vv, F, Vdv, Fd, root_reach(tau, reach), snap=False)
+    Vp, Fp, _ = proxy_parts(sdf, keep=points)
     X, ids = transfer_to_proxy(grid, Vp, sdf.frame)
-    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, vertex_points(Vv, F),
-                    tau, reach, sdf.frame)
+    return Prepared(Vv, F, resolvable, Vdv, Fd, Vp, Fp, sdf.sheet_faces, X, ids, points, tau, reach, sdf.frame)
 
 
 def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float = TAU,
@@ -152,9 +152,11 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     :func:`..extraction.pipeline.fit_and_swap`'s; ``unnamed_roots``: the watershed knows
     the artist vertices' positions, as topology transfer's does); ``qem`` more options of
     :func:`..extraction.qem.constrained_qem`."""
-    ids, Vv, Vp, Fp = p.ids, p.Vv, p.Vp, p.Fp
+    ids, Vv, Vp, Fp, X = p.ids, p.Vv, p.Vp, p.Fp, p.X
+    if max_faces is not None:
+        Vp, Fp, (X, ids), _ = capped_proxy(Vp, Fp, (X, ids))
     points = p.points if unnamed_roots else None
-    reg = watershed(Vp, Fp, p.X, p.tau, ids, p.reach, max_faces is None, points)
+    reg = watershed(Vp, Fp, X, p.tau, ids, p.reach, max_faces is None, points)
     n = len(Vv)
     had_root = np.zeros(n, bool)
     had_root[ids[reg.is_root & (ids >= 0)]] = True

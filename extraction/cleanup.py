@@ -89,9 +89,10 @@ def _subset(V, F, keep_face):
     return V[used], remap[F], np.flatnonzero(used)
 
 
-def drop_small_parts(V, F, min_area: float):
+def drop_small_parts(V, F, min_area: float, held=None):
     """Remove the parts of area below ``min_area`` (the mesh's units²), always keeping
-    the largest. Returns ``(V', F', vertex_map (n',), dropped)``.
+    the largest and any part with a vertex of ``held (n,) bool``. Returns ``(V', F',
+    vertex_map (n',), dropped)``.
 
     >>> V = np.array([[0., 0, 0], [4, 0, 0], [0, 4, 0], [0, 0, 4],
     ...               [9, 9, 9], [9.1, 9, 9], [9, 9.1, 9], [9, 9, 9.1]])
@@ -107,6 +108,9 @@ def drop_small_parts(V, F, min_area: float):
     fp, area = parts(V, F)
     small = area < min_area
     small[np.argmax(area)] = False
+    if held is not None:
+        f = np.flatnonzero(np.asarray(held, bool)[F].any(axis=1))
+        small[fp[f]] = False
     Vo, Fo, src = _subset(V, F, ~small[fp])
     return Vo, Fo, src, int(np.count_nonzero(small))
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,13 +39,20 @@ class NVFGrid:
         return None if self.points is None else frame.to_voxel(self.frame.to_world(self.points))
 
 
-def vertex_points(P: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """:attr:`NVFGrid.points` of a mesh's vertices ``P (g,3)``: a copy with NaN rows for
-    those no face of ``F`` uses."""
-    out = np.full(np.shape(P), np.nan)
-    used = np.unique(F)
-    out[used] = P[used]
-    return out
+def vertex_points(P: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, reach: float,
+                  snap: bool = True) -> np.ndarray:
+    """:attr:`NVFGrid.points` of a mesh's vertices ``P (g,3)`` on the surface ``Vs, Fs``
+    (the input; the same units): each snapped to its closest point on it (with ``snap``,
+    where the field's targets are snapped too: topology transfer) or as it stands, NaN
+    for those no face of ``F`` uses and those farther than ``reach`` from it (a hidden
+    part's vertex, snapped, would land on the skin)."""
+    d2, _, snapped = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
+                                                     np.ascontiguousarray(Vs, np.float64),
+                                                     np.ascontiguousarray(Fs, np.int64))
+    on = np.zeros(len(P), bool)
+    on[np.unique(F)] = True
+    on &= d2 <= reach * reach
+    return np.where(on[:, None], snapped if snap else P, np.nan)
 
 
 def smooth_targets(grid: NVFGrid, sigma_space: float = 1.0, sigma_range: float = 1.0,

@@ -21,6 +21,11 @@ import numpy as np
 
 #: flips tried round one vertex before its move is given up
 MAX_FLIPS = 4
+#: a settle move made part way turns no face round the vertex by more than this (a cosine:
+#: 60°; nearer 90° the faces that stop it are left slivers)
+PART_WAY_COSINE = 0.5
+#: ... and shrinks none below this share of its area (a face about to turn is a sliver)
+PART_WAY_AREA = 0.25
 #: the longest move made with flips (voxels): the moves of 9–16 voxels on the tuning meshes
 #: crossed a face or two of the ring; those of 20 and more dragged the ring across a cheek
 MAX_MOVE = 16.0
@@ -78,6 +83,44 @@ def move_with_flips(V, F, v, x, flat: float = -1.0):
     for u, xu in zip(np.asarray(v).tolist(), np.asarray(x, np.float64)):
         moved[u] = _try(V, F, ref, ring, u, xu, flat)
     return F, moved
+
+
+def move_part_way(V, F, v, x, turn: float = PART_WAY_COSINE):
+    """Move each vertex of ``v`` (in order, ``V`` in place) as far along the way to ``x``
+    as its faces allow: the largest of 0.9, 0.8, … 0.1 of it at which no face round it
+    turns from its normal before the move by more than ``turn`` (a cosine) or shrinks
+    below :data:`PART_WAY_AREA` of its area. A settle move
+    that neither the move itself nor flips could make (the ring round the vertex is not
+    the artist's and no few flips make it so) then leaves the vertex nearer its target.
+    Moves longer than :data:`MAX_MOVE` are not tried. Returns ``(n,) bool``, the vertices
+    moved.
+
+    >>> V = np.array([[0., 0, 0], [2, 0, 0], [1, 2, 0], [1, 0.5, 0]])
+    >>> F = np.array([[0, 1, 3], [1, 2, 3], [2, 0, 3]])
+    >>> moved = move_part_way(V, F, np.array([3]), np.array([[1., -1, 0]]))
+    >>> bool(moved[3]), V[3].round(2).tolist()
+    (True, [1.0, 0.2, 0.0])
+    """
+    ring = _vertex_faces(F, len(V))
+    moved = np.zeros(len(V), bool)
+    for u, xu in zip(np.asarray(v).tolist(), np.asarray(x, np.float64)):
+        faces = F[ring[u]]
+        ref = area_normals(V, faces)
+        size = np.linalg.norm(ref, axis=1)
+        ref /= np.maximum(size, 1e-300)[:, None]
+        old = V[u].copy()
+        if np.linalg.norm(xu - old) > MAX_MOVE:
+            continue
+        for t in np.arange(9, 0, -1) / 10.0:
+            V[u] = old + t * (xu - old)
+            n = area_normals(V, faces)
+            along = np.einsum("ij,ij->i", n, ref)            # the new area (×2) along the old normal
+            if np.all(along >= turn * np.linalg.norm(n, axis=1)) and np.all(along >= PART_WAY_AREA * size):
+                moved[u] = True
+                break
+        else:
+            V[u] = old
+    return moved
 
 
 def _try(V, F, ref, ring, u, x, flat) -> bool:

@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 
 import igl
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..errors import TriflowError
-from ..options import EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, SETTLE_SLACK, ExtractOptions, TransferOptions
+from ..options import (EXACT_SNAP, OFF_SURFACE_SETTLE, SETTLE_FLIP_COSINE, SETTLE_SLACK, UNNAMED_REACH,
+                       ExtractOptions, TransferOptions, root_reach)
 from .cleanup import clean_mesh, drop_small_parts, keep_largest_parts
 from .creases import crease_regions
 from .field import NVFGrid, smooth_targets, transfer_to_proxy, vertex_points
@@ -72,18 +74,40 @@ class Extraction:
 MIN_PART_VOXELS = 2.0
 
 
-def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS):
+def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS, keep=None):
     """The proxy (:func:`~.proxy.proxy_mesh`) without its specks: parts of area below
     ``6·min_part²`` voxel² (less than a ``min_part``-voxel cube's surface, finer than the
-    grid resolves: thin strands and sign noise), the largest part always kept.
+    grid resolves: thin strands and sign noise), the largest part always kept, and so is
+    a speck within :data:`~..options.UNNAMED_REACH` of a point of ``keep (g,3)`` (an exact
+    field's vertices on the input, :attr:`~.field.NVFGrid.points` in ``sdf``'s voxels;
+    NaN rows ignored): a foliage card's shell that its vertices stand on (without a face
+    cap only: :func:`capped_proxy`).
     Returns ``(Vp (n,3), Fp (m,3), dropped)``; ``min_part = 0`` keeps every part."""
     if min_part < 0 or not np.isfinite(min_part):
         raise TriflowError(f"min_part must be >= 0 voxels, got {min_part}")
     Vp, Fp = proxy_mesh(sdf)
     if min_part == 0:
         return Vp, Fp, 0
-    Vp, Fp, _, dropped = drop_small_parts(Vp, Fp, 6.0 * min_part ** 2)
+    held = None
+    if keep is not None:
+        keep = np.asarray(keep, np.float64)
+        keep = keep[np.isfinite(keep).all(axis=1)]
+        if len(keep) and len(Vp):
+            d, _ = cKDTree(keep).query(Vp, distance_upper_bound=UNNAMED_REACH)
+            held = np.isfinite(d)
+    Vp, Fp, _, dropped = drop_small_parts(Vp, Fp, 6.0 * min_part ** 2, held)
     return Vp, Fp, dropped
+
+
+def capped_proxy(Vp, Fp, on_proxy=None):
+    """Under a face cap, the proxy without the specks :func:`proxy_parts` kept for an exact
+    field's vertices (each costs a closed part's faces, which the cap takes from the rest:
+    a shipwreck's 296 specks left a tenth of its vertices), with ``on_proxy`` (its
+    :func:`field_on_proxy`, or None) to match → ``(Vp, Fp, on_proxy, specks left out)``."""
+    Vs, Fs, src, dropped = drop_small_parts(Vp, Fp, 6.0 * MIN_PART_VOXELS ** 2)
+    if not dropped:
+        return Vp, Fp, on_proxy, 0
+    return Vs, Fs, None if on_proxy is None else (on_proxy[0][src], on_proxy[1][src]), dropped
 
 
 def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = ExtractOptions(), *,
@@ -124,7 +148,11 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
     o = options
     timings = {}
     stage = stager(timings, progress)
-    Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf)
+    points = None if grid is None else grid.points_in(sdf.frame)
+    Vp, Fp, specks = proxy if proxy is not None else stage("proxy", proxy_parts, sdf, keep=points)
+    if o.max_faces is not None:
+        Vp, Fp, on_proxy, dropped = stage("specks", capped_proxy, Vp, Fp, on_proxy)
+        specks += dropped
     if grid is None:
         if o.max_faces is None:
             raise TriflowError("without a field the extraction needs max_faces")
@@ -134,8 +162,7 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         X, ids = on_proxy if on_proxy is not None else field_on_proxy(grid, Vp, sdf.frame, o.smooth, stage)
         # under a face cap the extra regions only raise the floor the cap stops at (the
         # parts left out to meet it then cost far more than the vertices bring)
-        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None,
-                    grid.points_in(sdf.frame))
+        reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None, points)
         if creases is not None:
             reg = stage("crease regions", crease_regions, Vp, Fp, reg, creases)
     settle, trusted = _settle_weights(reg, grid, o.settle)
@@ -300,6 +327,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     # each guide vertex is snapped onto the target surface: regions come from the
     # guide, positions from the new geometry (identity when guide = target)
     d2, _, snapped = igl.point_mesh_squared_distance(gVv, tVv, tF)
+    points = vertex_points(gVv, gF, tVv, tF, root_reach(options.tau, options.reach))
     targets = snapped[vid]
     exact = _on_surface(gF, np.sqrt(d2))
     if sdf.thickened:
@@ -309,14 +337,10 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
         exact[vid[np.linalg.norm(targets - snapped[vid], axis=1) > EXACT_SNAP]] = False
     t_nvf = time.perf_counter() - t0
     progress("nvf", 1.0)
-    # a guide vertex farther from the new surface than an extra root reaches is none of it
-    # (snapped, a hidden part's vertex would land on the skin)
-    near = np.sqrt(d2) <= max(3 * options.tau, options.reach)
-    grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact,
-                   points=vertex_points(np.where(near[:, None], snapped, np.nan), gF))
+    grid = NVFGrid(sdf.coords, targets, frame, vid, exact=exact, points=points)
     progress("proxy", 0.0)
     t0 = time.perf_counter()
-    proxy = proxy_parts(sdf)
+    proxy = proxy_parts(sdf, keep=points)
     surface = input_surface(tVv, tF, proxy[0], proxy[1], sdf.sheet_faces, one_sheet=options.one_sheet,
                             frame=frame)
     t_proxy = time.perf_counter() - t0

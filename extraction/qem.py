@@ -62,7 +62,7 @@ import numba as nb
 import numpy as np
 
 from . import heap
-from .flips import area_normals, move_unless_turned, move_with_flips
+from .flips import area_normals, move_part_way, move_unless_turned, move_with_flips
 
 #: by default the settle places a region's vertex only where the region's merged area is at
 #: most this times its own: where the QEM merged no other region into it (it stands for one
@@ -165,8 +165,10 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     ``crowded``, also the region's vertex nearest its target where the region kept several
     (a thin tube's region, which one vertex would pinch). With ``flips`` (a cosine), a move
     undone that way is tried again with the flips of :func:`.flips.move_with_flips`, each
-    flip's two faces meeting at least at that cosine. Returns the new ``V`` and ``F``
-    (neither input is modified) and ``(n,) bool``, the vertices moved."""
+    flip's two faces meeting at least at that cosine, and one still undone is moved part
+    way (:func:`.flips.move_part_way`; not counted as settled: held there, it would pull
+    the surface across a concave corner of a union of parts). Returns the new ``V`` and
+    ``F`` (neither input is modified) and ``(n,) bool``, the vertices settled."""
     V = np.array(V, np.float64, copy=True)
     used = np.unique(F)
     lab = label[used]
@@ -194,6 +196,8 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
         return V, F, moved
     back = ~moved[v]
     F, again = move_with_flips(V, F, v[back], x[back], float(flips))
+    rest = back & ~again[v]
+    move_part_way(V, F, v[rest], x[rest])      # not settled: the fit is free to move them on
     return V, F, moved | again
 
 

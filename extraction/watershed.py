@@ -17,10 +17,11 @@ names its vertices (``ids``, an exact field), each vertex no root points at also
 one: the proxy vertex pointing at it with the smallest ``‖t_d‖``, within the same reach
 (the vertices pointing at a thin part's vertex may be no local minimum; ``named_roots``,
 which the pipeline asks for only without a face cap). Where the field also knows each
-vertex's position (``points``), a vertex that no proxy vertex within the reach points at
-is pointed at by the proxy vertex nearest it, if within the reach, which becomes its root:
-a foliage card's corner beside another card, or a vertex on another part's face, whose
-voxels are all nearer that face and go to its vertices. Growth pops
+vertex's position on the input (``points``), a vertex that no proxy vertex within the
+reach points at is pointed at by one of the proxy vertices nearest it (within
+:data:`~..options.UNNAMED_REACH`), which becomes its root: a foliage card's corner beside
+another card, or a vertex on another part's face, whose voxels are all nearer that face
+and go to its vertices; a card's corner the proxy's thin shell stops short of. Growth pops
 the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
 without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
@@ -33,7 +34,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..options import REACH, TAU
+from ..options import REACH, TAU, UNNAMED_CANDIDATES, UNNAMED_REACH, root_reach
 from . import heap
 
 
@@ -93,14 +94,15 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     n = len(V)
     indptr, nbr = vertex_adjacency(F, n)
     seeds = np.zeros(0, np.int64)
+    reach = root_reach(tau, reach)
     if ids is not None and named_roots and points is not None:
-        X, ids, seeds = _point_at_unnamed(V, X, ids, points, max(3 * tau, reach))
+        X, ids, seeds = _point_at_unnamed(V, X, ids, points, reach)
     t = X - V
     tinf = np.abs(t).max(axis=1)
     tlen = np.linalg.norm(t, axis=1)
     is_root = tinf <= tau
     # extra roots: local minima of |t| just outside the τ box, pointing somewhere new
-    locmin = _local_minima(indptr, nbr, tlen) & (tinf <= max(3 * tau, reach)) & ~is_root
+    locmin = _local_minima(indptr, nbr, tlen) & (tinf <= reach) & ~is_root
     if locmin.any():
         cand = np.flatnonzero(locmin)
         if is_root.any():
@@ -108,7 +110,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
             cand = cand[dist > tau]
         is_root[cand] = True
     if ids is not None and named_roots:
-        is_root |= _id_roots(ids, tlen, tinf, is_root, max(3 * tau, reach))
+        is_root |= _id_roots(ids, tlen, tinf, is_root, reach)
         is_root[seeds] = True
     # roots that point at the same place (targets within τ) and lie within 3 voxels
     # of each other seed one region: adjacent roots, and also the two patches where
@@ -150,30 +152,34 @@ def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
 
 def _point_at_unnamed(V, X, ids, points, reach):
     """``(X, ids, re-pointed proxy vertices)``: for each vertex of ``points`` (finite) that no
-    proxy vertex of ``ids`` within ``reach`` (‖t‖∞) points at, nearest first, the proxy
-    vertex of ``V`` nearest it within ``reach`` is re-pointed at it, unless that one is the
-    last pointing at its own vertex or was re-pointed already. ``X``, ``ids`` are copies."""
+    proxy vertex of ``ids`` within ``reach`` (‖t‖∞) points at, nearest first, the first of
+    the :data:`~..options.UNNAMED_CANDIDATES` proxy vertices of ``V`` nearest it within
+    :data:`~..options.UNNAMED_REACH` that is neither the last pointing at its own vertex
+    nor re-pointed already is re-pointed at it. ``X``, ``ids`` are copies."""
     known = ids >= 0
     nearest = np.full(len(points), np.inf)       # the nearest proxy vertex pointing at each
     np.minimum.at(nearest, ids[known], np.abs(X[known] - V[known]).max(axis=1))
-    named = nearest <= reach
-    todo = np.flatnonzero(~named & np.isfinite(points).all(axis=1))
+    todo = np.flatnonzero(~(nearest <= reach) & np.isfinite(points).all(axis=1))
     if len(todo) == 0 or len(V) == 0:
         return X, ids, np.zeros(0, np.int64)
-    dist, near = cKDTree(V).query(points[todo], distance_upper_bound=reach)
+    k = min(UNNAMED_CANDIDATES, len(V))
+    dist, near = cKDTree(V).query(points[todo], k=k, distance_upper_bound=max(reach, UNNAMED_REACH))
+    todo = np.repeat(todo, k)
+    dist, near = dist.reshape(-1), near.reshape(-1)
     ok = np.isfinite(dist)
     todo, dist, near = todo[ok], dist[ok], near[ok]
     X, ids = X.copy(), ids.copy()
     pointing = np.bincount(ids[known], minlength=len(points))
     taken = np.zeros(len(V), bool)
+    done = np.zeros(len(points), bool)
     out = []
-    for k in np.argsort(dist, kind="stable"):
-        v, g = near[k], todo[k]
-        if taken[v] or (ids[v] >= 0 and pointing[ids[v]] <= 1):
+    for j in np.argsort(dist, kind="stable"):
+        v, g = near[j], todo[j]
+        if done[g] or taken[v] or (ids[v] >= 0 and pointing[ids[v]] <= 1):
             continue
         if ids[v] >= 0:
             pointing[ids[v]] -= 1
-        ids[v], X[v], taken[v] = g, points[g], True
+        ids[v], X[v], taken[v], done[g] = g, points[g], True, True
         out.append(v)
     return X, ids, np.asarray(out, np.int64)
 

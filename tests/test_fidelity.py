@@ -277,6 +277,29 @@ def test_a_vertex_no_voxel_points_at_still_gets_its_region():
     assert len(without.V) == 8 and np.linalg.norm(sdf.frame.to_voxel(without.V) - apex, axis=1).min() > 5
 
 
+def test_vertices_sharing_a_nearest_proxy_vertex_or_beyond_the_reach_still_get_roots():
+    """A leaf cluster: several vertices no voxel points at share the proxy vertex nearest
+    them, and each takes one of its nearest free ones; a card's corner the proxy's thin
+    shell stops short of, farther than the reach (2.5 voxels) but within
+    :data:`~triflow.options.UNNAMED_REACH` (4), still gets one; one beyond it gets none (a
+    flat 10×10-voxel proxy whose every vertex points at one corner)."""
+    from triflow.extraction.watershed import watershed
+    from triflow.options import EXACT_REACH, UNNAMED_REACH
+    g = np.arange(10.0)
+    Vp = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    q = (np.arange(9)[:, None] * 10 + np.arange(9)).reshape(-1)
+    Fp = np.concatenate([np.stack([q, q + 10, q + 11], 1), np.stack([q, q + 11, q + 1], 1)])
+    ids = np.zeros(len(Vp), np.int64)
+    X = np.zeros_like(Vp)
+    cluster = [[5, 5, 0.2], [5.1, 5, 1.4], [5, 5.1, 2.4]]      # stacked cards: all nearest (5, 5, 0)
+    points = np.array([[0, 0, 0]] + cluster + [[9, 9, 3.5], [9, 0, UNNAMED_REACH + 0.5]], float)
+    r = watershed(Vp, Fp, X, 0.5, ids, EXACT_REACH, True, points)
+    assert sorted(set(r.ids.tolist())) == [0, 1, 2, 3, 4]       # not 5: beyond the farthest reach
+    for k in (1, 2, 3, 4):
+        assert np.allclose(r.target[r.ids.tolist().index(k)], points[k])
+        assert np.linalg.norm(Vp[r.root[r.ids.tolist().index(k)]] - points[k]) <= UNNAMED_REACH
+
+
 def test_settle_places_a_crowded_regions_nearest_vertex():
     """A region that kept two vertices (a thin tube's, which one vertex would pinch): the
     one nearer the target settles on it, the other stays; without ``crowded`` neither."""
@@ -303,7 +326,7 @@ def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
     artist's): the move alone turns a face over and is undone; with flips, the edge 0–1 is
     flipped into 4–3 and the vertex reaches its target, every face still facing up. Folded
     along 0–1 (a ridge, its two faces at 90°), the flip would cut the ridge off and is refused
-    at a cosine of 0.9."""
+    at a cosine of 0.9: the vertex goes part way instead."""
     from triflow.extraction.qem import settle_vertices
     V = np.array([[0.0, 0, 0], [2, 0, 0], [1, 2, 0], [1, -2, 0], [1, 0.4, 0]])
     F = np.array([[0, 1, 4], [1, 2, 4], [2, 0, 4], [0, 3, 1]])
@@ -323,13 +346,18 @@ def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
     ridge = V.copy()
     ridge[3] = [1.0, 0.0, -2.0]                          # the face 0-3-1 folded down by 90°
     target[4] = [1.0, -0.5, 0.0]
-    _, F3, moved = settle_vertices(ridge, F, Q, A, label, target, root, 100.0, flips=0.9)
+    part, F3, moved = settle_vertices(ridge, F, Q, A, label, target, root, 100.0, flips=0.9)
     assert not moved.any() and np.array_equal(F3, F)
+    # ... so the vertex goes part way, short of the ridge, not settled (the fit may move it on)
+    assert 0.05 <= part[4, 1] < 0.4 and np.allclose(part[[0, 1, 2, 3]], ridge[[0, 1, 2, 3]])
+    n = np.cross(part[F[:3, 1]] - part[F[:3, 0]], part[F[:3, 2]] - part[F[:3, 0]])
+    assert (n[:, 2] > 0).all()
     assert settle_vertices(ridge, F, Q, A, label, target, root, 100.0, flips=-1.0)[2][4]
     # 15 times as large, the move is 21 voxels: a vertex dragged with its ring, not moved
     big, far = 15 * V, 15 * target
     far[4] = [15.0, -15.0, 0.0]
-    assert not settle_vertices(big, F, Q, A, label, far, root, 100.0, flips=0.9)[2].any()
+    out, _, moved = settle_vertices(big, F, Q, A, label, far, root, 100.0, flips=0.9)
+    assert not moved.any() and np.array_equal(out, big)
 
 
 def _shuffled_sphere(seed=0):

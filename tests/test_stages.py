@@ -327,7 +327,7 @@ def _torus_and_cubes(size, count, seed=0):
     return np.vstack([v for v, _ in parts]), np.vstack([f + o for (_, f), o in zip(parts, off)])
 
 
-def test_specks_below_two_voxels_leave_the_proxy_at_64():
+def test_specks_below_two_voxels_leave_the_proxy_unless_a_vertex_stands_on_them_at_64():
     V, F = _torus_and_cubes(0.1, 12)             # ≈ 1.7 voxels at 64³: specks
     s = voxel_sdf(V, F, 64)
     Vp, Fp = proxy_mesh(s)
@@ -339,9 +339,19 @@ def test_specks_below_two_voxels_leave_the_proxy_at_64():
     assert pipeline.proxy_parts(s, 0)[2] == 0 and len(pipeline.proxy_parts(s, 0)[1]) == len(Fp)
     with pytest.raises(TriflowError, match="min_part must be >= 0 voxels, got -1"):
         pipeline.proxy_parts(s, -1)
+    # a speck an exact field's vertex stands on is kept: one cube's vertices keep its speck alone
+    one = np.full((len(V), 3), np.nan)
+    cube = np.arange(len(meshes.torus()[0]), len(V))[:8]
+    one[cube] = s.frame.to_voxel(V[cube])
+    kept = pipeline.proxy_parts(s, keep=one)
+    assert kept[2] == specks - 1 and len(cleanup.parts(kept[0], kept[1])[1]) == len(area) - specks + 1
+    # so topology transfer keeps the guide's small parts
     r = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64))
-    assert r.extraction.specks == specks
+    assert r.extraction.specks == 0 and len(cleanup.parts(r.V, r.F)[1]) == 13
     assert metrics.edge_stats(r.F)["nonmanifold_edge_ratio"] == 0
+    # ... but not under a face cap, where each would take a closed part's faces from the rest
+    capped = pipeline.transfer_topology(V, F, V, F, TransferOptions(resolution=64, max_faces=len(r.F)))
+    assert capped.extraction.specks == specks and len(cleanup.parts(capped.V, capped.F)[1]) == 13 - specks
 
 
 def test_a_cap_below_the_parts_floor_leaves_out_the_smallest_parts():

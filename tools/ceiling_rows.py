@@ -56,7 +56,7 @@ def main(argv=None) -> int:
         for method, cap in zip(ROWS, ({}, {"max_faces": budget, "match_faces": True})):
             if method not in a.rows:
                 continue
-            r = retopo(Vd, Fd, base.replace(**cap), models=models, reuse=reuse, nvf=exact_field(V, F, 256))
+            r = retopo(Vd, Fd, base.replace(**cap), models=models, reuse=reuse, nvf=exact_field(V, F, 256, (Vd, Fd)))
             m = {"method": method, "input": name, "faithful": faithful, **mesh_metrics(r.V, r.F, V, F, budget),
                  "before": float(ref[(name, method)]["chamfer"])}
             rows.append(m)

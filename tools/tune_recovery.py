@@ -41,6 +41,9 @@ VARIANTS = {
     "hold 10": dict(refit_hold=10.0),
     "hold 30": dict(refit_hold=30.0),
     "no unnamed": dict(unnamed_roots=False),     # a vertex no proxy vertex points at gets no root (issue 22)
+    "lambda 0.3": dict(lambda_t=0.3),            # the collapses pull a root region's vertex 3x harder to its target
+    "lambda 1": dict(lambda_t=1.0),              # ... 10x (shipped: options.TRANSFER_LAMBDA_T)
+    "lambda 3": dict(lambda_t=3.0),
 }
 
 
