@@ -79,7 +79,7 @@ def proxy_parts(sdf: SparseSDF, min_part: float = MIN_PART_VOXELS, keep=None):
     ``6·min_part²`` voxel² (less than a ``min_part``-voxel cube's surface, finer than the
     grid resolves: thin strands and sign noise), the largest part always kept, and so is
     a speck within :data:`~..options.UNNAMED_REACH` of a point of ``keep (g,3)`` (an exact
-    field's vertices on the input, :attr:`~.field.NVFGrid.points` in ``sdf``'s voxels;
+    field's vertices near the input, :attr:`~.field.NVFGrid.points` in ``sdf``'s voxels;
     NaN rows ignored): a foliage card's shell that its vertices stand on (without a face
     cap only: :func:`capped_proxy`).
     Returns ``(Vp (n,3), Fp (m,3), dropped)``; ``min_part = 0`` keeps every part."""

@@ -17,13 +17,13 @@ names its vertices (``ids``, an exact field), each vertex no root points at also
 one: the proxy vertex pointing at it with the smallest ``‖t_d‖``, within the same reach
 (the vertices pointing at a thin part's vertex may be no local minimum; ``named_roots``,
 which the pipeline asks for only without a face cap). Where the field also knows each
-vertex's position on the input (``points``), a vertex that no proxy vertex within the
-reach points at is pointed at by one of the proxy vertices nearest it (within
-:data:`~..options.UNNAMED_REACH`), which becomes its root: a foliage card's corner beside
-another card, or a vertex on another part's face, whose voxels are all nearer that face
-and go to its vertices; a card's corner the proxy's thin shell stops short of. Growth pops
-the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a shell
-without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
+vertex's position (``points``: those within the reach of the input), a vertex that no
+proxy vertex within the reach points at is pointed at by one of the proxy vertices nearest
+it (within :data:`~..options.UNNAMED_REACH`), which becomes its root: a foliage card's
+corner beside another card, or a vertex on another part's face, whose voxels are all nearer
+that face and go to its vertices; a card's corner the proxy's thin shell stops short of.
+Growth pops the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a
+shell without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
 
 from __future__ import annotations
