@@ -40,15 +40,19 @@ class NVFGrid:
 
 
 def vertex_points(P: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, reach: float,
-                  snap: bool = True) -> np.ndarray:
+                  snap: bool = True, closest=None) -> np.ndarray:
     """:attr:`NVFGrid.points` of a mesh's vertices ``P (g,3)`` on the surface ``Vs, Fs``
     (the input; the same units): each snapped to its closest point on it (with ``snap``,
     where the field's targets are snapped too: topology transfer) or as it stands, NaN
     for those no face of ``F`` uses and those farther than ``reach`` from it (a hidden
-    part's vertex, snapped, would land on the skin)."""
-    d2, _, snapped = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
-                                                     np.ascontiguousarray(Vs, np.float64),
-                                                     np.ascontiguousarray(Fs, np.int64))
+    part's vertex, snapped, would land on the skin). ``closest``: ``(squared distances,
+    closest points)`` of ``P`` on the surface, where the caller has them already."""
+    if closest is None:
+        d2, _, snapped = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64),
+                                                         np.ascontiguousarray(Vs, np.float64),
+                                                         np.ascontiguousarray(Fs, np.int64))
+    else:
+        d2, snapped = closest
     on = np.zeros(len(P), bool)
     on[np.unique(F)] = True
     on &= d2 <= reach * reach

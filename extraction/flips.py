@@ -101,8 +101,10 @@ def move_part_way(V, F, v, x, turn: float = PART_WAY_COSINE):
     >>> bool(moved[3]), V[3].round(2).tolist()
     (True, [1.0, 0.2, 0.0])
     """
-    ring = _vertex_faces(F, len(V))
     moved = np.zeros(len(V), bool)
+    if len(v) == 0:
+        return moved
+    ring = _vertex_faces(F, len(V))
     for u, xu in zip(np.asarray(v).tolist(), np.asarray(x, np.float64)):
         faces = F[ring[u]]
         ref = area_normals(V, faces)

@@ -327,7 +327,7 @@ def transfer_topology(guide_V, guide_F, target_V, target_F, options: TransferOpt
     # each guide vertex is snapped onto the target surface: regions come from the
     # guide, positions from the new geometry (identity when guide = target)
     d2, _, snapped = igl.point_mesh_squared_distance(gVv, tVv, tF)
-    points = vertex_points(gVv, gF, tVv, tF, root_reach(options.tau, options.reach))
+    points = vertex_points(gVv, gF, tVv, tF, root_reach(options.tau, options.reach), closest=(d2, snapped))
     targets = snapped[vid]
     exact = _on_surface(gF, np.sqrt(d2))
     if sdf.thickened:
