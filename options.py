@@ -102,6 +102,10 @@ UNNAMED_REACH = 4.0
 #: ... the first free one of this many nearest (where several vertices of a leaf cluster
 #: share a nearest proxy vertex, each takes another)
 UNNAMED_CANDIDATES = 8
+#: ... and where all of those are taken (a leaf cluster holds more vertices than its thin
+#: shell's proxy), the proxy face nearest it within the reach is split at its closest point,
+#: one vertex per face in each of this many rounds (:func:`~.extraction.watershed.split_for_points`)
+UNNAMED_ROUNDS = 8
 #: Hard edges (:mod:`~.extraction.creases`): a crease of the input counts where the input is
 #: flat on both hands this many voxels from it (a marching-cubes step is one voxel wide)…
 CREASE_PROBE = 1.5

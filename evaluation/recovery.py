@@ -44,7 +44,7 @@ from ..extraction.pipeline import capped_proxy, densify, fit_and_swap, proxy_par
 from ..extraction.qem import constrained_qem
 from ..extraction.sdf import voxel_sdf
 from ..extraction.swaps import REFIT_HOLD
-from ..extraction.watershed import watershed
+from ..extraction.watershed import split_for_points, watershed
 from ..options import EXACT_ANCHOR, EXACT_REACH, EXACT_SETTLE, TAU, TRANSFER_LAMBDA_T, root_reach
 
 #: an artist vertex is resolvable when all its edges are at least this long (voxels)
@@ -146,16 +146,21 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
 
 def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
            fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
-           refit_hold: float = REFIT_HOLD, unnamed_roots: bool = True, **qem) -> Recovery:
+           refit_hold: float = REFIT_HOLD, unnamed_roots: bool = True, split: bool = True,
+           **qem) -> Recovery:
     """:func:`diagnose`'s stages from the watershed on, on a mesh from :func:`prepare` (as the
     pipeline: the named roots only without a cap; ``refit_hold`` as
     :func:`..extraction.pipeline.fit_and_swap`'s; ``unnamed_roots``: the watershed knows
-    the artist vertices' positions, as topology transfer's does); ``qem`` more options of
+    the artist vertices' positions, as topology transfer's does; ``split``: with them, the proxy
+    gains the vertices a leaf cluster lacks, :func:`..extraction.watershed.split_for_points`);
+    ``qem`` more options of
     :func:`..extraction.qem.constrained_qem`."""
     ids, Vv, Vp, Fp, X = p.ids, p.Vv, p.Vp, p.Fp, p.X
     if max_faces is not None:
         Vp, Fp, (X, ids), _ = capped_proxy(Vp, Fp, (X, ids))
     points = p.points if unnamed_roots else None
+    if points is not None and max_faces is None and split:
+        Vp, Fp, X, ids, _ = split_for_points(Vp, Fp, X, ids, points, p.tau, p.reach)
     reg = watershed(Vp, Fp, X, p.tau, ids, p.reach, max_faces is None, points)
     n = len(Vv)
     had_root = np.zeros(n, bool)

@@ -28,7 +28,7 @@ from .qem import QEMReport, constrained_qem
 from .sheets import back_share, one_sheet
 from .sdf import SparseSDF, voxel_sdf
 from .swaps import REFIT_HOLD, REFIT_ROUNDS, swap_edges
-from .watershed import Regions, watershed
+from .watershed import Regions, split_for_points, watershed
 
 
 def _silent(stage: str, fraction: float) -> None:
@@ -162,6 +162,8 @@ def extract(sdf: SparseSDF, grid: NVFGrid | None, options: ExtractOptions = Extr
         X, ids = on_proxy if on_proxy is not None else field_on_proxy(grid, Vp, sdf.frame, o.smooth, stage)
         # under a face cap the extra regions only raise the floor the cap stops at (the
         # parts left out to meet it then cost far more than the vertices bring)
+        if points is not None and o.max_faces is None:
+            Vp, Fp, X, ids, _ = stage("split", split_for_points, Vp, Fp, X, ids, points, o.tau, o.reach)
         reg = stage("watershed", watershed, Vp, Fp, X, o.tau, ids, o.reach, o.max_faces is None, points)
         if creases is not None:
             reg = stage("crease regions", crease_regions, Vp, Fp, reg, creases)

@@ -22,6 +22,8 @@ proxy vertex within the reach points at is pointed at by one of the proxy vertic
 it (within :data:`~..options.UNNAMED_REACH`), which becomes its root: a foliage card's
 corner beside another card, or a vertex on another part's face, whose voxels are all nearer
 that face and go to its vertices; a card's corner the proxy's thin shell stops short of.
+Where all of those are taken (a leaf cluster with more vertices than its proxy),
+:func:`split_for_points` adds the proxy vertices first.
 Growth pops the smallest ``‖X(v) − X(r)‖`` (eq. 7). Vertices that no root reaches (a
 shell without roots) get a root of their own: the one with the smallest ``‖t_d‖``.
 """
@@ -30,11 +32,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..options import REACH, TAU, UNNAMED_CANDIDATES, UNNAMED_REACH, root_reach
+from ..options import REACH, TAU, UNNAMED_CANDIDATES, UNNAMED_REACH, UNNAMED_ROUNDS, root_reach
 from . import heap
 
 
@@ -96,7 +99,7 @@ def watershed(V: np.ndarray, F: np.ndarray, X: np.ndarray, tau: float = TAU,
     seeds = np.zeros(0, np.int64)
     reach = root_reach(tau, reach)
     if ids is not None and named_roots and points is not None:
-        X, ids, seeds = _point_at_unnamed(V, X, ids, points, reach)
+        X, ids, seeds, _ = _point_at_unnamed(V, X, ids, points, reach)
     t = X - V
     tinf = np.abs(t).max(axis=1)
     tlen = np.linalg.norm(t, axis=1)
@@ -150,20 +153,83 @@ def _id_roots(ids, tlen, tinf, is_root, reach) -> np.ndarray:
     return out
 
 
+def split_for_points(V: np.ndarray, F: np.ndarray, X: np.ndarray, ids: np.ndarray,
+                     points: np.ndarray, tau: float = TAU, reach: float = REACH):
+    """The proxy ``V (n,3)``, ``F (m,3)`` with its field ``X (n,3)``, ``ids (n,)`` and a vertex of
+    its own for each vertex of ``points (g,3)`` (finite rows: where the exact field's vertices
+    stand) that no proxy vertex near it can stand for in :func:`watershed` (all of its
+    :data:`~..options.UNNAMED_CANDIDATES` nearest taken: a leaf cluster holds more vertices
+    than its thin shell's proxy). Each such vertex splits the proxy face nearest it within
+    :data:`~..options.UNNAMED_REACH` in three at its closest point (kept 5 % inside the face),
+    and the new vertex points at it; one per face in each of :data:`~..options.UNNAMED_ROUNDS`
+    rounds, the proxy vertices the watershed would re-point at the others re-pointed before
+    each (so that new vertices, nearer, do not take their place among the nearest). The
+    surface stays where it was. → ``(V, F, X, ids, vertices added)``, copies.
+
+    Three cards' corners over one proxy triangle, no vertex of which is free:
+
+    >>> V = np.array([[0., 0, 0], [4, 0, 0], [0, 4, 0]]); F = np.array([[0, 1, 2]])
+    >>> P = np.array([[1., 1, 1], [1.2, 1, 1], [1, 1.2, 1], [0, 0, 0], [4, 0, 0], [0, 4, 0]])
+    >>> V2, F2, X2, ids2, k = split_for_points(V, F, V.copy(), np.array([3, 4, 5]), P)
+    >>> k, len(F2), sorted(ids2[3:].tolist())
+    (3, 7, [0, 1, 2])
+    """
+    reach = root_reach(tau, reach)
+    added = 0
+    for _ in range(UNNAMED_ROUNDS):
+        # the re-pointed vertices kept: new vertices must not crowd them out of the 8 nearest
+        X, ids, _, left = _point_at_unnamed(V, X, ids, points, reach)
+        V, F, X, ids, k = _split_nearest_faces(V, F, X, ids, points, left)
+        added += k
+        if k == 0:
+            break
+    return V, F, X, ids, added
+
+
+def _split_nearest_faces(V, F, X, ids, points, todo):
+    """One round of :func:`split_for_points`: each face nearest some of ``points[todo]``
+    within :data:`~..options.UNNAMED_REACH` split at the closest point of the nearest."""
+    if len(todo) == 0 or len(F) == 0:
+        return V, F, X, ids, 0
+    d2, face, C = igl.point_mesh_squared_distance(np.ascontiguousarray(points[todo]), V, F)
+    order = np.flatnonzero(d2 <= UNNAMED_REACH ** 2)
+    order = order[np.argsort(d2[order], kind="stable")]
+    _, first = np.unique(face[order], return_index=True)
+    sel = order[first]
+    if len(sel) == 0:
+        return V, F, X, ids, 0
+    f = face[sel]
+    a, b, c = F[f, 0], F[f, 1], F[f, 2]
+    bc = igl.barycentric_coordinates(np.ascontiguousarray(C[sel]), V[a], V[b], V[c])
+    # kept inside the face, so none of the three comes out degenerate (a zero-area face: its centre)
+    bc = np.clip(np.where(np.isfinite(bc).all(axis=1)[:, None], bc, 1.0 / 3.0), 0.05, None)
+    bc /= bc.sum(axis=1, keepdims=True)
+    new = np.arange(len(V), len(V) + len(sel))
+    F = F.copy()
+    F[f, 2] = new
+    F = np.vstack([F, np.stack([b, c, new], 1), np.stack([c, a, new], 1)])
+    V = np.vstack([V, bc[:, :1] * V[a] + bc[:, 1:2] * V[b] + bc[:, 2:] * V[c]])
+    X = np.vstack([X, points[todo[sel]]])
+    ids = np.concatenate([ids, todo[sel]])
+    return V, F, X, ids, len(sel)
+
+
 def _point_at_unnamed(V, X, ids, points, reach):
-    """``(X, ids, re-pointed proxy vertices)``: for each vertex of ``points`` (finite) that no
-    proxy vertex of ``ids`` within ``reach`` (‖t‖∞) points at, nearest first, the first of
-    the :data:`~..options.UNNAMED_CANDIDATES` proxy vertices of ``V`` nearest it within
-    :data:`~..options.UNNAMED_REACH` that is neither the last pointing at its own vertex
-    nor re-pointed already is re-pointed at it. ``X``, ``ids`` are copies."""
+    """``(X, ids, re-pointed proxy vertices, points left)``: for each vertex of ``points``
+    (finite) that no proxy vertex of ``ids`` within ``reach`` (‖t‖∞) points at, nearest first,
+    the first of the :data:`~..options.UNNAMED_CANDIDATES` proxy vertices of ``V`` nearest it
+    within :data:`~..options.UNNAMED_REACH` that is neither the last pointing at another
+    vertex nor re-pointed already is re-pointed at it; the points none was left for.
+    ``X``, ``ids`` are copies."""
     known = ids >= 0
     nearest = np.full(len(points), np.inf)       # the nearest proxy vertex pointing at each
     np.minimum.at(nearest, ids[known], np.abs(X[known] - V[known]).max(axis=1))
     todo = np.flatnonzero(~(nearest <= reach) & np.isfinite(points).all(axis=1))
     if len(todo) == 0 or len(V) == 0:
-        return X, ids, np.zeros(0, np.int64)
+        return X, ids, np.zeros(0, np.int64), todo
     k = min(UNNAMED_CANDIDATES, len(V))
     dist, near = cKDTree(V).query(points[todo], k=k, distance_upper_bound=max(reach, UNNAMED_REACH))
+    wanted = todo
     todo = np.repeat(todo, k)
     dist, near = dist.reshape(-1), near.reshape(-1)
     ok = np.isfinite(dist)
@@ -175,13 +241,13 @@ def _point_at_unnamed(V, X, ids, points, reach):
     out = []
     for j in np.argsort(dist, kind="stable"):
         v, g = near[j], todo[j]
-        if done[g] or taken[v] or (ids[v] >= 0 and pointing[ids[v]] <= 1):
+        if done[g] or taken[v] or (ids[v] >= 0 and ids[v] != g and pointing[ids[v]] <= 1):
             continue
         if ids[v] >= 0:
             pointing[ids[v]] -= 1
         ids[v], X[v], taken[v], done[g] = g, points[g], True, True
         out.append(v)
-    return X, ids, np.asarray(out, np.int64)
+    return X, ids, np.asarray(out, np.int64), wanted[~done[wanted]]
 
 
 @nb.njit(cache=True)

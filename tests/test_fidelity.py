@@ -300,6 +300,37 @@ def test_vertices_sharing_a_nearest_proxy_vertex_or_beyond_the_reach_still_get_r
         assert np.linalg.norm(Vp[r.root[r.ids.tolist().index(k)]] - points[k]) <= UNNAMED_REACH
 
 
+def test_a_leaf_cluster_with_more_vertices_than_its_proxy_still_gets_a_root_each():
+    """Twelve cards' corners stacked over a 3×3-vertex proxy patch (9 vertices, fewer than the
+    corners, all pointing at one vertex far off): the watershed alone roots at most 9 of them;
+    with :func:`~triflow.extraction.watershed.split_for_points` first, each gets a root on a
+    proxy vertex of its own, the proxy's surface stays where it was (the new vertices on its
+    faces), no face comes out degenerate and every edge still joins at most two faces."""
+    import igl
+    from triflow.extraction.watershed import split_for_points, watershed
+    from triflow.options import EXACT_REACH
+    g = np.arange(3.0)
+    Vp = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    q = np.array([0, 1, 3, 4])
+    Fp = np.concatenate([np.stack([q, q + 3, q + 4], 1), np.stack([q, q + 4, q + 1], 1)])
+    xy = np.stack(np.meshgrid([0.2, 0.75, 1.3, 1.85], [0.3, 0.85, 1.4], indexing="ij"), -1).reshape(-1, 2)
+    cluster = np.column_stack([xy, 0.2 + 0.4 * (np.arange(12) % 3)])   # 0.55 apart: more than τ
+    points = np.vstack([[[40.0, 40.0, 0.0]], cluster])
+    ids, X = np.zeros(len(Vp), np.int64), np.tile(points[0], (len(Vp), 1))
+    alone = watershed(Vp, Fp, X, 0.5, ids, EXACT_REACH, True, points)
+    assert len(set(alone.ids.tolist()) - {0}) <= len(Vp) < 12
+    V2, F2, X2, ids2, added = split_for_points(Vp, Fp, X, ids, points, 0.5, EXACT_REACH)
+    assert added > 0 and np.array_equal(V2[:len(Vp)], Vp) and len(V2) == len(Vp) + added
+    r = watershed(V2, F2, X2, 0.5, ids2, EXACT_REACH, True, points)
+    assert set(range(1, 13)) <= set(r.ids.tolist())
+    d2 = igl.point_mesh_squared_distance(V2, Vp, Fp)[0]
+    assert d2.max() < 1e-12                                       # on the proxy's own faces
+    area = np.linalg.norm(np.cross(V2[F2[:, 1]] - V2[F2[:, 0]], V2[F2[:, 2]] - V2[F2[:, 0]]), axis=1)
+    assert len(F2) == len(Fp) + 2 * added and area.min() > 1e-6 and np.isclose(area.sum(), 8.0)
+    e = np.sort(np.concatenate([F2[:, [0, 1]], F2[:, [1, 2]], F2[:, [2, 0]]]), axis=1)
+    assert np.unique(e, axis=0, return_counts=True)[1].max() <= 2
+
+
 def test_settle_places_a_crowded_regions_nearest_vertex():
     """A region that kept two vertices (a thin tube's, which one vertex would pinch): the
     one nearer the target settles on it, the other stays; without ``crowded`` neither."""

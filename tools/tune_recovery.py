@@ -40,6 +40,7 @@ VARIANTS = {
     "hold 3": dict(refit_hold=3.0),              # ... 3x harder (shipped: 10, swaps.REFIT_HOLD)
     "hold 10": dict(refit_hold=10.0),
     "hold 30": dict(refit_hold=30.0),
+    "no split": dict(split=False),               # a leaf cluster's vertices beyond its proxy's get no root (issue 22)
     "no unnamed": dict(unnamed_roots=False),     # a vertex no proxy vertex points at gets no root (issue 22)
     "lambda 0.3": dict(lambda_t=0.3),            # the collapses pull a root region's vertex 3x harder to its target
     "lambda 1": dict(lambda_t=1.0),              # ... 10x (shipped: options.TRANSFER_LAMBDA_T)
