@@ -23,6 +23,12 @@ the first stage that lost it (:data:`STAGES`):
 * ``placement``: its region kept a vertex, farther than :data:`NEAR` from it after the
   QEM;
 * ``fit``: the QEM placed it within :data:`NEAR`, the surface fit moved it away.
+
+The artist's quads need its edges too. Each artist edge whose two ends are resolvable and
+recovered is kept when an output edge joins the vertices of their two regions; else it is put
+down to the first stage that lost it (:data:`EDGE_STAGES`): ``regions apart`` (no proxy edge
+joins the two regions after the watershed), ``collapses`` (the QEM's collapses, a cap's
+included, left no edge between them), ``clean-up``, ``swaps`` (the fit's edge swaps).
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ from ..extraction.cleanup import clean_mesh, keep_largest_parts
 from ..extraction.field import NVFGrid, smooth_targets, transfer_to_proxy, vertex_points
 from ..extraction.fit import input_surface
 from ..extraction.meshin import Frame, check_mesh
+from ..extraction.metrics import face_edges
 from ..extraction.nvf import mesh_nvf
 from ..extraction.pipeline import capped_proxy, densify, fit_and_swap, proxy_parts, uncapped_settle
 from ..extraction.qem import constrained_qem
@@ -52,6 +59,8 @@ MIN_EDGE = 2.0
 #: ... and it lies this close to the dense input (voxels); recovered = an output vertex this close
 NEAR = 1.0
 STAGES = ("no root", "watershed", "relaxed merge", "cap", "clean-up", "placement", "fit")
+#: where an artist edge between two recovered vertices is lost (module doc)
+EDGE_STAGES = ("regions apart", "collapses", "clean-up", "swaps")
 
 
 @dataclass
@@ -67,6 +76,7 @@ class Recovery:
     F: np.ndarray
     resolution: int
     counts: dict = field(default_factory=dict)
+    edge_counts: dict = field(default_factory=dict)
 
     @property
     def share(self) -> float:
@@ -173,10 +183,12 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     if max_faces is not None:        # the same run, on to the cap
         Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, max_faces=max_faces, **qem)
     after_cap = _regions_of(reg.ids, lab, n)
+    Fq_capped = Fq
     Vc, Fc, src = clean_mesh(Vq, Fq)
     if max_faces is not None and len(Fc) > max_faces:
         Vc, Fc, kept, _ = keep_largest_parts(Vc, Fc, int(max_faces))
         src = src[kept]
+    Fc_unswapped = Fc
     after_clean = _regions_of(reg.ids, lab[src], n)
     placed = _near(Vv, Vc)
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
@@ -194,7 +206,47 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     lost_at[todo] = "fit"
     counts = {"resolvable": int(resolvable.sum()), "recovered": int((recovered & resolvable).sum())}
     counts.update({s: int(np.count_nonzero(lost_at == s)) for s in STAGES})
-    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.frame.resolution, counts)
+    vertex_of = reg.ids                       # region label -> artist vertex (-1: none)
+    edges = edge_losses(p.F, resolvable & recovered, (
+        _artist_edges(Fp, vertex_of[reg.label], n), _artist_edges(Fq_capped, vertex_of[lab], n),
+        _artist_edges(Fc_unswapped, vertex_of[lab[src]], n), _artist_edges(Fc, vertex_of[lab[src]], n)))
+    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.frame.resolution, counts, edges)
+
+
+def edge_losses(F, found, stages) -> dict:
+    """Counts over the artist edges of ``F`` whose two ends are ``found`` (``(n,) bool``):
+    ``edges``, ``kept`` (an edge of the output between their regions' vertices) and, per
+    :data:`EDGE_STAGES` name, those lost there; ``stages`` the artist-edge keys present after
+    each (:func:`_artist_edges`), in that order.
+
+    >>> F = np.array([[0, 1, 2], [0, 2, 3]])
+    >>> keys = lambda *e: np.array([a * 4 + b for a, b in e])
+    >>> c = edge_losses(F, np.ones(4, bool), (keys((0, 1), (1, 2), (0, 2), (2, 3), (0, 3)),
+    ...                 keys((0, 1), (1, 2), (0, 2), (2, 3)), keys((0, 1), (1, 2), (0, 2), (2, 3)),
+    ...                 keys((0, 1), (1, 2), (2, 3))))
+    >>> c["edges"], c["kept"], c["regions apart"], c["collapses"], c["swaps"]
+    (5, 3, 0, 1, 1)
+    """
+    n = len(found)
+    E = np.unique(np.sort(face_edges(F), axis=1), axis=0)
+    E = E[found[E].all(axis=1)]
+    todo = E[:, 0] * n + E[:, 1]
+    out = {"edges": len(todo)}
+    for stage, present in zip(EDGE_STAGES, stages):
+        here = np.isin(todo, present)
+        out[stage] = int(np.count_nonzero(~here))
+        todo = todo[here]
+    out["kept"] = len(todo)
+    return out
+
+
+def _artist_edges(F, vertex, n) -> np.ndarray:
+    """``(k,) int64`` keys ``a·n + b`` (a < b) of the artist edges the faces ``F`` join:
+    their edges between vertices whose ``vertex`` (the artist vertex of each one's
+    region, -1 for none) are two different artist vertices."""
+    g = np.sort(vertex[face_edges(F)], axis=1)
+    g = g[(g[:, 0] >= 0) & (g[:, 0] != g[:, 1])]
+    return np.unique(g[:, 0] * n + g[:, 1])
 
 
 def _regions_of(region_ids, labels, n) -> np.ndarray:
@@ -224,20 +276,27 @@ def main(argv=None) -> int:
     p.add_argument("--budget", action="store_true", help="cap at the artist mesh's triangle count")
     a = p.parse_args(argv)
     files = a.inputs or validation_files(a.data, a.limit, a.seed)
-    shares, total = [], {}
+    shares, edges, total = [], [], {}
     print(f"{'input':<48} {'resolvable':>10} {'recovered':>9}  lost at", flush=True)
     for path in files:
         V, F = check_mesh(*read_mesh(path))
         r = diagnose(V, F, resolution=a.resolution, max_faces=len(F) if a.budget else None)
         shares.append(r.share)
         lost = ", ".join(f"{s} {r.counts[s]}" for s in STAGES if r.counts[s])
-        for k, v in r.counts.items():
+        e = r.edge_counts
+        edges.append(e["kept"] / e["edges"] if e["edges"] else 1.0)
+        lost += f"; edges kept {e['kept']} of {e['edges']}" + "".join(
+            f", {s} {e[s]}" for s in EDGE_STAGES if e[s])
+        for k, v in {**r.counts, **{"edge " + k: v for k, v in e.items()}}.items():
             total[k] = total.get(k, 0) + v
         name = os.path.splitext(os.path.basename(path))[0]
         print(f"{name[:48]:<48} {r.counts['resolvable']:>10} {r.share:>9.1%}  {lost}", flush=True)
     if shares:
         print(f"median {np.median(shares):.1%}, worst {min(shares):.1%} over {len(shares)} meshes; lost: "
               + ", ".join(f"{s} {total[s]}" for s in STAGES), flush=True)
+        print(f"artist edges between recovered vertices kept: median {np.median(edges):.1%}, "
+              f"{total['edge kept']} of {total['edge edges']}; lost: "
+              + ", ".join(f"{s} {total['edge ' + s]}" for s in EDGE_STAGES), flush=True)
     return 0
 
 

@@ -1,6 +1,7 @@
 """Extraction fidelity (issue 22): the fit to the input's own triangles, the diagnosis of lost
 vertices, and topology transfer from a guide off the surface."""
 
+import doctest
 import os
 
 import igl
@@ -117,6 +118,11 @@ def test_recovery_diagnosis_on_an_artist_mesh(rhino):
     lost = r.resolvable & ~r.recovered
     assert set(r.lost_at[lost]) <= set(recovery.STAGES) and (r.lost_at[~lost] == "").all()
     assert sum(r.counts[s] for s in recovery.STAGES) == lost.sum()
+    # one closed part: the regions of two recovered ends of an artist edge touch, and the
+    # output joins them (measured at 128³: 710 of 724 kept)
+    e = r.edge_counts
+    assert e["edges"] > 500 and e["kept"] >= 0.95 * e["edges"], e
+    assert e["kept"] + sum(e[s] for s in recovery.EDGE_STAGES) == e["edges"]
 
 
 def test_recovery_diagnosis_names_the_cap(rhino):
@@ -125,6 +131,12 @@ def test_recovery_diagnosis_names_the_cap(rhino):
     r = recovery.diagnose(V, F, resolution=128, densify_res=128, max_faces=len(F) // 4)
     assert r.share < 0.5
     assert r.counts["cap"] == max(r.counts[s] for s in recovery.STAGES)
+    e = r.edge_counts
+    assert e["kept"] + sum(e[s] for s in recovery.EDGE_STAGES) == e["edges"] < 100, e
+
+
+def test_recovery_docstring_examples():
+    assert doctest.testmod(recovery).failed == 0
 
 
 @pytest.mark.parametrize("offset", [1.5, -1.5])
