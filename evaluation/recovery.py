@@ -157,12 +157,13 @@ def diagnose(V, F, *, resolution: int = 256, densify_res: int = 256, tau: float 
 def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int | None = None,
            fit: bool = True, settle: float = EXACT_SETTLE, anchor: float = EXACT_ANCHOR,
            refit_hold: float = REFIT_HOLD, unnamed_roots: bool = True, split: bool = True,
-           **qem) -> Recovery:
+           pairs: int = 2, **qem) -> Recovery:
     """:func:`diagnose`'s stages from the watershed on, on a mesh from :func:`prepare` (as the
     pipeline: the named roots only without a cap; ``refit_hold`` as
     :func:`..extraction.pipeline.fit_and_swap`'s; ``unnamed_roots``: the watershed knows
     the artist vertices' positions, as topology transfer's does; ``split``: with them, the proxy
-    gains the vertices a leaf cluster lacks, :func:`..extraction.watershed.split_for_points`);
+    gains the vertices a leaf cluster lacks, :func:`..extraction.watershed.split_for_points`;
+    ``pairs``: the fit's swaps for quads, :func:`..extraction.pipeline.fit_and_swap`'s);
     ``qem`` more options of
     :func:`..extraction.qem.constrained_qem`."""
     ids, Vv, Vp, Fp, X = p.ids, p.Vv, p.Vp, p.Fp, p.X
@@ -195,7 +196,7 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     surface = input_surface(p.Vd, p.Fd, Vp, Fp, p.sheet_faces, one_sheet=False)
     held = np.flatnonzero(rep.settled[src])
     Vo, Fc = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor,
-                          refit_hold=refit_hold) if fit else (Vc, Fc)
+                          refit_hold=refit_hold, pairs=pairs) if fit else (Vc, Fc)
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
     resolvable = p.resolvable

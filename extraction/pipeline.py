@@ -27,7 +27,7 @@ from .proxy import proxy_mesh
 from .qem import QEMReport, constrained_qem
 from .sheets import back_share, one_sheet
 from .sdf import SparseSDF, voxel_sdf
-from .swaps import REFIT_HOLD, REFIT_ROUNDS, swap_edges
+from .swaps import REFIT_HOLD, REFIT_ROUNDS, pair_swaps, swap_edges
 from .watershed import Regions, split_for_points, watershed
 
 
@@ -195,16 +195,20 @@ def field_on_proxy(grid: NVFGrid, Vp, frame, smooth: bool = True, stage=None):
 
 
 def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, anchor=None, w_anchor=0.0,
-                 refit_hold: float = REFIT_HOLD):
+                 refit_hold: float = REFIT_HOLD, pairs: int = 2):
     """The surface fit (:func:`~.fit.fit_surface`) of voxel-unit ``V, F`` to ``surface``
     (``anchor`` held with ``w_anchor``), then with ``swaps`` the edge swaps towards it
-    (:func:`~.swaps.swap_edges`; ``keep``: edges never swapped) and, where any was made, a
-    shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`; ``anchor`` held ``refit_hold``
-    times as hard) → ``(V, F)``: the one stage *fit*."""
+    (:func:`~.swaps.swap_edges`; ``keep``: edges never swapped), with ``pairs`` (1 or 2,
+    :func:`~.swaps.pair_swaps`' ``free``; 0: none) also those that give unpaired triangles
+    a quad and, where any was
+    made, a shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`; ``anchor`` held
+    ``refit_hold`` times as hard) → ``(V, F)``: the one stage *fit*."""
     V = fit_surface(V, F, surface, anchor=anchor, w_anchor=w_anchor).V
     if not swaps or len(F) < 2:
         return V, F
     G = swap_edges(V, F, surface, keep=keep)
+    if pairs:
+        G = pair_swaps(V, G, surface, keep=keep, free=pairs)
     if (G != F).any():
         V = fit_surface(V, G, surface, rounds=REFIT_ROUNDS, anchor=anchor,
                         w_anchor=np.asarray(w_anchor, np.float64) * refit_hold).V

@@ -15,13 +15,21 @@ against the pair it replaces, and neither is a new sliver. A face that already p
 with a neighbour into a flat quad (the quad ratio's 5°) keeps its edges: swapping it away
 would trade a quad for the distance. Independent swaps are made in rounds, the largest
 gains first, until none is left.
+
+:func:`pair_swaps` is the quads' half: a nearest-vertex field joins two vertices only where
+their regions touch, and where a third vertex stands nearer the middle of an edge than its
+ends (an obtuse corner across it) their regions do not, so the dual takes the other diagonal
+and the two triangles on each side of that edge pair into no quad (on the judged meshes most
+artist edges lost between two recovered vertices are such edges, docs/experiments.md). An
+interior edge whose two faces are both left out of the quad ratio's matching is swapped
+where a swapped face then pairs, and the surface stays as near.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .metrics import _Edges, _face_normals
+from .metrics import _Edges, _face_normals, _max_matching, _quad_candidates
 
 #: barycentric sample points of a triangle (the centre, three inner and three edge points):
 #: the squared distance to the surface is integrated over these
@@ -40,6 +48,9 @@ SLIVER_DEG = 10.0
 QUAD_DEG = 5.0
 #: most rounds of independent swaps
 ROUNDS = 10
+#: :func:`pair_swaps`: a swap may raise the pair's squared-distance integral by this share
+#: of it plus :data:`MIN_GAIN` at most
+PAIR_SLACK = 0.1
 #: the fit's rounds after the swaps (:func:`~.pipeline.fit_and_swap`): the vertices follow
 #: the new faces
 REFIT_ROUNDS = 5
@@ -96,6 +107,76 @@ def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,
             break
         F[f[made]], F[g[made]] = t2[made], t3[made]
     return F
+
+
+def pair_swaps(V, F, surface, *, slack: float = PAIR_SLACK, sliver_deg: float = SLIVER_DEG,
+               rounds: int = ROUNDS, keep=None, quad_deg: float = QUAD_DEG, free: int = 2) -> np.ndarray:
+    """``F (m,3)`` with interior edges swapped where the swap lets a triangle pair into a
+    flat convex quad (the quad ratio's, within ``quad_deg``) that no quad holds now (see
+    the module): both faces of the edge unpaired in the quad ratio's matching (``free=1``:
+    one of them; a round that leaves fewer faces paired is then not made), the swap
+    unfolded, no new sliver, the pair's distance to ``surface`` raised by ``slack`` of it
+    (plus :data:`MIN_GAIN`) at most, and a swapped face paired in the matching after it
+    (else it is undone). The number of quads never falls. ``keep``: edges never swapped away. A new array; the input is not modified.
+
+    A square with a bent-down triangle under its edge 0–1 (obtuse at 4): the field's
+    regions of 0 and 1 do not touch, so the square came back split through 4, in no quad;
+    swapped, the square is a quad again:
+
+    >>> from triflow.extraction.fit import Surface
+    >>> V = np.array([[0., 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0], [1, -0.4, -0.4]])
+    >>> artist = Surface(V, np.array([[0, 1, 2], [0, 2, 3], [0, 4, 1]]))
+    >>> G = pair_swaps(V, np.array([[0, 4, 2], [4, 1, 2], [0, 2, 3]]), artist)
+    >>> sorted(map(tuple, np.sort(G, axis=1).tolist()))
+    [(0, 1, 2), (0, 1, 4), (0, 2, 3)]
+    """
+    V = np.asarray(V, np.float64)
+    F = np.array(F, np.int64, copy=True)
+    n = len(V)
+    keep = np.zeros(0, np.int64) if keep is None or len(keep) == 0 else \
+        _key(*np.asarray(keep, np.int64).T, n)
+    cos_sliver = np.cos(np.radians(sliver_deg))
+    paired = _paired(V, F, quad_deg)
+    for _ in range(rounds):
+        pairs, fresh, key = _pairs(F, n)
+        lone = ~paired[pairs[:, 0]] & ~paired[pairs[:, 1]] if free == 2 else \
+            ~paired[pairs[:, 0]] | ~paired[pairs[:, 1]]
+        sel = fresh & ~np.isin(key, keep) & lone
+        f, g, a, b, c, d = pairs[sel].T
+        t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
+        old = _error(V, t0, surface) + _error(V, t1, surface)
+        new = _error(V, t2, surface) + _error(V, t3, surface)
+        ok = (new <= old * (1 + slack) + MIN_GAIN) & _unfolded(V, a, b, c, d)
+        ok &= ~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) | \
+            _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver)
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(new[idx] - old[idx], kind="stable")]
+        made = _independent(idx, f, g, c, d, len(F), n, np.zeros(len(F), bool))
+        if len(made) == 0:
+            break
+        G = F.copy()
+        G[f[made]], G[g[made]] = t2[made], t3[made]
+        now = _paired(V, G, quad_deg)
+        good = now[f[made]] | now[g[made]]
+        if not good.any():
+            break
+        made = made[good]
+        G = F.copy()
+        G[f[made]], G[g[made]] = t2[made], t3[made]
+        now = _paired(V, G, quad_deg)
+        if now.sum() <= paired.sum():
+            break
+        F, paired = G, now
+    return F
+
+
+def _paired(V, F, quad_deg) -> np.ndarray:
+    """``(m,) bool``: the faces the quad ratio's matching pairs (within ``quad_deg``)."""
+    out = np.zeros(len(F), bool)
+    pairs, quality = _quad_candidates(V, F, float(quad_deg), 185.0)
+    if len(pairs):
+        out[pairs[_max_matching(len(F), pairs, quality)].ravel()] = True
+    return out
 
 
 def _independent(idx, f, g, c, d, m, n, stale) -> np.ndarray:

@@ -498,3 +498,40 @@ def test_retopo_swaps_bring_a_torus_nearer():
     assert chamfer_hausdorff(on.V, on.F, V, F)[0] < 0.95 * chamfer_hausdorff(off.V, off.F, V, F)[0]
     t = trimesh.Trimesh(on.V, on.F, process=False)
     assert t.is_watertight and t.is_winding_consistent
+
+
+def _quad_cylinder(around=16, rows=6, radius=20.0, height=60.0):
+    """An open cylinder of planar quads (voxel units), each split along one diagonal."""
+    t = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    z = np.linspace(0, height, rows + 1)
+    V = np.array([[radius * np.cos(a), radius * np.sin(a), h] for h in z for a in t])
+    F = []
+    for r in range(rows):
+        for i in range(around):
+            a, b = r * around + i, r * around + (i + 1) % around
+            c, d = b + around, a + around
+            F += [(a, b, c), (a, c, d)]
+    return V, np.array(F, np.int64)
+
+
+def test_pair_swaps_give_a_quad_cylinder_its_quads_back():
+    """The quads' sides swapped away (as a nearest-vertex field loses an edge across an obtuse
+    corner): the swaps for quads restore every quad, and leave a mesh whose triangles all
+    pair as it is."""
+    from triflow.extraction.metrics import quad_ratio
+    from triflow.extraction.swaps import _pairs, pair_swaps
+    V, F = _quad_cylinder()
+    surface = fit.Surface(V, F)
+    assert np.array_equal(pair_swaps(V, F, surface), F)
+    rng = np.random.default_rng(0)
+    G, used = F.copy(), np.zeros(len(F), bool)
+    pairs, fresh, _ = _pairs(F, len(V))
+    for f, g, a, b, c, d in rng.permutation(pairs[fresh]):
+        if f // 2 != g // 2 and not (used[f] or used[g]) and rng.random() < 0.5:   # a side, not a diagonal
+            G[f], G[g] = (c, a, d), (d, b, c)
+            used[f] = used[g] = True
+    assert quad_ratio(V, G) < 0.6 * quad_ratio(V, F)
+    H = pair_swaps(V, G, surface)
+    assert quad_ratio(V, H) == pytest.approx(quad_ratio(V, F))
+    t = trimesh.Trimesh(V, H, process=False)
+    assert t.is_winding_consistent and len(t.faces) == len(F)

@@ -40,6 +40,8 @@ VARIANTS = {
     "hold 3": dict(refit_hold=3.0),              # ... 3x harder (shipped: 10, swaps.REFIT_HOLD)
     "hold 10": dict(refit_hold=10.0),
     "hold 30": dict(refit_hold=30.0),
+    "no pairs": dict(pairs=0),                   # no swaps for quads in the fit (swaps.pair_swaps)
+    "pairs 1": dict(pairs=1),                    # ... also where one of the edge's faces is in a quad
     "no split": dict(split=False),               # a leaf cluster's vertices beyond its proxy's get no root (issue 22)
     "no unnamed": dict(unnamed_roots=False),     # a vertex no proxy vertex points at gets no root (issue 22)
     "lambda 0.3": dict(lambda_t=0.3),            # the collapses pull a root region's vertex 3x harder to its target
@@ -71,7 +73,8 @@ def measure(path, names, out_dir):
         cap = recovery.follow(p, max_faces=len(F), **VARIANTS[name])
         rows[name] = dict(rec=unc.share, unc=metrics.chamfer_hausdorff(unc.V, unc.F, p.Vv, F)[0],
                           cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x,
-                          lost=unc.counts)
+                          lost=unc.counts, q_unc=metrics.quad_ratio(unc.V, unc.F),
+                          q_cap=metrics.quad_ratio(cap.V, cap.F), q_art=metrics.quad_ratio(p.Vv, F))
     ok = abs(len(Fx) - len(F)) <= 0.02 * len(F)
     return rows, ok
 
@@ -103,7 +106,9 @@ def main(argv=None):
         ru = np.median([r[n]["unc"] / r[first]["unc"] for r in all_rows])
         rc = np.median([r[n]["cap"] / r[first]["cap"] for r in all_rows])
         lost = {k: sum(r[n]["lost"][k] for r in all_rows) for k in recovery.STAGES}
-        print(f"{n:<12} {np.median(rec):>8.1%} {min(rec):>6.1%} {capx:>12.3f} {ru:>12.3f} {rc:>12.3f}  lost: "
+        q = [np.median([r[n][k] for r in all_rows]) for k in ("q_unc", "q_cap", "q_art")]
+        print(f"{n:<12} {np.median(rec):>8.1%} {min(rec):>6.1%} {capx:>12.3f} {ru:>12.3f} {rc:>12.3f}  "
+              f"quad ratio {q[0]:.3f} / capped {q[1]:.3f} (artists {q[2]:.3f})  lost: "
               + ", ".join(f"{k} {v}" for k, v in lost.items() if v), flush=True)
 
 
