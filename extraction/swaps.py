@@ -76,11 +76,7 @@ def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,
     >>> sorted(map(tuple, np.sort(F, axis=1).tolist()))
     [(0, 1, 2), (0, 2, 3)]
     """
-    V = np.asarray(V, np.float64)
-    F = np.array(F, np.int64, copy=True)
-    n = len(V)
-    keep = np.zeros(0, np.int64) if keep is None or len(keep) == 0 else \
-        _key(*np.asarray(keep, np.int64).T, n)
+    V, F, n, keep = _inputs(V, F, keep)
     cos_sliver = np.cos(np.radians(sliver_deg))
     stale = np.ones(len(F), bool)       # faces whose pairs may have a swap to make
     for _ in range(rounds):
@@ -93,13 +89,8 @@ def swap_edges(V, F, surface, *, gain: float = GAIN, min_gain: float = MIN_GAIN,
         if len(cand) == 0:
             break
         f, g, a, b, c, d = cand.T
-        t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
-        old = _error(V, t0, surface) + _error(V, t1, surface)
-        new = _error(V, t2, surface) + _error(V, t3, surface)
-        ok = (old - new > np.maximum(gain * old, min_gain)) & _unfolded(V, a, b, c, d)
-        ok &= ~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) | \
-            _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver)
-        idx = np.flatnonzero(ok)
+        t2, t3, old, new, shape = _swap_costs(V, cand, surface, cos_sliver)
+        idx = np.flatnonzero(shape & (old - new > np.maximum(gain * old, min_gain)))
         idx = idx[np.argsort(old[idx] - new[idx])[::-1]]
         stale[:] = False
         made = _independent(idx, f, g, c, d, len(F), n, stale)
@@ -130,11 +121,7 @@ def pair_swaps(V, F, surface, *, slack: float = PAIR_SLACK, sliver_deg: float = 
     >>> sorted(map(tuple, np.sort(G, axis=1).tolist()))
     [(0, 1, 2), (0, 1, 4), (0, 2, 3)]
     """
-    V = np.asarray(V, np.float64)
-    F = np.array(F, np.int64, copy=True)
-    n = len(V)
-    keep = np.zeros(0, np.int64) if keep is None or len(keep) == 0 else \
-        _key(*np.asarray(keep, np.int64).T, n)
+    V, F, n, keep = _inputs(V, F, keep)
     cos_sliver = np.cos(np.radians(sliver_deg))
     paired = _paired(V, F, quad_deg)
     for _ in range(rounds):
@@ -143,31 +130,46 @@ def pair_swaps(V, F, surface, *, slack: float = PAIR_SLACK, sliver_deg: float = 
             ~paired[pairs[:, 0]] | ~paired[pairs[:, 1]]
         sel = fresh & ~np.isin(key, keep) & lone
         f, g, a, b, c, d = pairs[sel].T
-        t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
-        old = _error(V, t0, surface) + _error(V, t1, surface)
-        new = _error(V, t2, surface) + _error(V, t3, surface)
-        ok = (new <= old * (1 + slack) + MIN_GAIN) & _unfolded(V, a, b, c, d)
-        ok &= ~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) | \
-            _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver)
-        idx = np.flatnonzero(ok)
+        t2, t3, old, new, shape = _swap_costs(V, pairs[sel], surface, cos_sliver)
+        idx = np.flatnonzero(shape & (new <= old * (1 + slack) + MIN_GAIN))
         idx = idx[np.argsort(new[idx] - old[idx], kind="stable")]
         made = _independent(idx, f, g, c, d, len(F), n, np.zeros(len(F), bool))
-        if len(made) == 0:
-            break
-        G = F.copy()
-        G[f[made]], G[g[made]] = t2[made], t3[made]
-        now = _paired(V, G, quad_deg)
-        good = now[f[made]] | now[g[made]]
-        if not good.any():
-            break
-        made = made[good]
-        G = F.copy()
-        G[f[made]], G[g[made]] = t2[made], t3[made]
-        now = _paired(V, G, quad_deg)
-        if now.sum() <= paired.sum():
+        G, now = _swapped(V, F, f, g, t2, t3, made, quad_deg)
+        made = made[now[f[made]] | now[g[made]]]       # undone: the swaps that paired nothing
+        G, now = _swapped(V, F, f, g, t2, t3, made, quad_deg)
+        if len(made) == 0 or now.sum() <= paired.sum():
             break
         F, paired = G, now
     return F
+
+
+def _inputs(V, F, keep):
+    """``(V, a copy of F, n, keep's edge keys)`` as the swaps take them."""
+    V = np.asarray(V, np.float64)
+    n = len(V)
+    keep = np.zeros(0, np.int64) if keep is None or len(keep) == 0 else \
+        _key(*np.asarray(keep, np.int64).T, n)
+    return V, np.array(F, np.int64, copy=True), n, keep
+
+
+def _swap_costs(V, cand, surface, cos_sliver):
+    """For the swaps ``cand`` (rows of :func:`_pairs`): the new faces ``t2, t3``, the pair's
+    squared-distance integral before and after, and whether the swap's shape is allowed
+    (unfolded, no new sliver)."""
+    f, g, a, b, c, d = cand.T
+    t0, t1, t2, t3 = (np.stack(t, 1) for t in ((a, b, c), (b, a, d), (c, a, d), (d, b, c)))
+    old = _error(V, t0, surface) + _error(V, t1, surface)
+    new = _error(V, t2, surface) + _error(V, t3, surface)
+    shape = _unfolded(V, a, b, c, d) & (~(_has_sliver(V, t2, cos_sliver) | _has_sliver(V, t3, cos_sliver)) |
+                                        _has_sliver(V, t0, cos_sliver) | _has_sliver(V, t1, cos_sliver))
+    return t2, t3, old, new, shape
+
+
+def _swapped(V, F, f, g, t2, t3, made, quad_deg):
+    """``F`` with the swaps ``made`` and the faces its quad matching then pairs."""
+    G = F.copy()
+    G[f[made]], G[g[made]] = t2[made], t3[made]
+    return G, _paired(V, G, quad_deg)
 
 
 def _paired(V, F, quad_deg) -> np.ndarray:
