@@ -37,7 +37,8 @@ FINAL = ("done", "failed", "crashed", "cancelled")
 _EXTRACT = ["proxy", "smoothing", "transfer", "watershed", "qem", "cleanup", "fit"]
 _STAGES = {
     "retopo": ["load", "sdf (model)", "model", "sdf"] + _EXTRACT,
-    "transfer": ["sdf", "nvf"] + _EXTRACT,
+    # a guide's exact field: the proxy gains the vertices a leaf cluster lacks (pipeline's "split")
+    "transfer": ["sdf", "nvf"] + _EXTRACT[:3] + ["split"] + _EXTRACT[3:],
 }
 
 
