@@ -184,18 +184,16 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     if max_faces is not None:        # the same run, on to the cap
         Vq, Fq, lab, rep = constrained_qem(Vp, Fp, reg.label, reg.target, reg.is_root, max_faces=max_faces, **qem)
     after_cap = _regions_of(reg.ids, lab, n)
-    Fq_capped = Fq
     Vc, Fc, src = clean_mesh(Vq, Fq)
     if max_faces is not None and len(Fc) > max_faces:
         Vc, Fc, kept, _ = keep_largest_parts(Vc, Fc, int(max_faces))
         src = src[kept]
-    Fc_unswapped = Fc
     after_clean = _regions_of(reg.ids, lab[src], n)
     placed = _near(Vv, Vc)
     # the dense input is closed (marching cubes): nothing is cut to one sheet here
     surface = input_surface(p.Vd, p.Fd, Vp, Fp, p.sheet_faces, one_sheet=False)
     held = np.flatnonzero(rep.settled[src])
-    Vo, Fc = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor,
+    Vo, Fo = fit_and_swap(Vc, Fc, surface, anchor=held, w_anchor=anchor,
                           refit_hold=refit_hold, pairs=pairs) if fit else (Vc, Fc)
     recovered = _near(Vv, Vo)
     lost_at = np.full(n, "", object)
@@ -209,9 +207,9 @@ def follow(p: Prepared, *, lambda_t: float = TRANSFER_LAMBDA_T, max_faces: int |
     counts.update({s: int(np.count_nonzero(lost_at == s)) for s in STAGES})
     vertex_of = reg.ids                       # region label -> artist vertex (-1: none)
     edges = edge_losses(p.F, resolvable & recovered, (
-        _artist_edges(Fp, vertex_of[reg.label], n), _artist_edges(Fq_capped, vertex_of[lab], n),
-        _artist_edges(Fc_unswapped, vertex_of[lab[src]], n), _artist_edges(Fc, vertex_of[lab[src]], n)))
-    return Recovery(resolvable, recovered, lost_at, Vo, Fc, p.frame.resolution, counts, edges)
+        _artist_edges(Fp, vertex_of[reg.label], n), _artist_edges(Fq, vertex_of[lab], n),
+        _artist_edges(Fc, vertex_of[lab[src]], n), _artist_edges(Fo, vertex_of[lab[src]], n)))
+    return Recovery(resolvable, recovered, lost_at, Vo, Fo, p.frame.resolution, counts, edges)
 
 
 def edge_losses(F, found, stages) -> dict:

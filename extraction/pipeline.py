@@ -200,9 +200,9 @@ def fit_and_swap(V, F, surface: Surface, *, swaps: bool = True, keep=None, ancho
     (``anchor`` held with ``w_anchor``), then with ``swaps`` the edge swaps towards it
     (:func:`~.swaps.swap_edges`; ``keep``: edges never swapped), with ``pairs`` (1 or 2,
     :func:`~.swaps.pair_swaps`' ``free``; 0: none) also those that give unpaired triangles
-    a quad and, where any was
-    made, a shorter fit of the new faces (:data:`~.swaps.REFIT_ROUNDS`; ``anchor`` held
-    ``refit_hold`` times as hard) → ``(V, F)``: the one stage *fit*."""
+    a quad and, where any was made, a shorter fit of the new faces
+    (:data:`~.swaps.REFIT_ROUNDS`; ``anchor`` held ``refit_hold`` times as hard) →
+    ``(V, F)``: the one stage *fit*."""
     V = fit_surface(V, F, surface, anchor=anchor, w_anchor=w_anchor).V
     if not swaps or len(F) < 2:
         return V, F

@@ -108,7 +108,8 @@ def pair_swaps(V, F, surface, *, slack: float = PAIR_SLACK, sliver_deg: float = 
     one of them; a round that leaves fewer faces paired is then not made), the swap
     unfolded, no new sliver, the pair's distance to ``surface`` raised by ``slack`` of it
     (plus :data:`MIN_GAIN`) at most, and a swapped face paired in the matching after it
-    (else it is undone). The number of quads never falls. ``keep``: edges never swapped away. A new array; the input is not modified.
+    (else it is undone). The number of quads never falls. ``keep``: edges never swapped
+    away. A new array; the input is not modified.
 
     A square with a bent-down triangle under its edge 0–1 (obtuse at 4): the field's
     regions of 0 and 1 do not touch, so the square came back split through 4, in no quad;
@@ -129,15 +130,23 @@ def pair_swaps(V, F, surface, *, slack: float = PAIR_SLACK, sliver_deg: float = 
         lone = ~paired[pairs[:, 0]] & ~paired[pairs[:, 1]] if free == 2 else \
             ~paired[pairs[:, 0]] | ~paired[pairs[:, 1]]
         sel = fresh & ~np.isin(key, keep) & lone
+        if not sel.any():
+            break
         f, g, a, b, c, d = pairs[sel].T
         t2, t3, old, new, shape = _swap_costs(V, pairs[sel], surface, cos_sliver)
         idx = np.flatnonzero(shape & (new <= old * (1 + slack) + MIN_GAIN))
         idx = idx[np.argsort(new[idx] - old[idx], kind="stable")]
         made = _independent(idx, f, g, c, d, len(F), n, np.zeros(len(F), bool))
+        if len(made) == 0:
+            break
         G, now = _swapped(V, F, f, g, t2, t3, made, quad_deg)
-        made = made[now[f[made]] | now[g[made]]]       # undone: the swaps that paired nothing
-        G, now = _swapped(V, F, f, g, t2, t3, made, quad_deg)
-        if len(made) == 0 or now.sum() <= paired.sum():
+        good = now[f[made]] | now[g[made]]
+        if not good.all():                             # undone: the swaps that paired nothing
+            made = made[good]
+            if len(made) == 0:
+                break
+            G, now = _swapped(V, F, f, g, t2, t3, made, quad_deg)
+        if now.sum() <= paired.sum():
             break
         F, paired = G, now
     return F

@@ -114,8 +114,8 @@ def test_the_helmets_rim_is_followed():
     """An artist's helmet (306 triangles) subdivided flat to 20k, at its own count: the
     bundled networks' result follows < 25 % of its hard edges' length within 1 voxel; with
     hard edges at 30°, > 45 % (measured 0.12 and 0.54–0.64: the last bits of the threaded
-    sums move it that much, e.g. 0.62 with OMP_NUM_THREADS=1 and 0.54 with 2 on one machine), at about the same
-    distance to it (within 10 %)."""
+    sums move it that much, e.g. 0.62 with OMP_NUM_THREADS=1 and 0.54 with 2 on one
+    machine), at about the same distance to it (within 10 %)."""
     Va, Fa = read_mesh(str(HELMET))
     m = trimesh.Trimesh(Va, Fa, process=False)
     while len(m.faces) < 20000:
