@@ -229,8 +229,11 @@ def _settle_weights(reg, grid, settle: float):
 def uncapped_settle(max_faces) -> dict:
     """The settle's options that hold without a face cap only (:func:`.qem.constrained_qem`'s
     ``settle_flips`` and ``settle_slack``: :data:`~..options.SETTLE_FLIP_COSINE`,
-    :data:`~..options.SETTLE_SLACK`); under one, the defaults."""
-    return {} if max_faces is not None else {"settle_flips": SETTLE_FLIP_COSINE, "settle_slack": SETTLE_SLACK}
+    :data:`~..options.SETTLE_SLACK`; ``settle_rootless``: under a cap the cap's collapses
+    take regions' roots too, and a vertex left of such a region stands for more than its
+    target); under one, the defaults."""
+    return {} if max_faces is not None else {"settle_flips": SETTLE_FLIP_COSINE, "settle_slack": SETTLE_SLACK,
+                                             "settle_rootless": True}
 
 
 def _collapse(stage, Vp, Fp, reg, o: ExtractOptions, frame, surface, settle):

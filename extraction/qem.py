@@ -46,7 +46,10 @@ afterwards, each vertex alone in a region with a target, where the cap merged no
 region into it, is placed at the minimiser of its merged quadric plus ``settle`` times
 the squared distance to the target (:func:`settle_vertices`); with ``settle_crowded``,
 also the vertex nearest the target of a region that kept several (a thin tube's region,
-which one vertex would pinch); with ``settle_flips`` (a cosine), a settle move that would turn
+which one vertex would pinch); with ``settle_rootless`` (the pipeline's without a cap), also
+a region whose roots a relaxed collapse took into a neighbour (its vertices stand for its
+target all the same);
+with ``settle_flips`` (a cosine), a settle move that would turn
 a face is made with edge flips round the vertex whose two faces meet at least at that cosine
 (:mod:`.flips`); ``settle_slack``: a region is settled where its merged area is at most that
 times its own (:data:`OWN_SLACK`). The report's ``settled`` names them. (A merged vertex
@@ -88,7 +91,8 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
                     max_faces: int | None = None, min_faces: int | None = None,
                     max_error: float = np.inf, max_passes: int = 200, flip_cos: float = 0.0,
                     cap_finish: float | None = None, settle=0.0, settle_crowded: bool = True,
-                    settle_flips: float | None = None, settle_slack: float = OWN_SLACK, quadrics=None):
+                    settle_flips: float | None = None, settle_slack: float = OWN_SLACK,
+                    settle_rootless: bool = False, quadrics=None):
     """Collapse the proxy region by region. Returns ``V (n',3) float64``,
     ``F (m',3) int64``, ``label (n',) int64`` and a :class:`QEMReport`. Inputs are not modified.
 
@@ -124,7 +128,7 @@ def constrained_qem(V, F, label, target, is_root=None, *, lambda_t: float = 0.1,
     settled = np.zeros(len(V), bool)
     if own is not None:
         V, Fo, settled = settle_vertices(V, Fo, Q, A, label, target, root, settle, own, settle_crowded,
-                                         settle_flips, settle_slack)
+                                         settle_flips, settle_slack, settle_rootless)
     used = np.zeros(len(V), bool)
     used[Fo.reshape(-1)] = True
     remap = np.cumsum(used) - 1
@@ -151,14 +155,16 @@ def _region_areas(V, F, label, n) -> np.ndarray:
 
 
 def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=False, flips=None,
-                    slack: float = OWN_SLACK):
+                    slack: float = OWN_SLACK, rootless: bool = False):
     """Each vertex that alone stands for a region with a target moved to the minimiser of
     its merged quadric (mean squared distance to the planes it replaced) plus ``weight``
     times the squared distance to the target. The collapses place a vertex on an edge
     of the shape they pass through; where the planes leave a direction free (along a
     flat or gently curved patch, along a crease) that leaves it wherever the last
     collapse did — this puts it at the target there, and keeps it on the planes across.
-    ``weight``: one number or one per region (0: not settled). A move that would turn a
+    ``weight``: one number or one per region (0: not settled). A region whose roots all
+    went to a neighbour in a relaxed collapse is settled through its vertices all the same
+    (``rootless``; by default only vertices that are or took in a root). A move that would turn a
     face by more than 90° is undone. With ``own`` (each region's
     own area), only the regions whose merged area is at most ``slack`` times their own:
     those the QEM merged nothing (or, with a larger ``slack``, little) into. With
@@ -173,9 +179,13 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     used = np.unique(F)
     lab = label[used]
     count = np.bincount(lab, minlength=len(target))
-    v = used[(count[lab] == 1) & root[used]]
+    # a region whose roots a relaxed collapse took into a neighbour still stands for its
+    # target: its vertices stand in for the roots it lost
+    rooted = np.bincount(lab, root[used], minlength=len(target)) > 0
+    stand = root[used] | (~rooted[lab] if rootless else False)
+    v = used[(count[lab] == 1) & stand]
     if crowded:
-        many = used[(count[lab] > 1) & root[used]]
+        many = used[(count[lab] > 1) & stand]
         order = np.lexsort((np.linalg.norm(V[many] - target[label[many]], axis=1), label[many]))
         _, first = np.unique(label[many][order], return_index=True)     # each region's nearest
         v = np.sort(np.concatenate([v, many[order[first]]]))

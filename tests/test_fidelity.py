@@ -364,6 +364,30 @@ def test_settle_places_a_crowded_regions_nearest_vertex():
 
 
 
+def test_settle_places_a_region_whose_roots_a_relaxed_collapse_took():
+    """A relaxed collapse can merge a region's only root into its neighbour; the vertex the
+    region kept still stands for its target and settles on it with ``rootless`` (as the
+    pipeline asks without a cap), not without."""
+    from triflow.extraction.pipeline import uncapped_settle
+    from triflow.extraction.qem import settle_vertices
+    assert uncapped_settle(None)["settle_rootless"] and "settle_rootless" not in uncapped_settle(100)
+    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    Q = np.zeros((4, 10))
+    Q[:, 7] = 1.0                                        # the plane z = 0, area 1
+    A = np.ones(4)
+    label = np.array([0, 1, 1, 2])       # regions 0 (one vertex) and 1 (two) lost their roots
+    root = np.array([False, False, False, True])
+    target = np.array([[2.0, 3.0, 0.0], [0, 9, 0], [0, 0, 10]])
+    moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, own=np.array([1.0, 2, 1]), crowded=True)[2]
+    assert moved.tolist() == [False, False, False, True]
+    out, _, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0, own=np.array([1.0, 2, 1]),
+                                    crowded=True, rootless=True)
+    assert moved.tolist() == [True, False, True, True]
+    assert np.allclose(out[0], target[0], atol=0.01) and np.allclose(out[2], target[1], atol=0.1)
+    assert np.array_equal(out[1], V[1])
+
+
 def test_a_settle_move_over_an_edge_of_its_ring_is_made_with_a_flip():
     """A fan whose vertex 4 must go past the edge 0–1 of its ring (the proxy's ring is not the
     artist's): the move alone turns a face over and is undone; with flips, the edge 0–1 is

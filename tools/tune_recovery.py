@@ -1,6 +1,6 @@
 """Choose the exact field's placement on a tuning subset (not the meshes the evaluation judges on).
 
-``python tools/tune_recovery.py [--limit 40 --seed 1 --count 20] [--variants NAME ...]``
+``python tools/tune_recovery.py [--limit 40 --seed 1 --count 20] [--variants NAME ...] [--no-cap]``
 
 Per mesh: the stages before the watershed once (:func:`triflow.evaluation.recovery.prepare`),
 then per variant of :data:`VARIANTS` the rest (:func:`~triflow.evaluation.recovery.follow`),
@@ -8,7 +8,7 @@ unconstrained and capped at the artist's triangle count. Prints per variant the 
 worst resolvable-vertex recovery (unconstrained), the capped result's Chamfer to the artist
 mesh ÷ Blender Decimate's at the same count (median over the meshes where Decimate lands
 within 2 % of it) and the median per-mesh ratio of each Chamfer to the first variant's.
-Decimate's meshes are cached in ``--out``.
+Decimate's meshes are cached in ``--out``. ``--no-cap``: the unconstrained runs only.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from triflow.training.split import DEFAULT_DATA, validation_files  # noqa: E402
 #: name -> keyword arguments of :func:`triflow.evaluation.recovery.follow`
 VARIANTS = {
     "shipped": {},
+    "rooted only": dict(settle_rootless=False),  # a region whose roots a relaxed collapse took is not settled
     "lone only": dict(settle_crowded=False),     # the settle before the crowded regions' (issue 22)
     "no flips": dict(settle_flips=None),         # undone settle moves not made with edge flips (issue 22)
     "any flip": dict(settle_flips=-1.0),         # ... made with flips however their two faces meet
@@ -61,21 +62,24 @@ def decimated(path, Vd, Fd, n, out_dir):
         return z["V"], z["F"]
 
 
-def measure(path, names, out_dir):
+def measure(path, names, out_dir, capped=True):
     V, F = check_mesh(*read_mesh(path))
     Vd, Fd = densify(V, F, 256)
     p = recovery.prepare(V, F, dense=(Vd, Fd))
-    Vx, Fx = decimated(path, Vd, Fd, len(F), out_dir)
-    ch_x = metrics.chamfer_hausdorff(p.frame.to_voxel(Vx), Fx, p.Vv, F)[0]
+    ch_x, ok = np.nan, False
+    if capped:
+        Vx, Fx = decimated(path, Vd, Fd, len(F), out_dir)
+        ch_x = metrics.chamfer_hausdorff(p.frame.to_voxel(Vx), Fx, p.Vv, F)[0]
+        ok = abs(len(Fx) - len(F)) <= 0.02 * len(F)
     rows = {}
     for name in names:
         unc = recovery.follow(p, **VARIANTS[name])
-        cap = recovery.follow(p, max_faces=len(F), **VARIANTS[name])
+        cap = recovery.follow(p, max_faces=len(F), **VARIANTS[name]) if capped else None
         rows[name] = dict(rec=unc.share, unc=metrics.chamfer_hausdorff(unc.V, unc.F, p.Vv, F)[0],
-                          cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x,
+                          cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x if cap else np.nan,
                           lost=unc.counts, q_unc=metrics.quad_ratio(unc.V, unc.F),
-                          q_cap=metrics.quad_ratio(cap.V, cap.F), q_art=metrics.quad_ratio(p.Vv, F))
-    ok = abs(len(Fx) - len(F)) <= 0.02 * len(F)
+                          q_cap=metrics.quad_ratio(cap.V, cap.F) if cap else np.nan,
+                          q_art=metrics.quad_ratio(p.Vv, F))
     return rows, ok
 
 
@@ -86,12 +90,14 @@ def main(argv=None):
     p.add_argument("--count", type=int, default=20)
     p.add_argument("--out", default="out/tune_recovery")
     p.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    p.add_argument("--no-cap", action="store_true",
+                   help="unconstrained only (variants of the flips and part-way moves, which a cap does not use)")
     a = p.parse_args(argv)
     judged = set(validation_files(DEFAULT_DATA, 40, 0))
     files = [f for f in validation_files(DEFAULT_DATA, a.limit, a.seed) if f not in judged][:a.count]
     all_rows, oks = [], []
     for f in files:
-        rows, ok = measure(f, a.variants, a.out)
+        rows, ok = measure(f, a.variants, a.out, capped=not a.no_cap)
         all_rows.append(rows)
         oks.append(ok)
         name = os.path.splitext(os.path.basename(f))[0][:40]
@@ -102,7 +108,7 @@ def main(argv=None):
     print(f"{'variant':<12} {'recovery':>8} {'worst':>6} {'cap/Decimate':>12} {'unc/' + first:>12} {'cap/' + first:>12}")
     for n in a.variants:
         rec = [r[n]["rec"] for r in all_rows]
-        capx = np.median([r[n]["cap"] for r, o in zip(all_rows, oks) if o])
+        capx = np.median([r[n]["cap"] for r, o in zip(all_rows, oks) if o]) if any(oks) else np.nan
         ru = np.median([r[n]["unc"] / r[first]["unc"] for r in all_rows])
         rc = np.median([r[n]["cap"] / r[first]["cap"] for r in all_rows])
         lost = {k: sum(r[n]["lost"][k] for r in all_rows) for k in recovery.STAGES}
