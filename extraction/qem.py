@@ -179,10 +179,9 @@ def settle_vertices(V, F, Q, A, label, target, root, weight, own=None, crowded=F
     used = np.unique(F)
     lab = label[used]
     count = np.bincount(lab, minlength=len(target))
-    # a region whose roots a relaxed collapse took into a neighbour still stands for its
-    # target: its vertices stand in for the roots it lost
-    rooted = np.bincount(lab, root[used], minlength=len(target)) > 0
-    stand = root[used] | (~rooted[lab] if rootless else False)
+    stand = root[used]
+    if rootless:     # a region whose roots a relaxed collapse took still stands for its target
+        stand = stand | (np.bincount(lab, stand, minlength=len(target)) == 0)[lab]
     v = used[(count[lab] == 1) & stand]
     if crowded:
         many = used[(count[lab] > 1) & stand]

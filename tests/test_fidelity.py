@@ -343,15 +343,21 @@ def test_a_leaf_cluster_with_more_vertices_than_its_proxy_still_gets_a_root_each
     assert np.unique(e, axis=0, return_counts=True)[1].max() <= 2
 
 
+def _tetrahedron_on_plane():
+    """A settle's inputs: a tetrahedron ``V, F`` whose four vertices' quadrics ``Q`` are the
+    plane z = 0 with area ``A`` 1 each."""
+    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    Q = np.zeros((4, 10))
+    Q[:, 7] = 1.0
+    return V, F, Q, np.ones(4)
+
+
 def test_settle_places_a_crowded_regions_nearest_vertex():
     """A region that kept two vertices (a thin tube's, which one vertex would pinch): the
     one nearer the target settles on it, the other stays; without ``crowded`` neither."""
     from triflow.extraction.qem import settle_vertices
-    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
-    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    Q = np.zeros((4, 10))
-    Q[:, 7] = 1.0                                        # the plane z = 0, area 1
-    A = np.ones(4)
+    V, F, Q, A = _tetrahedron_on_plane()
     label, root = np.array([0, 0, 2, 3]), np.array([True, True, False, False])
     target = np.array([[2.0, 3.0, 0.0], [0, 0, 0], [0, 10, 0], [0, 0, 10]])
     plain, _, moved = settle_vertices(V, F, Q, A, label, target, root, 100.0)
@@ -363,7 +369,6 @@ def test_settle_places_a_crowded_regions_nearest_vertex():
     assert not settle_vertices(V, F, Q, A * 2, label, target, root, 100.0, own=np.full(4, 2.0), crowded=True)[2].any()
 
 
-
 def test_settle_places_a_region_whose_roots_a_relaxed_collapse_took():
     """A relaxed collapse can merge a region's only root into its neighbour; the vertex the
     region kept still stands for its target and settles on it with ``rootless`` (as the
@@ -371,11 +376,7 @@ def test_settle_places_a_region_whose_roots_a_relaxed_collapse_took():
     from triflow.extraction.pipeline import uncapped_settle
     from triflow.extraction.qem import settle_vertices
     assert uncapped_settle(None)["settle_rootless"] and "settle_rootless" not in uncapped_settle(100)
-    V = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])
-    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    Q = np.zeros((4, 10))
-    Q[:, 7] = 1.0                                        # the plane z = 0, area 1
-    A = np.ones(4)
+    V, F, Q, A = _tetrahedron_on_plane()
     label = np.array([0, 1, 1, 2])       # regions 0 (one vertex) and 1 (two) lost their roots
     root = np.array([False, False, False, True])
     target = np.array([[2.0, 3.0, 0.0], [0, 9, 0], [0, 0, 10]])

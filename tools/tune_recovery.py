@@ -76,9 +76,9 @@ def measure(path, names, out_dir, capped=True):
         unc = recovery.follow(p, **VARIANTS[name])
         cap = recovery.follow(p, max_faces=len(F), **VARIANTS[name]) if capped else None
         rows[name] = dict(rec=unc.share, unc=metrics.chamfer_hausdorff(unc.V, unc.F, p.Vv, F)[0],
-                          cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x if cap else np.nan,
+                          cap=metrics.chamfer_hausdorff(cap.V, cap.F, p.Vv, F)[0] / ch_x if cap is not None else np.nan,
                           lost=unc.counts, q_unc=metrics.quad_ratio(unc.V, unc.F),
-                          q_cap=metrics.quad_ratio(cap.V, cap.F) if cap else np.nan,
+                          q_cap=metrics.quad_ratio(cap.V, cap.F) if cap is not None else np.nan,
                           q_art=metrics.quad_ratio(p.Vv, F))
     return rows, ok
 
