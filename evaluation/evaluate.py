@@ -51,7 +51,7 @@ from ..errors import TriflowError
 from ..extraction import metrics
 from ..extraction.meshfile import read_mesh
 from ..extraction.meshin import check_mesh
-from ..training.split import DEFAULT_DATA, validation_files  # noqa: F401  (the split's, re-used)
+from ..training.split import DEFAULT_DATA, SPLIT_FILE, read_split, validation_files  # noqa: F401  (the split's, re-used)
 from .peers import PEERS, available_peers  # noqa: F401  (PEERS: the module doc's peers)
 from ..options import TOLERANCE, ExtractOptions, RetopoOptions, tolerance_arg
 
@@ -241,6 +241,9 @@ REFERENCE_ROWS = ("artist mesh", "dense input")
 #: an input is *faithful* when its artist mesh is one closed part and the dense input lies
 #: within this Chamfer of it (the densification loses nothing every method would share)
 FAITHFUL_DENSE = 0.00025
+#: the clean set's largest artist mesh (:func:`clean_files`; one of 9,706 triangles would take
+#: as long as the rest together)
+CLEAN_MOST_FACES = 5000
 #: the peer the per-mesh Chamfer ratio divides by, counted where it lands within this of the budget
 RATIO_PEER, RATIO_FACE_ERROR = "blender decimate", 0.02
 
@@ -572,6 +575,25 @@ def read_results(path: str) -> list[dict]:
         return [_typed(r) for r in csv.DictReader(fh)]
 
 
+def clean_files(data_dir: str = DEFAULT_DATA, most_faces: int = CLEAN_MOST_FACES) -> list[str]:
+    """The *clean set*: the paths, sorted, of every mesh of ``data_dir`` (``meshes/``, both
+    sides of the split) whose artist mesh is one closed part (:func:`one_closed_part`) of at
+    most ``most_faces`` triangles. Their dense input keeps the artist's surface (no union of
+    parts, no thickened sheet), so the rows without networks there — the exact field, the
+    peers — show each method's own error, which the densification's hides on most of the
+    validation meshes. The networks trained on most of them: their rows mean nothing there."""
+    out = []
+    for f in sorted(read_split(SPLIT_FILE)):
+        path = os.path.join(data_dir, f)
+        try:
+            V, F = check_mesh(*read_mesh(path))
+        except (TriflowError, OSError, ValueError):
+            continue
+        if len(F) <= most_faces and one_closed_part(V, F):
+            out.append(path)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.evaluation.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("inputs", nargs="*", help="mesh files or folders (default: the validation split)")
@@ -582,7 +604,10 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue a stopped run from OUT/results.csv")
     p.add_argument("--data", default=DEFAULT_DATA, help="the training data directory (its meshes/)")
     p.add_argument("--out", default="out/eval")
-    p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation files")
+    p.add_argument("--clean", action="store_true",
+                   help="the inputs are the clean set: the data's artist meshes that are one closed part, "
+                        "either split (only the rows without networks mean anything there)")
+    p.add_argument("--limit", type=int, default=None, help="seeded subset of the validation files (or of the inputs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--densify", type=int, default=256)
     p.add_argument("--resolution", type=int, default=256, help="TriFlow's extraction grid")
@@ -613,6 +638,8 @@ def main(argv=None) -> int:
         p.error(f"unknown peer {unknown[0]!r}; choose from {', '.join(PEERS)}")
     if a.peer_rows and a.peers is not None:
         p.error("--peer-rows takes the peers' rows from the file: not with --peers")
+    if a.clean and (a.inputs or a.faces is not None):
+        p.error("--clean chooses the inputs (artist meshes, reference mode): not with inputs or --faces")
     if a.faces is not None and a.reference:
         p.error("--faces and --reference exclude each other")
     if a.faces is not None and a.ceiling:
@@ -633,16 +660,18 @@ def main(argv=None) -> int:
         files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
                        if os.path.splitext(f)[1].lower() in (".obj", ".ply", ".stl", ".glb", ".off"))
         files += [f for f in a.inputs if not os.path.isdir(f)]
-        if a.limit and a.limit < len(files):
-            files = sorted(np.random.default_rng(a.seed).choice(files, a.limit, replace=False).tolist())
-    else:
+    elif a.clean:
+        files = clean_files(a.data)
+    if (a.inputs or a.clean) and a.limit and a.limit < len(files):
+        files = sorted(np.random.default_rng(a.seed).choice(files, a.limit, replace=False).tolist())
+    if not (a.inputs or a.clean):
         files = validation_files(a.data, a.limit, a.seed)
     os.makedirs(a.out, exist_ok=True)
     results = os.path.join(a.out, "results.csv")
     done_rows = read_results(results) if a.resume and os.path.exists(results) else []
     done = {r["input"] for r in done_rows}
     net = None
-    if not a.no_networks and not a.inputs:
+    if not a.no_networks and not a.inputs and not a.clean:
         from .quality import network_quality, validation_samples
         net = network_quality(models, validation_samples(models, a.data, a.cache, a.limit, a.seed),
                               a.steps, a.seed, a.temperature)
@@ -673,7 +702,7 @@ def main(argv=None) -> int:
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
     what = (f"{len(files)} inputs, every method asked for {a.faces} triangles" if a.faces else
-            f"{len(files)} {'given artist meshes' if a.inputs else 'validation meshes of `training/split.csv`'}"
+            f"{len(files)} {'given artist meshes' if a.inputs else 'meshes of the clean set (every artist mesh of the data that is one closed part, either split)' if a.clean else 'validation meshes of `training/split.csv`'}"
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature

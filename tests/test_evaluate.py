@@ -222,3 +222,21 @@ def trimesh_box():
     import trimesh
     b = trimesh.creation.box((1, 1, 1))
     return np.asarray(b.vertices), np.asarray(b.faces)
+
+
+def test_the_clean_set_is_the_datas_closed_one_part_meshes(tmp_path, capsys):
+    """clean_files: of the split's files present in a data folder, those whose artist mesh is
+    one closed part and within the face limit, either split; ``--clean`` chooses the inputs."""
+    from triflow.training.split import SPLIT_FILE, read_split
+    names = sorted(read_split(SPLIT_FILE))[:4]
+    V, F = trimesh_box()
+    meshes = {names[0]: (V, F), names[1]: (V, F[1:]),                      # closed; open
+              names[2]: (np.concatenate([V, V + 5]), np.concatenate([F, F + len(V)]))}   # two parts
+    for name, (v, f) in meshes.items():                                     # names[3]: absent
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        write_mesh(str(tmp_path / name), v, f)
+    assert evaluate.clean_files(str(tmp_path)) == [str(tmp_path / names[0])]
+    assert evaluate.clean_files(str(tmp_path), most_faces=11) == []         # the box has 12
+    with pytest.raises(SystemExit):
+        evaluate.main(["--clean", str(tmp_path / names[0]), "--out", str(tmp_path / "o")])
+    assert "--clean chooses the inputs" in capsys.readouterr().err

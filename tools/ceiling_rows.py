@@ -1,8 +1,10 @@
-"""``python tools/ceiling_rows.py [--limit 40 --seed 0] [--against docs/eval/fidelity40.csv] [--rows NAME ...]``:
+"""``python tools/ceiling_rows.py [--limit 40 --seed 0 | --clean] [--against docs/eval/fidelity40.csv] [--rows NAME ...]``:
 the evaluation's two ceiling rows at the extraction grid alone — the artist mesh's exact NVF
 at 256³, unconstrained and in budget mode (``evaluate --ceiling``'s *exact field 256* rows,
 the same functions) — with each mesh's Chamfer divided by Blender Decimate's from a committed
-``evaluate`` CSV of the same inputs (Decimate is deterministic: it need not run again).
+``evaluate`` CSV of the same inputs (Decimate is deterministic: it need not run again). With
+``--clean`` the inputs are the clean set (``evaluate.clean_files``; ``--against`` then the CSV
+of ``evaluate --clean``).
 
 Prints one line per mesh, then per row: Chamfer mean / median, the median per-mesh ratio to
 Decimate where Decimate lands within 2 % of the budget (and on the faithful inputs), quad
@@ -20,8 +22,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
-from triflow.evaluation.evaluate import (FAITHFUL_DENSE, RATIO_PEER, chamfer_ratios, exact_field,  # noqa: E402
-                                         mesh_metrics, one_closed_part)
+from triflow.evaluation.evaluate import (FAITHFUL_DENSE, RATIO_PEER, chamfer_ratios, clean_files,  # noqa: E402
+                                         exact_field, mesh_metrics, one_closed_part)
 from triflow.extraction.meshfile import read_mesh  # noqa: E402
 from triflow.extraction.meshin import check_mesh  # noqa: E402
 from triflow.extraction.pipeline import densify  # noqa: E402
@@ -37,6 +39,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--limit", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clean", action="store_true", help="the clean set instead of the validation meshes")
     p.add_argument("--against", default=os.path.join(os.path.dirname(__file__), "..", "docs", "eval",
                                                      "fidelity40.csv"))
     p.add_argument("--rows", nargs="*", default=list(ROWS), choices=ROWS, help="the rows to run (default: both)")
@@ -45,8 +48,11 @@ def main(argv=None) -> int:
         ref = {(r["input"], r["method"]): r for r in csv.DictReader(fh)}
     models = load_models(None, "cpu")
     rows = [r for (_, meth), r in ref.items() if meth == RATIO_PEER]     # what chamfer_ratios divides by
-    for path in validation_files(DEFAULT_DATA, a.limit, a.seed):
+    files = clean_files(DEFAULT_DATA) if a.clean else validation_files(DEFAULT_DATA, a.limit, a.seed)
+    for path in files:
         name = os.path.splitext(os.path.basename(path))[0]
+        if (name, ROWS[0]) not in ref:             # not in the CSV (an evaluation stopped early)
+            continue
         V, F = check_mesh(*read_mesh(path))
         budget = len(F)
         Vd, Fd = densify(V, F, 256)
