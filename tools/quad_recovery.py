@@ -1,6 +1,6 @@
 """Where the exact field's quads go: the artist's quads against the extraction of its own field.
 
-``python tools/quad_recovery.py [--limit 40 --seed 1] [--count 20] [--min-ratio 0.6]``
+``python tools/quad_recovery.py [--limit 40 --seed 1 | --clean] [--count 20] [--min-ratio 0.6] [--budget]``
 
 Per mesh of the subset whose artist quad ratio is at least ``--min-ratio``: the artist
 mesh's and the result's face counts and quad ratios (:func:`triflow.extraction.metrics.quad_ratio`),
@@ -9,7 +9,9 @@ the resolvable-vertex recovery (:func:`triflow.evaluation.recovery.diagnose`, un
 how many of those the result has as two faces on the same four vertices, and the result's
 *extra* vertices: those with no artist vertex within 1 voxel (a surface the artist mesh does
 not have, such as the densification's intersection curves and the far side of a thickened
-sheet), with their median distance to the artist mesh.
+sheet), with their median distance to the artist mesh. ``--clean``: the clean set
+(``evaluate.clean_files``: one closed part, so no such surface); ``--budget``: capped at the
+artist's triangle count, as the budget rows are.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 from triflow.evaluation import recovery  # noqa: E402
+from triflow.evaluation.evaluate import clean_files  # noqa: E402
 from triflow.extraction import metrics  # noqa: E402
 from triflow.extraction.meshfile import read_mesh  # noqa: E402
 from triflow.extraction.meshin import check_mesh  # noqa: E402
@@ -40,11 +43,11 @@ def matched_quads(V, F) -> np.ndarray:
     return pairs[metrics._max_matching(len(F), pairs, quality)]
 
 
-def measure(path) -> dict:
+def measure(path, budget: bool = False) -> dict:
     V, F = check_mesh(*read_mesh(path))
     Vd, Fd = densify(V, F, 256)
     p = recovery.prepare(V, F, dense=(Vd, Fd))
-    r = recovery.follow(p)
+    r = recovery.follow(p, max_faces=len(F) if budget else None)
     d, near = cKDTree(r.V).query(p.Vv)
     found = d <= recovery.NEAR
     faces = {frozenset(f) for f in r.F.tolist()}
@@ -69,14 +72,17 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--count", type=int, default=20)
     ap.add_argument("--min-ratio", type=float, default=0.6)
+    ap.add_argument("--clean", action="store_true", help="the clean set instead of the validation subset")
+    ap.add_argument("--budget", action="store_true", help="cap at the artist mesh's triangle count")
     a = ap.parse_args(argv)
+    files = clean_files(DEFAULT_DATA) if a.clean else validation_files(DEFAULT_DATA, a.limit, a.seed)
     print("mesh | faces, quad ratio | result's faces, quad ratio | recovery | artist quads "
           "recovered whole: kept as two faces | extra vertices of the result (median voxels off)")
-    for path in validation_files(DEFAULT_DATA, a.limit, a.seed)[:a.count]:
+    for path in files[:a.count]:
         V, F = check_mesh(*read_mesh(path))
         if metrics.quad_ratio(V, F) < a.min_ratio:
             continue
-        m = measure(path)
+        m = measure(path, a.budget)
         print(f"{os.path.splitext(os.path.basename(path))[0][:40]:40s} | {m['faces']}, {m['q']:.2f} | "
               f"{m['out_faces']}, {m['out_q']:.2f} | {m['recovery']:.1%} | {m['whole']}: {m['kept']} | "
               f"{m['extra']} of {m['out_vertices']} ({m['off']:.2f})", flush=True)
