@@ -44,6 +44,11 @@ DEVICES = ("auto", "cpu", "cuda", "mps", "torch-cpu")
 #: The field cannot tell vertices apart closer than ~2 model voxels, so its regions are
 #: trusted only to about half of one. ``None``: one vertex per region, as the paper.
 TOLERANCE = 0.5
+#: ... 1.0 for an exact one (a guide's, the evaluation's ceiling) at its own grid: the proxy's
+#: marching cubes alone strays up to about half a voxel from the surface the field came from,
+#: so at 0.5 the test refuses collapses into the field's own vertices, and the cap then takes
+#: the vertices back elsewhere (docs/experiments.md).
+EXACT_TOLERANCE = 1.0
 #: Pull of the QEM towards the *sampled* targets. 0: the learned targets are too rough to
 #: place vertices by, the surface fit places them better (measured in docs/experiments.md);
 #: they still shape the regions.
@@ -352,7 +357,7 @@ class RetopoOptions:
         """These options with the extraction trusting the targets as an exact field's
         (a guide's, the evaluation's ceiling): as topology transfer does."""
         return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, anchor=EXACT_ANCHOR,
-                            reach=EXACT_REACH)
+                            reach=EXACT_REACH, tolerance=EXACT_TOLERANCE)
 
     def as_budget(self) -> "RetopoOptions":
         """These options in the panel's mode (:meth:`budget`) for their own ``faces``."""

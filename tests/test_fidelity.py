@@ -560,3 +560,28 @@ def test_pair_swaps_give_a_quad_cylinder_its_quads_back():
     assert quad_ratio(V, H) == pytest.approx(quad_ratio(V, F))
     t = trimesh.Trimesh(V, H, process=False)
     assert t.is_winding_consistent and len(t.faces) == len(F)
+
+
+def test_an_exact_field_under_its_own_count_gives_the_mesh_back():
+    """The exact field of a 12-sided cylinder at 64³, budget mode at its own 48 faces: with
+    the exact options' tolerance (1 voxel of the field's grid) the cylinder comes back, its
+    quads whole (measured Chamfer 0.00001, quad ratio 1.00); with the networks' 0.5 the test
+    refused collapses into the field's own vertices and the cap took them back elsewhere
+    (0.00011, 0.85)."""
+    from triflow.evaluation.evaluate import exact_field, mesh_metrics
+    from triflow.model.generate import load_models
+    from triflow.options import EXACT_TOLERANCE, TOLERANCE, RetopoOptions
+    from triflow.retopo import retopo
+    m = trimesh.creation.cylinder(1.0, 2.0, sections=12)
+    V, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+    Vd, Fd = densify(V, F, 64)
+    nvf, models = exact_field(V, F, 64, (Vd, Fd)), load_models("draft", "cpu")
+    o = RetopoOptions(faces=48, resolution=64, seed=0).as_budget().exact()
+    assert o.tolerance == EXACT_TOLERANCE and EXACT_TOLERANCE > TOLERANCE
+
+    def extracted(tolerance):
+        r = retopo(Vd, Fd, o.replace(tolerance=tolerance), models=models, nvf=nvf)
+        return mesh_metrics(r.V, r.F, V, F, 48)
+    exact, tight = extracted(EXACT_TOLERANCE), extracted(TOLERANCE)
+    assert exact["faces"] == 48 and exact["manifold"] and exact["quad_ratio"] == 1.0
+    assert exact["chamfer"] < 3e-5 and tight["chamfer"] > 2 * exact["chamfer"]
