@@ -244,6 +244,7 @@ FAITHFUL_DENSE = 0.00025
 #: the clean set's largest artist mesh (:func:`clean_files`; one of 9,706 triangles would take
 #: as long as the rest together)
 CLEAN_MOST_FACES = 5000
+CLEAN_SET = "meshes of the clean set (every artist mesh of the data that is one closed part, either split)"
 #: the peer the per-mesh Chamfer ratio divides by, counted where it lands within this of the budget
 RATIO_PEER, RATIO_FACE_ERROR = "blender decimate", 0.02
 
@@ -594,6 +595,22 @@ def clean_files(data_dir: str = DEFAULT_DATA, most_faces: int = CLEAN_MOST_FACES
     return out
 
 
+def _input_files(a) -> list[str]:
+    """The command line's inputs: the files given (and those in the folders given), the clean
+    set, or the validation split; a seeded subset of ``a.limit``."""
+    if not (a.inputs or a.clean):
+        return validation_files(a.data, a.limit, a.seed)
+    if a.clean:
+        files = clean_files(a.data)
+    else:
+        files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
+                       if os.path.splitext(f)[1].lower() in (".obj", ".ply", ".stl", ".glb", ".off"))
+        files += [f for f in a.inputs if not os.path.isdir(f)]
+    if a.limit and a.limit < len(files):
+        files = sorted(np.random.default_rng(a.seed).choice(files, a.limit, replace=False).tolist())
+    return files
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m triflow.evaluation.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("inputs", nargs="*", help="mesh files or folders (default: the validation split)")
@@ -656,16 +673,7 @@ def main(argv=None) -> int:
         earlier, peers = read_results(a.peer_rows), []
     from ..model.generate import load_models
     models = load_models(a.weights, a.device)
-    if a.inputs:
-        files = sorted(os.path.join(d, f) for d in a.inputs if os.path.isdir(d) for f in os.listdir(d)
-                       if os.path.splitext(f)[1].lower() in (".obj", ".ply", ".stl", ".glb", ".off"))
-        files += [f for f in a.inputs if not os.path.isdir(f)]
-    elif a.clean:
-        files = clean_files(a.data)
-    if (a.inputs or a.clean) and a.limit and a.limit < len(files):
-        files = sorted(np.random.default_rng(a.seed).choice(files, a.limit, replace=False).tolist())
-    if not (a.inputs or a.clean):
-        files = validation_files(a.data, a.limit, a.seed)
+    files = _input_files(a)
     os.makedirs(a.out, exist_ok=True)
     results = os.path.join(a.out, "results.csv")
     done_rows = read_results(results) if a.resume and os.path.exists(results) else []
@@ -702,7 +710,7 @@ def main(argv=None) -> int:
     tf = [r for r in rows if r["method"] == "triflow" and "failed" not in r]
     stage = {k[2:]: float(np.mean([r[k] for r in tf])) for k in keys if k.startswith("t_") and tf}
     what = (f"{len(files)} inputs, every method asked for {a.faces} triangles" if a.faces else
-            f"{len(files)} {'given artist meshes' if a.inputs else 'meshes of the clean set (every artist mesh of the data that is one closed part, either split)' if a.clean else 'validation meshes of `training/split.csv`'}"
+            f"{len(files)} {'given artist meshes' if a.inputs else CLEAN_SET if a.clean else 'validation meshes of `training/split.csv`'}"
             f"{f' (seeded subset: --limit {a.limit} --seed {a.seed})' if a.limit else ''}, densified at "
             f"{a.densify}³, budget = the artist mesh's triangle count")
     temp = models.temperature if a.temperature is None else a.temperature
