@@ -355,7 +355,8 @@ class RetopoOptions:
 
     def exact(self) -> "RetopoOptions":
         """These options with the extraction trusting the targets as an exact field's
-        (a guide's, the evaluation's ceiling): as topology transfer does."""
+        (a guide's, the evaluation's ceiling): as topology transfer does, but for the
+        geometry tolerance under a budget (:data:`EXACT_TOLERANCE`; transfer passes none)."""
         return self.replace(lambda_t=TRANSFER_LAMBDA_T, settle=EXACT_SETTLE, anchor=EXACT_ANCHOR,
                             reach=EXACT_REACH, tolerance=EXACT_TOLERANCE)
 

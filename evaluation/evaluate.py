@@ -244,6 +244,7 @@ FAITHFUL_DENSE = 0.00025
 #: the clean set's largest artist mesh (:func:`clean_files`; one of 9,706 triangles would take
 #: as long as the rest together)
 CLEAN_MOST_FACES = 5000
+#: how the summary's header names the clean set
 CLEAN_SET = "meshes of the clean set (every artist mesh of the data that is one closed part, either split)"
 #: the peer the per-mesh Chamfer ratio divides by, counted where it lands within this of the budget
 RATIO_PEER, RATIO_FACE_ERROR = "blender decimate", 0.02
