@@ -8,7 +8,8 @@ of ``evaluate --clean``).
 
 Prints one line per mesh, then per row: Chamfer mean / median, the median per-mesh ratio to
 Decimate where Decimate lands within 2 % of the budget (and on the faithful inputs), quad
-ratio mean / median beside the artist meshes', and the meshes with non-manifold edges.
+ratio mean / median beside the artist meshes', the meshes with non-manifold edges and the
+seconds each call took (the first call on a mesh includes its field and band, the second reuses them).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 import csv
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -62,11 +64,14 @@ def main(argv=None) -> int:
         for method, cap in zip(ROWS, ({}, {"max_faces": budget, "match_faces": True})):
             if method not in a.rows:
                 continue
+            t0 = time.perf_counter()
             r = retopo(Vd, Fd, base.replace(**cap), models=models, reuse=reuse, nvf=exact_field(V, F, 256, (Vd, Fd)))
+            seconds = time.perf_counter() - t0
             m = {"method": method, "input": name, "faithful": faithful, **mesh_metrics(r.V, r.F, V, F, budget),
-                 "before": float(ref[(name, method)]["chamfer"])}
+                 "before": float(ref[(name, method)]["chamfer"]), "seconds": seconds}
             rows.append(m)
-            line.append(f"{m['faces']:6d} f ch {m['chamfer']:.5f} (was {m['before']:.5f}) q {m['quad_ratio']:.2f}")
+            line.append(f"{m['faces']:6d} f ch {m['chamfer']:.5f} (was {m['before']:.5f}) q {m['quad_ratio']:.2f} "
+                        f"{seconds:.1f} s")
         print(" | ".join(line), flush=True)
     artist = [float(r["quad_ratio"]) for (n, meth), r in ref.items() if meth == "artist mesh"]
     for method in a.rows:
@@ -80,7 +85,9 @@ def main(argv=None) -> int:
               f"{np.median(ratio) if len(ratio) else float('nan'):.2f} ({len(ratio)}), faithful "
               f"{np.median(fa) if len(fa) else float('nan'):.2f} ({len(fa)}); quad ratio {q.mean():.3f} / "
               f"{np.median(q):.3f} (artist {np.mean(artist):.3f} / {np.median(artist):.3f}); non-manifold on "
-              f"{sum(not m['manifold'] for m in ms)}", flush=True)
+              f"{sum(not m['manifold'] for m in ms)}; "
+              f"seconds {np.mean([m['seconds'] for m in ms]):.2f} / {np.median([m['seconds'] for m in ms]):.2f}",
+              flush=True)
     return 0
 
 
