@@ -19,7 +19,7 @@ import numpy as np
 from .errors import TriflowError
 from .extraction.creases import follow_creases, surface_creases
 from .extraction.meshin import Frame, check_mesh
-from .extraction.metrics import chamfer_hausdorff, face_edges
+from .extraction.metrics import face_edges
 from .extraction.fit import input_surface
 from .extraction.pipeline import (MIN_PART_VOXELS, Extraction, extract, field_on_proxy, fit_and_swap, proxy_parts,
                                   stager)
@@ -154,10 +154,13 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
     (its ``max_error`` on ``sdf_e``'s grid), cut to one sheet where ``surface`` marks open
     sheets (:func:`proxy_and_surface`; not fitted to it); with ``match``, also with larger root
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
-    the one nearest ``faces`` kept. With ``plain`` under a cap the field alone meets less
-    than :data:`FIELD_SHORT` of, also the extraction without the field. Those after the
-    first run at once (:func:`_at_once`) and are chosen as if run one after another.
-    → ``(extraction, the one without the field or None)``."""
+    the one nearest ``faces`` kept. Those after the first run at once (:func:`_at_once`) and
+    are chosen as if run one after another. → ``(extraction, [(kind, extraction), …]: the
+    other candidates within the cap and, with ``match``, not below the extraction nor
+    :data:`FREE_BAND` of ``faces`` both)``, those with ``plain`` under a cap: where a field that
+    names its vertices (``grid.points``) alone meets 90 % of ``faces`` (without ``match``:
+    always) and there is a tolerance, the extraction without it (:func:`_untolerant`); where it meets less than
+    :data:`FIELD_SHORT` of them, the extraction without the field (:func:`_without_field`)."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
                         max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, anchor=o.anchor,
                         reach=o.reach)
@@ -177,21 +180,37 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
         jobs.append(partial(extract, sdf_e, grid, eo.replace(tau=t), **kw))
     if short:
         jobs.append(partial(extract, sdf_e, grid, eo.replace(min_faces=min(faces, max_faces or faces)), **kw))
-    tried = len(jobs)
+    tried, others, kinds = len(jobs), [], []
+    # only for fields that name their vertices (an exact field, a guide's): on the fine
+    # networks' fields it was never the one kept and cost time (docs/experiments.md)
+    if plain and grid is not None and grid.points is not None and np.isfinite(eo.max_error) and not short:
+        jobs.append(partial(_untolerant, sdf_e, grid, eo, kw))
+        kinds.append("untolerant")
     if plain and match and max_faces is not None and alone < FIELD_SHORT * faces:
         jobs.append(partial(_without_field, sdf_e, proxy, surface, min(faces, max_faces), kw["progress"]))
+        kinds.append("plain")
     done = _at_once(jobs)
     for ex in done[:tried]:                  # the order the loop of one after another tries them in
         if len(best.F) >= 0.9 * faces:
             break
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
+    low = FREE_BAND * min(faces, max_faces or faces)
+    for kind, ex in zip(kinds, done[tried:]):
+        if ex is not None and len(ex.F) <= max_faces and (not match or len(ex.F) >= min(len(best.F), low)):
+            ex.field_faces = alone
+            others.append((kind, ex))
     best.field_faces = alone
     best.timings.update(timings)
-    without = done[tried] if len(done) > tried else None
-    if without is not None:
-        without.field_faces = alone
-    return best, without
+    return best, others
+
+
+def _untolerant(sdf_e, grid, eo: ExtractOptions, kw: dict) -> Extraction:
+    """The extraction without the geometry tolerance (``eo`` without its ``max_error``):
+    where the field's regions alone meet the cap, the tolerance's extra vertices only move
+    the field's vertices to where the cap's collapses cost least, which is off an exact
+    field's own mesh (docs/experiments.md, *The budget's extraction without the tolerance*)."""
+    return extract(sdf_e, grid, eo.replace(max_error=np.inf), **kw)
 
 
 def _without_field(sdf_e, proxy, surface, faces, progress):
@@ -233,6 +252,9 @@ def _locked(progress):
 #: match adds to a weak field's few regions stand where those regions put them, farther off
 #: than the decimation's (docs/experiments.md)
 FIELD_SHORT = 0.5
+#: under a budget, the extraction without the tolerance is a candidate where it has at least
+#: this share of the faces asked (or as many as the other): the budget's face error stays ≤ 2 %
+FREE_BAND = 0.98
 
 #: under a cap that the cap phase's collapses stop above (their facing test refuses every
 #: one left), finishing passes that refuse only faces turned more than 120° from the
@@ -266,13 +288,16 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
     cap whole, no part left out) the extraction, and where it stops at the floor also
     the one whose cap collapses finish with a looser facing test (:data:`CAP_FINISH`).
     Under a budget (``match``) the field alone meets less than :data:`FIELD_SHORT` of, the
-    extraction without the field is a candidate too (a warning says when it is kept).
+    extraction without the field is a candidate too (a warning says when it is kept); where
+    a field that names its vertices alone meets the budget (or there is only a cap), the
+    extraction without the geometry tolerance (:func:`_untolerant`).
     Of those within the cap, the one nearest that surface (sampled two-sided mean
-    distance, :func:`~.extraction.metrics.chamfer_hausdorff`) is kept;
+    distance, :meth:`~.extraction.fit.Surface.distance`) is kept;
     when none is within it, the one with the fewest faces."""
     resolution, max_faces, progress = sdf_e.frame.resolution, kw["max_faces"], kw["progress"]
-    ex, plain = _extract(sdf_e, grid, proxy, surface, faces, o, plain=True, **kw)
-    cands = [(ex, resolution)] + ([(plain, resolution)] if plain is not None else [])
+    ex, others = _extract(sdf_e, grid, proxy, surface, faces, o, plain=True, **kw)
+    cands = [(ex, resolution)] + [(e, resolution) for _, e in others]
+    plain = next((e for kind, e in others if kind == "plain"), None)
     if max_faces is not None and len(ex.F) > max_faces:
         r, sdf_r, proxy_r, used = resolution, sdf_e, proxy, V[np.unique(F)]
         while True:
@@ -307,7 +332,7 @@ def _fit(V, F, sdf_e, grid, proxy, surface, faces, o: RetopoOptions, **kw):
         scored = []
         for e, q in within:
             Ve = fitted(e)
-            scored.append((chamfer_hausdorff(Ve, e.F, surface.V, surface.F)[0], len(scored), e, q, Ve))
+            scored.append((surface.distance(Ve, e.F), len(scored), e, q, Ve))
         _, _, ex, at, Vfit = min(scored)
     else:
         ex, at = min(cands, key=lambda c: len(c[0].F))
@@ -448,7 +473,8 @@ def retopo(V, F, options: RetopoOptions, *, models=None, progress=None, reuse: d
     ``tolerance`` (voxels of the model grid; only under a cap): a region whose one vertex
     would stand farther (RMS) than this from the surface it replaces keeps several, and
     the cap's collapses choose among them by geometric cost (:data:`~.options.TOLERANCE`; ``None``:
-    one vertex a region, as the paper).
+    one vertex a region, as the paper); where an exact field alone meets the budget, the
+    extraction without it is a candidate too (:func:`_fit`).
 
     The cap is hard: where the collapses stop above it, the smallest whole parts are
     left out, and a shape whose handles alone need more faces is also extracted on coarser

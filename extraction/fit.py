@@ -140,6 +140,7 @@ class Surface:
         self.marked = None            # (k,2) of them marked as hard edges (sharp, seams), or None
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
+        self._samples = {}            # (n, seed) → its area samples (:meth:`distance`)
 
     def project(self, P):
         """``P (k,3)`` → ``(closest points (k,3), face ids (k,))`` on the surface."""
@@ -150,6 +151,25 @@ class Surface:
         """``k`` area-uniform points on the surface."""
         fid, b = area_samples(self.V, self.F, k, rng)
         return np.einsum("ki,kij->kj", b, self.V[self.F[fid]])
+
+    def distance(self, V, F, n: int = 10000, seed: int = 0) -> float:
+        """The two-sided mean distance (voxels) between the mesh ``V, F`` (voxel units) and
+        this surface: ``n`` area samples of each, exact closest points on the other — the
+        definition of :func:`~.metrics.chamfer_hausdorff`'s Chamfer, unnormalised, with this
+        surface's samples drawn once for each ``(n, seed)`` and its tree reused, so comparing
+        candidates costs a tree of each candidate only."""
+        V = np.ascontiguousarray(V, np.float64)
+        F = np.ascontiguousarray(F, np.int64)
+        if (n, seed) not in self._samples:
+            self._samples[(n, seed)] = np.ascontiguousarray(self.samples(n, np.random.default_rng(seed)))
+        rng = np.random.default_rng(seed + 1)
+        fid, b = area_samples(V, F, n, rng)
+        P = np.ascontiguousarray(np.einsum("ki,kij->kj", b, V[F[fid]]))
+        to_surface = self.tree.squared_distance(self.V, self.F, P)[0]
+        tree = igl.AABB()
+        tree.init(V, F)
+        to_mesh = tree.squared_distance(V, F, self._samples[(n, seed)])[0]
+        return float(0.5 * (np.sqrt(np.maximum(to_surface, 0)).mean() + np.sqrt(np.maximum(to_mesh, 0)).mean()))
 
     def flat_under(self, V, Q, tolerance):
         """``(k,) bool``: the quads ``Q (k,4)`` of ``V`` under which this surface lies

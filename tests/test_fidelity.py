@@ -562,16 +562,17 @@ def test_pair_swaps_give_a_quad_cylinder_its_quads_back():
     assert t.is_winding_consistent and len(t.faces) == len(F)
 
 
-def test_an_exact_field_under_its_own_count_gives_the_mesh_back():
-    """The exact field of a 12-sided cylinder at 64³, budget mode at its own 48 faces: with
-    the exact options' tolerance (1 voxel of the field's grid) the cylinder comes back, its
-    quads whole (measured Chamfer 0.00001, quad ratio 1.00); with the networks' 0.5 the test
-    refused collapses into the field's own vertices and the cap took them back elsewhere
-    (0.00011, 0.85)."""
+def test_an_exact_field_under_its_own_count_gives_the_mesh_back(monkeypatch):
+    """The exact field of a 12-sided cylinder at 64³, budget mode at its own 48 faces: the
+    cylinder comes back, its quads whole (measured Chamfer 0.00001, quad ratio 1.00), under
+    the exact options' tolerance (1 voxel of the field's grid) and the networks' 0.5 alike.
+    Under 0.5 the tolerance refuses collapses into the field's own vertices and the cap
+    takes them back elsewhere (0.00011, 0.85): there it is the candidate extracted without
+    the tolerance (``retopo._untolerant``) that is kept."""
+    import triflow.retopo as retopo_module
     from triflow.evaluation.evaluate import exact_field, mesh_metrics
     from triflow.model.generate import load_models
     from triflow.options import EXACT_TOLERANCE, TOLERANCE, RetopoOptions
-    from triflow.retopo import retopo
     m = trimesh.creation.cylinder(1.0, 2.0, sections=12)
     V, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
     Vd, Fd = densify(V, F, 64)
@@ -580,8 +581,28 @@ def test_an_exact_field_under_its_own_count_gives_the_mesh_back():
     assert o.tolerance == EXACT_TOLERANCE and EXACT_TOLERANCE > TOLERANCE
 
     def extracted(tolerance):
-        r = retopo(Vd, Fd, o.replace(tolerance=tolerance), models=models, nvf=nvf)
+        r = retopo_module.retopo(Vd, Fd, o.replace(tolerance=tolerance), models=models, nvf=nvf)
         return mesh_metrics(r.V, r.F, V, F, 48)
-    exact, tight = extracted(EXACT_TOLERANCE), extracted(TOLERANCE)
-    assert exact["faces"] == 48 and exact["manifold"] and exact["quad_ratio"] == 1.0
-    assert exact["chamfer"] < 3e-5 and tight["chamfer"] > 2 * exact["chamfer"]
+    for tolerance in (EXACT_TOLERANCE, TOLERANCE):
+        got = extracted(tolerance)
+        assert got["faces"] == 48 and got["manifold"] and got["quad_ratio"] == 1.0
+        assert got["chamfer"] < 3e-5
+    monkeypatch.setattr(retopo_module, "_untolerant", lambda *args: None)
+    alone, tight = extracted(EXACT_TOLERANCE), extracted(TOLERANCE)
+    assert alone["quad_ratio"] == 1.0 and alone["chamfer"] < 3e-5
+    assert tight["quad_ratio"] < 0.95 and tight["chamfer"] > 2 * alone["chamfer"]
+
+
+def test_a_surfaces_distance_is_the_chamfer_of_the_metrics_in_its_own_units():
+    """``Surface.distance`` (the budget's choice among candidates) measures what
+    ``chamfer_hausdorff`` does, unnormalised: a sphere of radius 10 against an icosphere
+    of it, and a copy moved 0.5 along x, agree within sampling (5 %), and the mesh itself
+    is at 0."""
+    ref = trimesh.creation.icosphere(4, 10.0)
+    s = fit.Surface(ref.vertices, ref.faces)
+    assert s.distance(ref.vertices, ref.faces) < 1e-9
+    for mesh in (trimesh.creation.icosphere(1, 10.0), trimesh.creation.icosphere(4, 10.0)):
+        mesh.vertices[:, 0] += 0.5
+        got = s.distance(mesh.vertices, mesh.faces)
+        want = 20.0 * chamfer_hausdorff(mesh.vertices, mesh.faces, ref.vertices, ref.faces)[0]
+        assert abs(got - want) < 0.05 * want and got > 0.1
