@@ -156,11 +156,12 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
     thresholds and then with the region collapses stopped at ``faces`` (:func:`retopo`),
     the one nearest ``faces`` kept. Those after the first run at once (:func:`_at_once`) and
     are chosen as if run one after another. → ``(extraction, [(kind, extraction), …]: the
-    other candidates within the cap and, with ``match``, not below the extraction nor
-    :data:`FREE_BAND` of ``faces`` both)``, those with ``plain`` under a cap: where a field that
-    names its vertices (``grid.points``) alone meets 90 % of ``faces`` (without ``match``:
-    always) and there is a tolerance, the extraction without it (:func:`_untolerant`); where it meets less than
-    :data:`FIELD_SHORT` of them, the extraction without the field (:func:`_without_field`)."""
+    other candidates)``, those with ``plain`` under a cap: where a field that names its
+    vertices (``grid.points``) alone meets 90 % of ``faces`` (without ``match``: always) and
+    there is a tolerance, the extraction without it (:func:`_untolerant`; kept within the
+    cap and, with ``match``, not below both the extraction and :data:`UNTOLERANT_BAND` of
+    ``faces``); where it meets less than :data:`FIELD_SHORT` of them, the extraction without
+    the field (:func:`_without_field`, where it meets them)."""
     eo = ExtractOptions(tau=o.tau, lambda_t=o.lambda_t, max_faces=max_faces, fit=False, cap_finish=cap_finish,
                         max_error=max_error(sdf_e, grid, max_faces, o.tolerance), settle=o.settle, anchor=o.anchor,
                         reach=o.reach)
@@ -195,11 +196,12 @@ def _extract(sdf_e, grid, proxy, surface, faces, o: RetopoOptions, *, max_faces,
             break
         if abs(len(ex.F) - faces) < abs(len(best.F) - faces):
             best = ex
-    low = FREE_BAND * min(faces, max_faces or faces)
+    low = min(len(best.F), UNTOLERANT_BAND * min(faces, max_faces or faces)) if match else 0
     for kind, ex in zip(kinds, done[tried:]):
-        if ex is not None and len(ex.F) <= max_faces and (not match or len(ex.F) >= min(len(best.F), low)):
-            ex.field_faces = alone
-            others.append((kind, ex))
+        if ex is None or (kind == "untolerant" and not low <= len(ex.F) <= max_faces):
+            continue
+        ex.field_faces = alone
+        others.append((kind, ex))
     best.field_faces = alone
     best.timings.update(timings)
     return best, others
@@ -254,7 +256,7 @@ def _locked(progress):
 FIELD_SHORT = 0.5
 #: under a budget, the extraction without the tolerance is a candidate where it has at least
 #: this share of the faces asked (or as many as the other): the budget's face error stays ≤ 2 %
-FREE_BAND = 0.98
+UNTOLERANT_BAND = 0.98
 
 #: under a cap that the cap phase's collapses stop above (their facing test refuses every
 #: one left), finishing passes that refuse only faces turned more than 120° from the

@@ -45,7 +45,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import TriflowError
-from .metrics import _face_normals, _max_matching, _quad_candidates, area_samples, lone_edges, row_keys
+from .metrics import (_face_normals, _max_matching, _quad_candidates, _sample_surface, area_samples,
+                      lone_edges, row_keys)
 
 
 @dataclass
@@ -162,9 +163,7 @@ class Surface:
         F = np.ascontiguousarray(F, np.int64)
         if (n, seed) not in self._samples:
             self._samples[(n, seed)] = np.ascontiguousarray(self.samples(n, np.random.default_rng(seed)))
-        rng = np.random.default_rng(seed + 1)
-        fid, b = area_samples(V, F, n, rng)
-        P = np.ascontiguousarray(np.einsum("ki,kij->kj", b, V[F[fid]]))
+        P, _ = _sample_surface(V, F, n, np.random.default_rng(seed + 1))
         to_surface = self.tree.squared_distance(self.V, self.F, P)[0]
         tree = igl.AABB()
         tree.init(V, F)
